@@ -1,0 +1,718 @@
+"""Symmetric PPO (SPPO) on Atari: PPO's clipped surrogate plus the reverse RL loss.
+
+Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales".
+Single-file, CleanRL-style; reads top to bottom: Args -> env wrappers -> network -> loss -> main().
+
+  python sppo_atari.py --env-id Alien --beta 10 --bsc 0.1     # SPPO under BSC(0.1) reward noise
+  python sppo_atari.py --env-id Alien --alpha 1 --beta 0      # plain PPO, through the same code
+"""
+import copy
+import difflib
+import os
+import random
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, fields
+from typing import Optional
+
+import ale_py
+import cv2
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from ale_py.registration import rom_id_to_name
+from torch.distributions.categorical import Categorical
+from torch.utils.tensorboard import SummaryWriter
+
+gym.register_envs(ale_py)
+SCRIPT = "sppo_atari"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment (torch, numpy, python, the environments and the reward noise)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, use CUDA when it is available (the CPU otherwise)"""
+    run_dir: str = "runs"
+    """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
+    checkpoint_every: int = 50
+    """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
+    resume: Optional[str] = None
+    """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
+    stop_after_updates: Optional[int] = None
+    """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
+    save_model: bool = False
+    """if toggled, save the final model weights to `{run_dir}/{exp_name}.cleanrl_model`"""
+
+    # Algorithm-specific arguments: the paper's PPO Atari hyperparameters (rl-zoo3 `atari:` block)
+    env_id: str = "Breakout"
+    """Atari game: a short name (`Alien` = AlienNoFrameskip-v4) or a full id (`ALE/Alien-v5`, `AlienNoFrameskip-v4`)"""
+    total_timesteps: int = 10_000_000
+    """total environment steps (agent steps, i.e. 4 emulator frames each) of the experiment"""
+    learning_rate: float = 2.5e-4
+    """the learning rate of the optimizer (Adam, eps 1e-5)"""
+    num_envs: int = 8
+    """the number of parallel game environments"""
+    num_steps: int = 128
+    """the number of steps to run in each environment per policy rollout"""
+    anneal_lr: bool = True
+    """if toggled, the learning rate decays linearly to 0 over the run"""
+    anneal_clip: bool = True
+    """if toggled, the clip coefficient decays linearly to 0 over the run (rl-zoo3's `lin_0.1`)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    num_minibatches: int = 4
+    """the number of mini-batches per epoch (8 envs x 128 steps / 4 = the paper's minibatch of 256)"""
+    update_epochs: int = 4
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """if toggled, standardise advantages per minibatch (as the paper's PPO and SPPO do)"""
+    clip_coef: float = 0.1
+    """the surrogate clipping coefficient epsilon"""
+    clip_vloss: bool = False
+    """if toggled, use a clipped value loss (off in the paper's runs: SB3's clip_range_vf=None)"""
+    ent_coef: float = 0.01
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the global gradient clipping"""
+
+    # Symmetric RL loss
+    alpha: float = 0.5
+    """weight of the PPO clipped-surrogate actor loss (alpha > 0)"""
+    beta: float = 1.0
+    """weight of the reverse RL loss (beta >= 0; the paper uses 1.0 clean and 10.0 under BSC(0.1))"""
+    z: float = -1.0
+    """the constant Z < 0 standing for log 0 in the reverse loss; only beta * Z matters"""
+    bsc: float = 0.0
+    """crossover probability p of the binary symmetric channel applied to the clipped reward"""
+
+
+# Flags that may differ between a run and its `--resume`: they do not change what is computed.
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir"}
+
+
+def fail(flag: str, message: str):
+    """One line on stderr, exit code 2 (as argparse does), before any work is started."""
+    print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def resolve_env_id(name: str) -> str:
+    """`Alien`/`alien`/`ms_pacman` -> `<Game>NoFrameskip-v4`; registered ALE ids pass through."""
+    spec = gym.registry.get(name)
+    if spec is not None and spec.entry_point == "ale_py.env:AtariEnv":
+        return name
+    games = {rom.replace("_", ""): rom_id_to_name(rom) for rom in ale_py.roms.get_all_rom_ids()}
+    game = games.get(name.replace("_", "").replace("-", "").lower())
+    if game is not None and f"{game}NoFrameskip-v4" in gym.registry:
+        return f"{game}NoFrameskip-v4"
+    close = difflib.get_close_matches(name, sorted(games.values()), n=3)
+    hint = f" (did you mean {', '.join(close)}?)" if close else ""
+    raise ValueError(f"unknown Atari game {name!r}{hint}")
+
+
+def find_checkpoint(path: str) -> str:
+    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+
+
+def parse_args(argv=None):
+    """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
+
+    Returns (args, checkpoint or None). Every input error exits with code 2 before an environment is made.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    checkpoint, default = None, Args()
+    for i, token in enumerate(argv):
+        if token == "--resume" or token.startswith("--resume="):
+            path = token.split("=", 1)[1] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
+            path = find_checkpoint(path)
+            if not os.path.isfile(path):
+                fail("--resume", f"no checkpoint at {path!r}")
+            try:  # our own file: it holds numpy/ALE state objects, hence weights_only=False
+                checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+                assert isinstance(checkpoint, dict) and "args" in checkpoint
+            except Exception as e:
+                fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+            if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
+                fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+            checkpoint["path"] = path
+            default = Args(**checkpoint["args"])
+    args = tyro.cli(Args, args=argv, default=default, description=__doc__)
+    try:
+        args.env_id = resolve_env_id(args.env_id)
+    except ValueError as e:
+        fail("--env-id", str(e))
+    if checkpoint is not None:
+        for f in fields(Args):
+            new, old = getattr(args, f.name), checkpoint["args"][f.name]
+            if f.name not in RESUME_MAY_CHANGE and new != old:
+                fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
+    if not args.alpha > 0:
+        fail("--alpha", f"must be > 0 (got {args.alpha})")
+    if not args.beta >= 0:
+        fail("--beta", f"must be >= 0 (got {args.beta})")
+    if not args.z < 0:
+        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
+    if not 0 <= args.bsc <= 1:
+        fail("--bsc", f"is a probability, must be in [0, 1] (got {args.bsc})")
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        fail("--num-minibatches", f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}")
+    if args.total_timesteps < batch_size:
+        fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
+    if args.checkpoint_every < 0:
+        fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
+    if args.stop_after_updates is not None and args.stop_after_updates < 1:
+        fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
+    return args, checkpoint
+
+
+# ------------------------------------------------------------------------------------------------
+# Environment: the SB3 AtariWrapper pipeline the paper used, written out so that every wrapper's state
+# can be checkpointed. Inner to outer: raw score -> no-op starts -> skip 4 + max-pool -> episodic life
+# -> FIRE on reset -> 84x84 grey -> 4-frame stack. Reward clipping and BSC noise happen in main(),
+# where they are visible, so the logged score stays the raw one.
+# ------------------------------------------------------------------------------------------------
+class Stateful:
+    """Mixin: the attributes named in `state_keys` are what a checkpoint needs to continue this wrapper."""
+
+    state_keys: tuple = ()
+
+    def get_state(self):
+        return {k: copy.deepcopy(getattr(self, k)) for k in self.state_keys}
+
+    def set_state(self, state):
+        for k, v in state.items():
+            setattr(self, k, copy.deepcopy(v))
+
+
+class EpisodeScore(Stateful, gym.Wrapper):
+    """Innermost: sums the raw, unclipped, noise-free reward over a whole game (all lives).
+
+    On game over (or the 108k-frame truncation) it puts {"r": score, "l": frames} in info["episode"].
+    """
+
+    state_keys = ("score", "frames")
+
+    def reset(self, **kwargs):
+        self.score, self.frames = 0.0, 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.score += float(reward)
+        self.frames += 1
+        if terminated or truncated:
+            info["episode"] = {"r": self.score, "l": self.frames}
+        return obs, reward, terminated, truncated, info
+
+
+class NoopReset(gym.Wrapper):
+    """After a real reset, take U{1..noop_max} no-ops (drawn from the game's own seeded RNG)."""
+
+    def __init__(self, env, noop_max=30):
+        super().__init__(env)
+        self.noop_max = noop_max
+        assert env.unwrapped.get_action_meanings()[0] == "NOOP"
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        for _ in range(self.unwrapped.np_random.integers(1, self.noop_max + 1)):
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        return obs, info
+
+
+class MaxAndSkip(gym.Wrapper):
+    """Repeat the action `skip` frames, sum the rewards, max-pool the last two frames (flicker)."""
+
+    def __init__(self, env, skip=4):
+        super().__init__(env)
+        self.skip = skip
+        self.frames = np.zeros((2, *env.observation_space.shape), dtype=np.uint8)
+
+    def step(self, action):
+        total, terminated, truncated, info = 0.0, False, False, {}
+        for i in range(self.skip):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if i >= self.skip - 2:
+                self.frames[i - (self.skip - 2)] = obs
+            total += float(reward)
+            if terminated or truncated:
+                break
+        # on an early stop the last frame is paired with a stale one, as in SB3/baselines
+        return self.frames.max(axis=0), total, terminated, truncated, info
+
+
+class EpisodicLife(Stateful, gym.Wrapper):
+    """A lost life ends the *training* episode (terminated, no bootstrap); the game resets only at game over."""
+
+    state_keys = ("lives", "game_over")
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.lives, self.game_over = 0, True
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.game_over = terminated or truncated
+        lives = self.unwrapped.ale.lives()
+        if 0 < lives < self.lives:
+            terminated = True
+        self.lives = lives
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, **kwargs):
+        if self.game_over:
+            obs, info = self.env.reset(**kwargs)
+        else:  # continue the same game from the state after the lost life
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:  # rare: the no-op itself ended the game (its score is not logged)
+                obs, info = self.env.reset(**kwargs)
+        self.game_over = False
+        self.lives = self.unwrapped.ale.lives()
+        return obs, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE after every reset (real or life loss) in games that need it to start."""
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        for action in (1, 2):  # FIRE, then another action, as in SB3/baselines
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
+        return obs, info
+
+
+class GreyResize(gym.ObservationWrapper):
+    def __init__(self, env, size=84):
+        super().__init__(env)
+        self.size = size
+        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
+
+    def observation(self, obs):
+        return cv2.resize(obs, (self.size, self.size), interpolation=cv2.INTER_AREA)
+
+
+class FrameStack(Stateful, gym.Wrapper):
+    """Last `k` frames, channel-first; zero-padded after a reset, like SB3's VecFrameStack."""
+
+    state_keys = ("stack",)
+
+    def __init__(self, env, k=4):
+        super().__init__(env)
+        self.stack = np.zeros((k, *env.observation_space.shape), dtype=np.uint8)
+        self.observation_space = gym.spaces.Box(0, 255, self.stack.shape, np.uint8)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.stack[:] = 0
+        self.stack[-1] = obs
+        return self.stack.copy(), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.stack[:-1] = self.stack[1:]
+        self.stack[-1] = obs
+        return self.stack.copy(), reward, terminated, truncated, info
+
+
+def make_env(env_id):
+    def thunk():
+        # frameskip=1: MaxAndSkip does the skipping. A v5 id keeps its sticky actions (0.25); v4 has none.
+        env = gym.make(env_id, obs_type="grayscale", frameskip=1)
+        env = EpisodeScore(env)
+        env = NoopReset(env, noop_max=30)
+        env = MaxAndSkip(env, skip=4)
+        env = EpisodicLife(env)
+        if "FIRE" in env.unwrapped.get_action_meanings():
+            env = FireReset(env)
+        env = GreyResize(env, 84)
+        return FrameStack(env, 4)
+
+    return thunk
+
+
+def get_env_state(env) -> dict:
+    """Everything needed to continue one environment exactly: emulator + its RNG, and each wrapper's state."""
+    state = {"ale": env.unwrapped.clone_state(include_rng=True), "np_random": env.unwrapped.np_random.bit_generator.state}
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, Stateful):
+            state[type(env).__name__] = env.get_state()
+        env = env.env
+    return state
+
+
+def set_env_state(env, state: dict):
+    env.unwrapped.restore_state(state["ale"])
+    env.unwrapped.np_random.bit_generator.state = state["np_random"]
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, Stateful):
+            env.set_state(state[type(env).__name__])
+        env = env.env
+
+
+# ------------------------------------------------------------------------------------------------
+# Network: the Nature CNN shared by actor and critic, orthogonal init (as SB3 and CleanRL).
+# ------------------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, num_actions):
+        super().__init__()
+        self.network = nn.Sequential(
+            layer_init(nn.Conv2d(4, 32, 8, stride=4)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+            nn.ReLU(),
+            nn.Flatten(),
+            layer_init(nn.Linear(64 * 7 * 7, 512)),
+            nn.ReLU(),
+        )
+        self.actor = layer_init(nn.Linear(512, num_actions), std=0.01)
+        self.critic = layer_init(nn.Linear(512, 1), std=1)
+
+    def get_value(self, x):
+        return self.critic(self.network(x.float() / 255.0)).squeeze(-1)
+
+    def get_logits_and_value(self, x):
+        hidden = self.network(x.float() / 255.0)
+        return self.actor(hidden), self.critic(hidden).squeeze(-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# The loss
+# ------------------------------------------------------------------------------------------------
+def sppo_loss(logits, actions, old_logprobs, advantages, values, returns, old_values, *, alpha, beta, z,
+              clip_coef, ent_coef, vf_coef, norm_adv=True, clip_vloss=False):
+    """Symmetric PPO loss on one minibatch:  alpha * L_clip + beta * L_rppo + vf_coef * L_V - ent_coef * H.
+
+    L_clip = mean( max(-A r, -A clip(r, 1-eps, 1+eps)) ),  r = pi(a)/pi_old(a)         (PPO)
+    L_rppo = mean( m * (-A * Z * (1 - pi(a))) / pi_old(a) )                            (reverse PPO)
+
+    `1 - pi(a)` is the probability of all the other actions (sum_{j != a} pi_j), the reverse cross
+    entropy's "log 0 = Z" term weighted by the advantage. m is 1 (no gradient) exactly where the
+    clipped-min objective passes a gradient: r inside [1-eps, 1+eps], or the unclipped term the smaller.
+    A is standardised per minibatch (mean, std + 1e-8) when `norm_adv`.
+
+    No case split on the sign of A. The paper's Eq. for L_rppo reads "-sum_{j!=i} pi_j A Z / pi_old if
+    A > 0, +sum_{j!=i} pi_j A Z / pi_old if A < 0"; taken literally its A < 0 branch would *raise* pi(a)
+    for a bad action, contradicting the paper's own Appendix B (for A < 0 the reverse gradient is aligned
+    with PPO's and lowers pi(a)) and the authors' code. The single formula above matches both.
+
+    Gradient w.r.t. the logits (i = sampled action, any sign of A, masked-in samples):
+        dL_rppo/dz_y = -A Z pi_i (pi_i - 1) / pi_old   (y = i),     -A Z pi_y pi_i / pi_old   (y != i)
+    With Z = -1 this is exactly the gradient of the clipped surrogate, -A grad(pi(a)) / pi_old, sample by
+    sample, and 0 where PPO's is 0. So SPPO(alpha, beta) takes the steps of PPO with the actor term scaled
+    by alpha + beta * (-Z); what differs is the balance against the value and entropy terms and the global
+    gradient-norm clip. (The "scaled PPO" control arm, alpha' = alpha + beta * (-Z), beta' = 0, tests that.)
+
+    Returns (loss, stats) where stats holds detached minibatch means and the advantage sign-change counts.
+    """
+    dist = Categorical(logits=logits)
+    logprobs = dist.log_prob(actions)
+    entropy = dist.entropy().mean()
+
+    raw = advantages
+    if norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    # Fig. 2's confusion: samples whose advantage sign flips under normalisation (exact zeros ignored)
+    nonzero = raw != 0
+    sign_changes = (nonzero & (torch.sign(raw) != torch.sign(advantages))).sum()
+
+    logratio = logprobs - old_logprobs
+    ratio = logratio.exp()
+    surrogate = -advantages * ratio
+    surrogate_clipped = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
+    pg_loss = torch.max(surrogate, surrogate_clipped).mean()
+
+    with torch.no_grad():
+        mask = ((ratio >= 1 - clip_coef) & (ratio <= 1 + clip_coef)) | (surrogate >= surrogate_clipped)
+    other_prob = 1.0 - logprobs.exp()
+    reverse_loss = (mask * (-advantages * z * other_prob) / old_logprobs.exp()).mean()
+
+    if clip_vloss:
+        v_clipped = old_values + torch.clamp(values - old_values, -clip_coef, clip_coef)
+        v_loss = torch.max((values - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = ((values - returns) ** 2).mean()  # SB3's F.mse_loss (CleanRL halves it)
+
+    actor_loss = alpha * pg_loss + (beta * reverse_loss if beta != 0 else 0.0)  # beta = 0: plain PPO's graph
+    loss = actor_loss + vf_coef * v_loss - ent_coef * entropy
+
+    with torch.no_grad():
+        stats = {
+            "policy_loss": pg_loss,
+            "reverse_loss": reverse_loss,
+            "actor_loss": actor_loss,
+            "value_loss": v_loss,
+            "entropy": entropy,
+            "old_approx_kl": (-logratio).mean(),
+            "approx_kl": ((ratio - 1) - logratio).mean(),
+            "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean(),
+            "sign_changes": sign_changes,
+            "nonzero_advantages": nonzero.sum(),
+        }
+    return loss, stats
+
+
+def gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
+    """GAE(lambda). dones[t] = 1 if obs[t] starts a new episode (the step before it ended one)."""
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(rewards.shape[0])):
+        if t == rewards.shape[0] - 1:
+            nextnonterminal, nextvalues = 1.0 - next_done, next_value
+        else:
+            nextnonterminal, nextvalues = 1.0 - dones[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def bootstrap_truncated(reward, terminations, truncations, final_obs, value_fn, gamma):
+    """A time limit is not a real end: r_T += gamma * V(s_T) where an episode was truncated, not terminated.
+
+    (SB3 does this; CleanRL treats truncation as termination.) Terminated episodes get no bootstrap.
+    """
+    trunc = np.flatnonzero(truncations & ~terminations)
+    if len(trunc):
+        reward = reward.copy()
+        reward[trunc] += gamma * value_fn(np.stack(final_obs[trunc]))
+    return reward
+
+
+def bsc(rewards, p, rng):
+    """Binary symmetric channel on clipped rewards: r <- 1 - r with probability p, per env per step.
+
+    Flips 0 <-> 1 as the paper describes; the authors' code applies the same formula to -1 (-> 2).
+    Returns (noisy rewards, flip mask).
+    """
+    flips = rng.random(rewards.shape) < p
+    return np.where(flips, 1.0 - rewards, rewards), flips
+
+
+def main(args: Args, checkpoint: Optional[dict] = None):
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = args.total_timesteps // batch_size
+
+    if checkpoint is None:
+        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_path = os.path.join(args.run_dir, run_name)
+    else:
+        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+    os.makedirs(run_path, exist_ok=True)
+    ckpt_path = os.path.join(run_path, "checkpoint.pt")
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # SAME_STEP autoreset: the step that ends an episode returns the reset observation and puts the last
+    # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
+    agent = Agent(envs.single_action_space.n).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    noise_rng = np.random.default_rng(args.seed)
+
+    @torch.no_grad()
+    def value_fn(x):
+        return agent.get_value(torch.as_tensor(x, device=device)).cpu().numpy()
+
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_done = np.zeros(args.num_envs, dtype=bool)
+    start_iteration, global_step = 1, 0
+    recent_returns = deque(maxlen=10)
+    if checkpoint is not None:
+        agent.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
+        for env, state in zip(envs.envs, checkpoint["envs"]):
+            set_env_state(env, state)
+        next_obs, next_done = checkpoint["next_obs"], checkpoint["next_done"]
+        start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
+        recent_returns.extend(checkpoint["recent_returns"])
+        print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
+
+    # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
+    writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+        global_step,
+    )
+
+    def snapshot(iteration):
+        """The full state at an update boundary: what a resume continues from."""
+        return {
+            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args),
+            "iteration": iteration, "global_step": global_step,
+            "model": copy.deepcopy(agent.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+                    "noise": noise_rng.bit_generator.state},
+            "envs": [get_env_state(env) for env in envs.envs],
+            "next_obs": next_obs.copy(), "next_done": next_done.copy(), "recent_returns": list(recent_returns),
+        }
+
+    def save(state):
+        torch.save(state, ckpt_path + ".tmp")
+        os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
+
+    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8)
+    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
+    logprobs = torch.zeros((args.num_steps, args.num_envs))
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    dones = torch.zeros((args.num_steps, args.num_envs))
+    values = torch.zeros((args.num_steps, args.num_envs))
+
+    start_time, start_step = time.time(), global_step
+    state = snapshot(start_iteration - 1)
+    iteration = start_iteration - 1
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            frac = 1.0 - (iteration - 1.0) / num_iterations
+            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+            clip_coef = frac * args.clip_coef if args.anneal_clip else args.clip_coef
+            optimizer.param_groups[0]["lr"] = lr
+
+            flips = 0
+            for step in range(args.num_steps):
+                global_step += args.num_envs
+                obs[step] = torch.as_tensor(next_obs)
+                dones[step] = torch.as_tensor(next_done, dtype=torch.float32)
+                with torch.no_grad():
+                    logits, value = agent.get_logits_and_value(torch.as_tensor(next_obs, device=device))
+                    dist = Categorical(logits=logits)
+                    action = dist.sample()
+                values[step], actions[step], logprobs[step] = value.cpu(), action.cpu(), dist.log_prob(action).cpu()
+
+                next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
+                reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
+                flips += int(flipped.sum())
+                next_done = np.logical_or(terminations, truncations)
+                if "final_info" in infos:
+                    reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                    episode = infos["final_info"].get("episode")
+                    for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                        recent_returns.append(float(episode["r"][i]))
+                        writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                        writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+
+            with torch.no_grad():
+                next_value = agent.get_value(torch.as_tensor(next_obs, device=device)).cpu()
+            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32),
+                                      args.gamma, args.gae_lambda)
+
+            b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
+            b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
+            b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+
+            sums, n_minibatches = {}, 0
+            b_inds = np.arange(batch_size)
+            for epoch in range(args.update_epochs):
+                np.random.shuffle(b_inds)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = torch.as_tensor(b_inds[start:start + minibatch_size])
+                    logits, newvalue = agent.get_logits_and_value(b_obs[mb].to(device))
+                    loss, stats = sppo_loss(
+                        logits, b_actions[mb].to(device), b_logprobs[mb].to(device), b_advantages[mb].to(device),
+                        newvalue, b_returns[mb].to(device), b_values[mb].to(device),
+                        alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=clip_coef, ent_coef=args.ent_coef,
+                        vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
+                    )
+                    if not torch.isfinite(loss):
+                        save(state)
+                        writer.close()
+                        print(f"{SCRIPT}.py: non-finite loss ({loss.item()}) at update {iteration}, epoch {epoch + 1}, "
+                              f"step {global_step}; saved the state before this update to {ckpt_path}; stopping",
+                              file=sys.stderr)
+                        sys.exit(3)
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                    for k, v in stats.items():
+                        sums[k] = sums.get(k, 0.0) + v.item()
+                    n_minibatches += 1
+
+            y_pred, y_true = b_values.numpy(), b_returns.numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+            sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+            sps = int((global_step - start_step) / (time.time() - start_time))
+
+            writer.add_scalar("charts/learning_rate", lr, global_step)
+            writer.add_scalar("charts/clip_coef", clip_coef, global_step)
+            for k, v in sums.items():
+                writer.add_scalar(f"losses/{k}", v / n_minibatches, global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+            writer.add_scalar("charts/bsc_flip_rate", flips / batch_size, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.flush()
+            mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+            print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                  f"actor {sums['actor_loss'] / n_minibatches:.4f}  reverse {sums['reverse_loss'] / n_minibatches:.4f}  "
+                  f"value {sums['value_loss'] / n_minibatches:.4f}  sign-change {sign_change_rate:.1f}%", flush=True)
+
+            state = snapshot(iteration)
+            if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                save(state)
+            if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                save(state)
+                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                break
+    except KeyboardInterrupt:
+        save(state)
+        print(f"\ninterrupted; saved the state after update {state['iteration']} to {ckpt_path}", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        envs.close()
+        writer.close()
+
+    if iteration == num_iterations:
+        save(state)
+        if args.save_model:
+            model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
+            torch.save(agent.state_dict(), model_path)
+            print(f"model saved to {model_path}")
+    return run_path
+
+
+if __name__ == "__main__":
+    main(*parse_args())

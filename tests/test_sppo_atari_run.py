@@ -1,0 +1,197 @@
+"""sppo_atari.py on a real ALE game: env-id resolution, episodic-life/score semantics, an end-to-end run
+(tags, checkpoint -> resume with no gap or duplicate, determinism), the NaN guard, and bad inputs."""
+import glob
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import sppo_atari
+from conftest import ROOT
+
+SCRIPT = os.path.join(ROOT, "sppo_atari.py")
+# 4 updates of 4 envs x 64 steps: long enough for random Breakout games to end (episodic_return is logged)
+GEOMETRY = ["--env-id", "Breakout", "--num-envs", "4", "--num-steps", "64", "--num-minibatches", "2",
+            "--update-epochs", "2", "--checkpoint-every", "1", "--no-cuda"]
+TINY = [*GEOMETRY, "--total-timesteps", "1024"]
+TAGS = {
+    "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate", "charts/clip_coef",
+    "charts/adv_sign_change_rate", "charts/bsc_flip_rate", "losses/policy_loss", "losses/reverse_loss",
+    "losses/actor_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/old_approx_kl",
+    "losses/clipfrac", "losses/explained_variance",
+}
+
+
+def run(*argv, check=True):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, SCRIPT, *argv], capture_output=True, text=True, env=env, timeout=300)
+    if check and p.returncode != 0:
+        raise AssertionError(f"exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
+    return p
+
+
+def scalars(run_dir):
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0, "tensors": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}, acc
+
+
+def only_run(parent):
+    (path,) = glob.glob(os.path.join(parent, "*"))
+    return path
+
+
+def test_env_id_resolution():
+    r = sppo_atari.resolve_env_id
+    assert r("Alien") == "AlienNoFrameskip-v4"
+    assert r("alien") == "AlienNoFrameskip-v4"
+    assert r("MsPacman") == r("ms_pacman") == "MsPacmanNoFrameskip-v4"
+    assert r("ALE/Alien-v5") == "ALE/Alien-v5"
+    assert r("AlienNoFrameskip-v4") == "AlienNoFrameskip-v4"
+    with pytest.raises(ValueError, match="did you mean Alien"):
+        r("Alient")
+    with pytest.raises(ValueError, match="unknown Atari game"):
+        r("CartPole-v1")
+
+
+def test_episodic_life_and_raw_score_on_breakout():
+    env = sppo_atari.make_env("BreakoutNoFrameskip-v4")()
+    ale = env.unwrapped.ale
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
+    assert env.observation_space.contains(obs)
+    rng = np.random.default_rng(0)
+    raw_sum, life_ends, frames_at_life_end = 0.0, 0, []
+    for _ in range(20_000):
+        obs, reward, terminated, truncated, info = env.step(int(rng.integers(4)))
+        raw_sum += reward
+        if terminated or truncated:
+            if "episode" in info:
+                break
+            # a lost life: a training-episode end, but the game goes on (lives down, frame counter not reset)
+            life_ends += 1
+            frames_at_life_end.append(ale.getEpisodeFrameNumber())
+            env.reset()
+            assert ale.getEpisodeFrameNumber() > frames_at_life_end[-1] and not ale.game_over()
+    else:
+        pytest.fail("no game over in 20k steps")
+    assert ale.game_over() and ale.lives() == 0
+    assert life_ends == 4                       # Breakout: 5 lives, 4 life-loss ends, then the game over
+    assert info["episode"]["r"] == raw_sum > 0  # the full-game score: raw, unclipped (bricks are worth 1/4/7)
+    assert info["episode"]["l"] >= 4 * len(frames_at_life_end)
+    env.reset()                                 # only now does the game restart
+    assert ale.lives() == 5 and ale.getEpisodeFrameNumber() < 200
+    env.close()
+
+
+def test_end_to_end_tags_resume_and_determinism(tmp_path):
+    full = run(*TINY, "--run-dir", str(tmp_path / "full"), "--beta", "10", "--bsc", "0.1")
+    assert full.stdout.count("update ") == 4 and "update 4/4" in full.stdout
+    full_scalars, acc = scalars(only_run(tmp_path / "full"))
+    assert TAGS <= set(full_scalars), TAGS - set(full_scalars)
+    assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
+    steps = [s for s, _ in full_scalars["losses/value_loss"]]
+    assert steps == [256, 512, 768, 1024]
+    flip_rates = [v for _, v in full_scalars["charts/bsc_flip_rate"]]
+    assert 0.04 < np.mean(flip_rates) < 0.16
+
+    # the same run in two processes: stop after 2 updates with a checkpoint, then resume
+    part = run(*TINY, "--run-dir", str(tmp_path / "part"), "--beta", "10", "--bsc", "0.1", "--stop-after-updates", "2")
+    assert "update 2/4" in part.stdout and "update 3/4" not in part.stdout
+    run_dir = only_run(tmp_path / "part")
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["iteration"] == 2 and ckpt["global_step"] == 512
+    shutil.copy(os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "at2.pt"))
+    resumed = run("--resume", run_dir)         # no other flags: the checkpoint's arguments are the defaults
+    assert "resuming" in resumed.stdout and "update 3/4" in resumed.stdout and "update 2/4" not in resumed.stdout
+
+    part_scalars, _ = scalars(run_dir)
+    for tag in ("losses/value_loss", "losses/policy_loss", "losses/reverse_loss", "charts/adv_sign_change_rate",
+                "charts/bsc_flip_rate", "losses/entropy"):
+        got_steps = [s for s, _ in part_scalars[tag]]
+        assert got_steps == steps, (tag, got_steps)              # no gap, no duplicate
+        # the environments, noise and RNGs continue exactly: the resumed run is the uninterrupted one
+        np.testing.assert_allclose([v for _, v in part_scalars[tag]], [v for _, v in full_scalars[tag]], rtol=1e-5)
+    assert part_scalars["charts/episodic_return"] == full_scalars["charts/episodic_return"]
+
+    # a crash after the checkpoint at update 2 left events for updates 3-4; resuming from it again must
+    # not duplicate them (purge_step) and must reproduce them
+    run("--resume", os.path.join(run_dir, "at2.pt"))
+    again, _ = scalars(run_dir)
+    assert [s for s, _ in again["losses/value_loss"]] == steps
+    np.testing.assert_allclose([v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5)
+
+
+def test_same_seed_same_first_update_and_plain_ppo_path(tmp_path):
+    args = [*GEOMETRY, "--total-timesteps", "256", "--alpha", "1", "--beta", "0"]
+    run(*args, "--run-dir", str(tmp_path / "a"))
+    run(*args, "--run-dir", str(tmp_path / "b"))
+    a, b = scalars(only_run(tmp_path / "a"))[0], scalars(only_run(tmp_path / "b"))[0]
+    for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl"):
+        assert a[tag] == b[tag]
+    # plain PPO: the actor loss is the clipped surrogate alone
+    assert a["losses/actor_loss"] == a["losses/policy_loss"]
+
+
+def test_nan_loss_saves_a_checkpoint_and_stops(tmp_path, monkeypatch, capsys):
+    real_loss, calls = sppo_atari.sppo_loss, {"n": 0}
+
+    def poisoned(*a, **kw):
+        loss, stats = real_loss(*a, **kw)
+        calls["n"] += 1
+        return (loss * float("nan") if calls["n"] > 4 else loss), stats  # update 1 has 2x2 minibatches
+
+    monkeypatch.setattr(sppo_atari, "sppo_loss", poisoned)
+    args, _ = sppo_atari.parse_args([*GEOMETRY, "--total-timesteps", "1024", "--run-dir", str(tmp_path), "--checkpoint-every", "0"])
+    with pytest.raises(SystemExit) as exit_info:
+        sppo_atari.main(args)
+    assert exit_info.value.code == 3
+    err = capsys.readouterr().err
+    assert "non-finite loss" in err and "update 2" in err
+    ckpt = torch.load(os.path.join(only_run(tmp_path), "checkpoint.pt"), weights_only=False)
+    assert ckpt["iteration"] == 1 and ckpt["global_step"] == 256
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+
+
+@pytest.fixture(scope="module")
+def foreign_checkpoints(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    torch.save({"script": "sa2c_atari", "version": 1, "args": {}}, d / "other.pt")
+    (d / "garbage.pt").write_text("not a checkpoint")
+    run(*GEOMETRY, "--total-timesteps", "256", "--run-dir", str(d / "runs"))
+    return d
+
+
+BAD = [
+    (["--env-id", "Alient"], "--env-id", "unknown Atari game"),
+    (["--alpha", "0"], "--alpha", "> 0"),
+    (["--alpha", "-1"], "--alpha", "> 0"),
+    (["--beta", "-0.5"], "--beta", ">= 0"),
+    (["--z", "0"], "--z", "< 0"),
+    (["--z", "1"], "--z", "< 0"),
+    (["--bsc", "1.5"], "--bsc", "[0, 1]"),
+    (["--bsc", "-0.1"], "--bsc", "[0, 1]"),
+    (["--num-envs", "3", "--num-steps", "5", "--num-minibatches", "4"], "--num-minibatches", "does not divide"),
+    (["--resume", "/nonexistent/checkpoint.pt"], "--resume", "no checkpoint"),
+    (["--resume", "{d}/garbage.pt"], "--resume", "cannot read"),
+    (["--resume", "{d}/other.pt"], "--resume", "sa2c_atari checkpoint"),
+    (["--resume", "{run}", "--beta", "5"], "--beta", "checkpoint was trained with 1.0"),
+    (["--resume", "{run}", "--env-id", "Pong"], "--env-id", "checkpoint was trained with"),
+]
+
+
+@pytest.mark.parametrize("argv,flag,message", BAD, ids=[" ".join(b[0]) for b in BAD])
+def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints):
+    d = foreign_checkpoints
+    argv = [a.format(d=d, run=only_run(d / "runs")) for a in argv]
+    p = run(*argv, check=False)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert lines[0].startswith("sppo_atari.py: error: " + flag) and message in lines[0], lines[0]
+    assert "A.L.E" not in p.stdout + p.stderr        # refused before any environment was made
