@@ -560,6 +560,8 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         random.setstate(checkpoint["rng"]["python"])
         np.random.set_state(checkpoint["rng"]["numpy"])
         torch.set_rng_state(checkpoint["rng"]["torch"])
+        if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:
+            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
         noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
         for env, state in zip(envs.envs, checkpoint["envs"]):
             set_env_state(env, state)
@@ -583,6 +585,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             "iteration": iteration, "global_step": global_step,
             "model": copy.deepcopy(agent.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
                     "noise": noise_rng.bit_generator.state},
             "envs": [get_env_state(env) for env in envs.envs],
             "next_obs": next_obs.copy(), "next_done": next_done.copy(), "recent_returns": list(recent_returns),

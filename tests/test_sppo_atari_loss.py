@@ -6,7 +6,14 @@ import torch
 
 from sppo_atari import bootstrap_truncated, bsc, gae, sppo_loss
 
-torch.set_default_dtype(torch.float64)  # closed forms are compared to 1e-10, not to float32 rounding
+
+@pytest.fixture(autouse=True)
+def float64():
+    """Closed forms are compared to 1e-10, not to float32 rounding (restored for the other test modules)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def batch(n, k, seed, old_spread=0.3):
