@@ -6,10 +6,13 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env wrappers -> network
   python sppo_atari.py --env-id Alien --beta 10 --bsc 0.1     # SPPO under BSC(0.1) reward noise
   python sppo_atari.py --env-id Alien --alpha 1 --beta 0      # plain PPO, through the same code
 """
+import contextlib
 import copy
 import difflib
+import io
 import os
 import random
+import re
 import sys
 import time
 from collections import deque
@@ -51,7 +54,7 @@ class Args:
     stop_after_updates: Optional[int] = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
-    """if toggled, save the final model weights to `{run_dir}/{exp_name}.cleanrl_model`"""
+    """if toggled, save the final model weights to `{exp_name}.cleanrl_model` in the run's directory"""
 
     # Algorithm-specific arguments: the paper's PPO Atari hyperparameters (rl-zoo3 `atari:` block)
     env_id: str = "Breakout"
@@ -100,7 +103,8 @@ class Args:
     """crossover probability p of the binary symmetric channel applied to the clipped reward"""
 
 
-# Flags that may differ between a run and its `--resume`: they do not change what is computed.
+# Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
+# another device continues from the same state with that device's random streams, so not bit for bit.)
 RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir"}
 
 
@@ -128,6 +132,23 @@ def find_checkpoint(path: str) -> str:
     return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
 
 
+def tyro_cli(argv, default):
+    """tyro's parser, with its boxed multi-line parse errors condensed to our one-line form."""
+    if "-h" in argv or "--help" in argv:
+        return tyro.cli(Args, args=argv, default=default, description=__doc__)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv, default=default, description=__doc__)
+    except SystemExit:
+        lines = [line.strip(" │|") for line in captured.getvalue().splitlines()]
+        lines = [line for line in lines[1:] if line.strip("─-╭╮╰╯+ ")]  # drop the title and the rules
+        message = lines[0] if lines else "cannot parse the arguments"
+        flag = re.search(r"--[\w-]+", message)
+        flag = flag.group(0) if flag else "arguments"
+        fail(flag, message.removeprefix(f"Error parsing {flag}: "))
+
+
 def parse_args(argv=None):
     """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
 
@@ -143,14 +164,15 @@ def parse_args(argv=None):
                 fail("--resume", f"no checkpoint at {path!r}")
             try:  # our own file: it holds numpy/ALE state objects, hence weights_only=False
                 checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-                assert isinstance(checkpoint, dict) and "args" in checkpoint
             except Exception as e:
                 fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+            if not isinstance(checkpoint, dict) or "args" not in checkpoint:
+                fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
             checkpoint["path"] = path
             default = Args(**checkpoint["args"])
-    args = tyro.cli(Args, args=argv, default=default, description=__doc__)
+    args = tyro_cli(argv, default)
     try:
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
@@ -171,6 +193,12 @@ def parse_args(argv=None):
     for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
+    for name, ok, rule in (("learning_rate", args.learning_rate > 0, "> 0"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+                           ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("clip_coef", args.clip_coef > 0, "> 0"),
+                           ("ent_coef", args.ent_coef >= 0, ">= 0"), ("vf_coef", args.vf_coef >= 0, ">= 0"),
+                           ("max_grad_norm", args.max_grad_norm > 0, "> 0")):
+        if not ok:
+            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         fail("--num-minibatches", f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}")
@@ -187,7 +215,9 @@ def parse_args(argv=None):
 # Environment: the SB3 AtariWrapper pipeline the paper used, written out so that every wrapper's state
 # can be checkpointed. Inner to outer: raw score -> no-op starts -> skip 4 + max-pool -> episodic life
 # -> FIRE on reset -> 84x84 grey -> 4-frame stack. Reward clipping and BSC noise happen in main(),
-# where they are visible, so the logged score stays the raw one.
+# where they are visible, so the logged score stays the raw one. Frames come grey from the ALE (its
+# palette's luminance, max-pooled in grey, as gymnasium's AtariPreprocessing does); SB3 max-pools RGB
+# and converts with OpenCV's weights, which gives slightly different pixel values and costs 3x the copying.
 # ------------------------------------------------------------------------------------------------
 class Stateful:
     """Mixin: the attributes named in `state_keys` are what a checkpoint needs to continue this wrapper."""
@@ -205,7 +235,8 @@ class Stateful:
 class EpisodeScore(Stateful, gym.Wrapper):
     """Innermost: sums the raw, unclipped, noise-free reward over a whole game (all lives).
 
-    On game over (or the 108k-frame truncation) it puts {"r": score, "l": frames} in info["episode"].
+    On game over (or the 108k-frame truncation) it puts {"r": score, "l": frames} in info["episode"];
+    the length is in emulator frames (4 per agent step), as in CleanRL.
     """
 
     state_keys = ("score", "frames")
@@ -240,8 +271,10 @@ class NoopReset(gym.Wrapper):
         return obs, info
 
 
-class MaxAndSkip(gym.Wrapper):
+class MaxAndSkip(Stateful, gym.Wrapper):
     """Repeat the action `skip` frames, sum the rewards, max-pool the last two frames (flicker)."""
+
+    state_keys = ("frames",)  # an early game over pools with the previous step's frame
 
     def __init__(self, env, skip=4):
         super().__init__(env)
@@ -293,6 +326,10 @@ class EpisodicLife(Stateful, gym.Wrapper):
 
 class FireReset(gym.Wrapper):
     """Press FIRE after every reset (real or life loss) in games that need it to start."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        assert env.unwrapped.get_action_meanings()[1] == "FIRE" and env.action_space.n >= 3
 
     def reset(self, **kwargs):
         self.env.reset(**kwargs)
@@ -432,7 +469,7 @@ def sppo_loss(logits, actions, old_logprobs, advantages, values, returns, old_va
     by alpha + beta * (-Z); what differs is the balance against the value and entropy terms and the global
     gradient-norm clip. (The "scaled PPO" control arm, alpha' = alpha + beta * (-Z), beta' = 0, tests that.)
 
-    Returns (loss, stats) where stats holds detached minibatch means and the advantage sign-change counts.
+    Returns (loss, stats): stats holds gradient-free minibatch means and the advantage sign-change counts.
     """
     dist = Categorical(logits=logits)
     logprobs = dist.log_prob(actions)
@@ -465,20 +502,19 @@ def sppo_loss(logits, actions, old_logprobs, advantages, values, returns, old_va
     actor_loss = alpha * pg_loss + (beta * reverse_loss if beta != 0 else 0.0)  # beta = 0: plain PPO's graph
     loss = actor_loss + vf_coef * v_loss - ent_coef * entropy
 
-    with torch.no_grad():
-        stats = {
-            "policy_loss": pg_loss,
-            "reverse_loss": reverse_loss,
-            "actor_loss": actor_loss,
-            "value_loss": v_loss,
-            "entropy": entropy,
-            "old_approx_kl": (-logratio).mean(),
-            "approx_kl": ((ratio - 1) - logratio).mean(),
-            "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean(),
-            "sign_changes": sign_changes,
-            "nonzero_advantages": nonzero.sum(),
-        }
-    return loss, stats
+    stats = {
+        "policy_loss": pg_loss,
+        "reverse_loss": reverse_loss,
+        "actor_loss": actor_loss,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "old_approx_kl": (-logratio).mean(),
+        "approx_kl": ((ratio - 1) - logratio).mean(),
+        "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean(),
+        "sign_changes": sign_changes,
+        "nonzero_advantages": nonzero.sum(),
+    }
+    return loss, {k: torch.as_tensor(v).detach() for k, v in stats.items()}
 
 
 def gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
@@ -572,11 +608,11 @@ def main(args: Args, checkpoint: Optional[dict] = None):
 
     # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
     writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-        global_step,
-    )
+    if checkpoint is None:
+        table = {**vars(args), "batch_size": batch_size, "minibatch_size": minibatch_size, "num_iterations": num_iterations}
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
+    print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+          f"minibatch {minibatch_size}, {args.env_id}, {device}")
 
     def snapshot(iteration):
         """The full state at an update boundary: what a resume continues from."""
@@ -621,9 +657,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                     logits, value = agent.get_logits_and_value(torch.as_tensor(next_obs, device=device))
                     dist = Categorical(logits=logits)
                     action = dist.sample()
-                values[step], actions[step], logprobs[step] = value.cpu(), action.cpu(), dist.log_prob(action).cpu()
+                    logprob = dist.log_prob(action)
+                values[step], actions[step], logprobs[step] = value.cpu(), action.cpu(), logprob.cpu()
 
-                next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
+                next_obs, raw_reward, terminations, truncations, infos = envs.step(actions[step].numpy())
                 reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
                 flips += int(flipped.sum())
                 next_done = np.logical_or(terminations, truncations)
@@ -658,20 +695,21 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                         alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=clip_coef, ent_coef=args.ent_coef,
                         vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
                     )
-                    if not torch.isfinite(loss):
-                        save(state)
-                        writer.close()
-                        print(f"{SCRIPT}.py: non-finite loss ({loss.item()}) at update {iteration}, epoch {epoch + 1}, "
-                              f"step {global_step}; saved the state before this update to {ckpt_path}; stopping",
-                              file=sys.stderr)
-                        sys.exit(3)
                     optimizer.zero_grad()
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    if torch.isfinite(loss):
+                        loss.backward()
+                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    if not torch.isfinite(loss) or not torch.isfinite(grad_norm):  # checked before the step
+                        save(state)
+                        what = f"loss ({loss.item()})" if not torch.isfinite(loss) else f"gradient norm ({grad_norm.item()})"
+                        print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, epoch {epoch + 1}, step "
+                              f"{global_step}; saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
+                        sys.exit(3)
                     optimizer.step()
-                    for k, v in stats.items():
-                        sums[k] = sums.get(k, 0.0) + v.item()
+                    for k, v in stats.items():  # summed on the device: no host sync per minibatch
+                        sums[k] = sums.get(k, 0.0) + v
                     n_minibatches += 1
+            sums = {k: float(v) for k, v in sums.items()}
 
             y_pred, y_true = b_values.numpy(), b_returns.numpy()
             var_y = np.var(y_true)

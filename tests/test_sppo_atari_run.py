@@ -138,13 +138,17 @@ def test_same_seed_same_first_update_and_plain_ppo_path(tmp_path):
     assert a["losses/actor_loss"] == a["losses/policy_loss"]
 
 
-def test_nan_loss_saves_a_checkpoint_and_stops(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("poison", ["loss", "gradient norm"])
+def test_non_finite_loss_or_gradient_saves_a_checkpoint_and_stops(poison, tmp_path, monkeypatch, capsys):
     real_loss, calls = sppo_atari.sppo_loss, {"n": 0}
 
     def poisoned(*a, **kw):
         loss, stats = real_loss(*a, **kw)
         calls["n"] += 1
-        return (loss * float("nan") if calls["n"] > 4 else loss), stats  # update 1 has 2x2 minibatches
+        if calls["n"] > 4:  # update 1 has 2 epochs x 2 minibatches; poison update 2
+            # sqrt(0) is a finite 0 with an infinite derivative: a finite loss, a NaN gradient
+            loss = loss * float("nan") if poison == "loss" else loss + torch.sqrt(loss * 0)
+        return loss, stats
 
     monkeypatch.setattr(sppo_atari, "sppo_loss", poisoned)
     args, _ = sppo_atari.parse_args([*GEOMETRY, "--total-timesteps", "1024", "--run-dir", str(tmp_path), "--checkpoint-every", "0"])
@@ -152,7 +156,7 @@ def test_nan_loss_saves_a_checkpoint_and_stops(tmp_path, monkeypatch, capsys):
         sppo_atari.main(args)
     assert exit_info.value.code == 3
     err = capsys.readouterr().err
-    assert "non-finite loss" in err and "update 2" in err
+    assert f"non-finite {poison}" in err and "update 2" in err
     ckpt = torch.load(os.path.join(only_run(tmp_path), "checkpoint.pt"), weights_only=False)
     assert ckpt["iteration"] == 1 and ckpt["global_step"] == 256
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
@@ -169,6 +173,10 @@ def foreign_checkpoints(tmp_path_factory):
 
 BAD = [
     (["--env-id", "Alient"], "--env-id", "unknown Atari game"),
+    (["--num-envs", "abc"], "--num-envs", "invalid literal"),
+    (["--bogus", "1"], "--bogus", "Unrecognized options"),
+    (["--gamma", "2"], "--gamma", "in (0, 1]"),
+    (["--learning-rate", "-1"], "--learning-rate", "> 0"),
     (["--alpha", "0"], "--alpha", "> 0"),
     (["--alpha", "-1"], "--alpha", "> 0"),
     (["--beta", "-0.5"], "--beta", ">= 0"),
