@@ -13,6 +13,7 @@ import io
 import os
 import random
 import re
+import signal
 import sys
 import time
 from collections import deque
@@ -638,6 +639,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     dones = torch.zeros((args.num_steps, args.num_envs))
     values = torch.zeros((args.num_steps, args.num_envs))
 
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt -> checkpoint
     start_time, start_step = time.time(), global_step
     state = snapshot(start_iteration - 1)
     iteration = start_iteration - 1
@@ -738,7 +740,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 save(state)
                 print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
                 break
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (a cluster's time limit or preemption): keep the last update
         save(state)
         print(f"\ninterrupted; saved the state after update {state['iteration']} to {ckpt_path}", file=sys.stderr)
         sys.exit(130)

@@ -203,3 +203,22 @@ def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoint
     assert len(lines) == 1, p.stderr
     assert lines[0].startswith("sppo_atari.py: error: " + flag) and message in lines[0], lines[0]
     assert "A.L.E" not in p.stdout + p.stderr        # refused before any environment was made
+
+
+def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    for line in proc.stdout:                     # a cluster's time limit arrives mid-run
+        if line.startswith("update 2/4"):
+            proc.send_signal(subprocess.signal.SIGTERM)
+            break
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted; saved the state after update" in err
+    run_dir = only_run(tmp_path)
+    done = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["iteration"]
+    assert 1 <= done < 4
+    run("--resume", run_dir)
+    steps = [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]]
+    assert steps == [256, 512, 768, 1024]
