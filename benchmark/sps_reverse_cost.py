@@ -1,10 +1,10 @@
 """What the reverse RL loss costs in sppo_atari.py: beta = 0 (plain PPO's graph) vs beta > 0, as ratios.
 
-Two measurements, each interleaved A/B/A/B in this one process so that machine noise hits both arms alike:
+Two measurements, each interleaved A/B/B/A in this one process so that machine noise hits both arms alike:
   1. the update phase alone (4 epochs x 4 minibatches of 256 on a fixed rollout, the paper's geometry);
   2. end-to-end training SPS of the script on Breakout (rollout + update), read from charts/SPS.
 
-    python benchmark/sps_reverse_cost.py                 # ~4 min on 2 cores
+    python benchmark/sps_reverse_cost.py                 # ~5 min on 2 cores
     python benchmark/sps_reverse_cost.py --repeats 5 --timesteps 16384
 """
 import argparse
@@ -57,8 +57,8 @@ def update_phase(beta, repeats):
     batch = (obs, actions, dist.log_prob(actions), torch.randn(n), torch.randn(n), values)
     time_update(agent, optimizer, batch, beta)  # warm-up
     times = {0.0: [], beta: []}
-    for _ in range(repeats):
-        for b in (0.0, beta):
+    for r in range(repeats):
+        for b in ((0.0, beta) if r % 2 == 0 else (beta, 0.0)):  # ABBA: drifts hit both arms alike
             times[b].append(time_update(agent, optimizer, batch, b))
     return {b: statistics.median(t) for b, t in times.items()}
 
@@ -67,7 +67,7 @@ def end_to_end_sps(beta, repeats, timesteps):
     sps = {0.0: [], beta: []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            for b in (0.0, beta):
+            for b in ((0.0, beta) if r % 2 == 0 else (beta, 0.0)):
                 run_dir = os.path.join(tmp, f"{b}_{r}")
                 subprocess.run([sys.executable, os.path.join(ROOT, "sppo_atari.py"), "--env-id", "Breakout",
                                 "--total-timesteps", str(timesteps), "--beta", str(b), "--run-dir", run_dir,
@@ -82,7 +82,7 @@ def end_to_end_sps(beta, repeats, timesteps):
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--beta", type=float, default=1.0)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--timesteps", type=int, default=8192)
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores")
