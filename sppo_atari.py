@@ -218,7 +218,7 @@ def parse_args(argv=None):
 # -> FIRE on reset -> 84x84 grey -> 4-frame stack. Reward clipping and BSC noise happen in main(),
 # where they are visible, so the logged score stays the raw one. Frames come grey from the ALE (its
 # palette's luminance, max-pooled in grey, as gymnasium's AtariPreprocessing does); SB3 max-pools RGB
-# and converts with OpenCV's weights, which gives slightly different pixel values and costs 3x the copying.
+# and converts with OpenCV's weights, which gives slightly different pixel values.
 # ------------------------------------------------------------------------------------------------
 class Stateful:
     """Mixin: the attributes named in `state_keys` are what a checkpoint needs to continue this wrapper."""
