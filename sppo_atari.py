@@ -515,7 +515,7 @@ def sppo_loss(logits, actions, old_logprobs, advantages, values, returns, old_va
         "sign_changes": sign_changes,
         "nonzero_advantages": nonzero.sum(),
     }
-    return loss, {k: torch.as_tensor(v).detach() for k, v in stats.items()}
+    return loss, {k: v.detach() for k, v in stats.items()}
 
 
 def gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
@@ -698,12 +698,13 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                         vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
                     )
                     optimizer.zero_grad()
-                    if torch.isfinite(loss):
+                    what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
+                    if what is None:
                         loss.backward()
                         grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                    if not torch.isfinite(loss) or not torch.isfinite(grad_norm):  # checked before the step
+                        what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+                    if what is not None:  # checked before the step: the weights are still finite
                         save(state)
-                        what = f"loss ({loss.item()})" if not torch.isfinite(loss) else f"gradient norm ({grad_norm.item()})"
                         print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, epoch {epoch + 1}, step "
                               f"{global_step}; saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
                         sys.exit(3)

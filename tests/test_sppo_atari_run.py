@@ -3,6 +3,7 @@
 import glob
 import os
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -211,7 +212,7 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_p
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     for line in proc.stdout:                     # a cluster's time limit arrives mid-run
         if line.startswith("update 2/4"):
-            proc.send_signal(subprocess.signal.SIGTERM)
+            proc.send_signal(signal.SIGTERM)
             break
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
