@@ -1,0 +1,781 @@
+"""Symmetric A2C (SA2C) on Atari: A2C's policy-gradient loss plus the reverse RL loss.
+
+Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales".
+Single-file, CleanRL-style; reads top to bottom: Args -> env wrappers -> network -> optimizer -> loss -> main().
+
+  python sa2c_atari.py --env-id Alien --beta 1 --bsc 0.1      # SA2C under BSC(0.1) reward noise
+  python sa2c_atari.py --env-id Alien --alpha 1 --beta 0      # plain A2C, through the same code
+"""
+import contextlib
+import copy
+import difflib
+import io
+import os
+import random
+import re
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, fields
+from typing import Literal, Optional
+
+import ale_py
+import cv2
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from ale_py.registration import rom_id_to_name
+from torch.distributions.categorical import Categorical
+from torch.utils.tensorboard import SummaryWriter
+
+gym.register_envs(ale_py)
+SCRIPT = "sa2c_atari"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment (torch, numpy, python, the environments and the reward noise)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, use CUDA when it is available (the CPU otherwise)"""
+    run_dir: str = "runs"
+    """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
+    checkpoint_every: int = 1000
+    """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
+    resume: Optional[str] = None
+    """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
+    stop_after_updates: Optional[int] = None
+    """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
+    save_model: bool = False
+    """if toggled, save the final model weights to `{exp_name}.cleanrl_model` in the run's directory"""
+    log_every: int = 100
+    """write the losses and charts, and print a progress line, every this many updates (SB3's log_interval)"""
+
+    # Algorithm-specific arguments: the paper's A2C Atari hyperparameters (rl-zoo3 `atari:` block, SB3's A2C)
+    env_id: str = "Breakout"
+    """Atari game: a short name (`Alien` = AlienNoFrameskip-v4) or a full id (`ALE/Alien-v5`, `AlienNoFrameskip-v4`)"""
+    total_timesteps: int = 10_000_000
+    """total environment steps (agent steps, i.e. 4 emulator frames each) of the experiment"""
+    learning_rate: float = 7e-4
+    """the learning rate of the optimizer (constant in the paper's runs)"""
+    num_envs: int = 16
+    """the number of parallel game environments"""
+    num_steps: int = 5
+    """the number of steps to run in each environment per policy rollout (one gradient step per rollout)"""
+    anneal_lr: bool = False
+    """if toggled, the learning rate decays linearly to 0 over the run"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 1.0
+    """the lambda of GAE; 1.0 (the paper's A2C) gives n-step returns bootstrapped from the rollout's last value"""
+    norm_adv: bool = False
+    """if toggled, standardise each update's advantages (off in the paper's A2C and SB3's)"""
+    ent_coef: float = 0.01
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.25
+    """coefficient of the value loss"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the global gradient clipping"""
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    """`rmsprop`: TensorFlow-style RMSprop (the paper's, SB3's RMSpropTFLike); `adam`: torch's Adam"""
+    rmsprop_decay: float = 0.99
+    """RMSprop's decay rho of the running average of squared gradients"""
+    optimizer_eps: float = 1e-5
+    """the optimizer's epsilon (inside the square root for RMSprop, as in TensorFlow)"""
+
+    # Symmetric RL loss
+    alpha: float = 0.5
+    """weight of A2C's actor loss -A log pi(a) (alpha > 0)"""
+    beta: float = 5.0
+    """weight of the reverse RL loss (beta >= 0; the paper: 5.0 clean; under BSC(0.1) 1.0 for Alien, Assault, Gravitar,
+    MsPacman, Qbert, StarGunner, TimePilot, UpNDown, VideoPinball and 5.0 for the other games)"""
+    z: float = -1.0
+    """the constant Z < 0 standing for log 0 in the reverse loss; only beta * Z matters"""
+    bsc: float = 0.0
+    """crossover probability p of the binary symmetric channel applied to the clipped reward"""
+
+
+# Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
+# another device continues from the same state with that device's random streams, so not bit for bit.)
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "log_every"}
+
+
+def fail(flag: str, message: str):
+    """One line on stderr, exit code 2 (as argparse does), before any work is started."""
+    print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def resolve_env_id(name: str) -> str:
+    """`Alien`/`alien`/`ms_pacman` -> `<Game>NoFrameskip-v4`; registered ALE ids pass through."""
+    spec = gym.registry.get(name)
+    if spec is not None and spec.entry_point == "ale_py.env:AtariEnv":
+        return name
+    games = {rom.replace("_", ""): rom_id_to_name(rom) for rom in ale_py.roms.get_all_rom_ids()}
+    game = games.get(name.replace("_", "").replace("-", "").lower())
+    if game is not None and f"{game}NoFrameskip-v4" in gym.registry:
+        return f"{game}NoFrameskip-v4"
+    close = difflib.get_close_matches(name, sorted(games.values()), n=3)
+    hint = f" (did you mean {', '.join(close)}?)" if close else ""
+    raise ValueError(f"unknown Atari game {name!r}{hint}")
+
+
+def find_checkpoint(path: str) -> str:
+    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+
+
+def tyro_cli(argv, default):
+    """tyro's parser, with its boxed multi-line parse errors condensed to our one-line form."""
+    if "-h" in argv or "--help" in argv:
+        return tyro.cli(Args, args=argv, default=default, description=__doc__)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv, default=default, description=__doc__)
+    except SystemExit:
+        lines = [line.strip(" │|") for line in captured.getvalue().splitlines()]
+        lines = [line for line in lines[1:] if line.strip("─-╭╮╰╯+ ")]  # drop the title and the rules
+        message = lines[0] if lines else "cannot parse the arguments"
+        flag = re.search(r"--[\w-]+", message)
+        flag = flag.group(0) if flag else "arguments"
+        fail(flag, message.removeprefix(f"Error parsing {flag}: "))
+
+
+def parse_args(argv=None):
+    """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
+
+    Returns (args, checkpoint or None). Every input error exits with code 2 before an environment is made.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    checkpoint, default = None, Args()
+    for i, token in enumerate(argv):
+        if token == "--resume" or token.startswith("--resume="):
+            path = token.split("=", 1)[1] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
+            path = find_checkpoint(path)
+            if not os.path.isfile(path):
+                fail("--resume", f"no checkpoint at {path!r}")
+            try:  # our own file: it holds numpy/ALE state objects, hence weights_only=False
+                checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            except Exception as e:
+                fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+            if not isinstance(checkpoint, dict) or "args" not in checkpoint:
+                fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
+            if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
+                fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+            checkpoint["path"] = path
+            default = Args(**checkpoint["args"])
+    args = tyro_cli(argv, default)
+    try:
+        args.env_id = resolve_env_id(args.env_id)
+    except ValueError as e:
+        fail("--env-id", str(e))
+    if checkpoint is not None:
+        for f in fields(Args):
+            new, old = getattr(args, f.name), checkpoint["args"][f.name]
+            if f.name not in RESUME_MAY_CHANGE and new != old:
+                fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
+    if not args.alpha > 0:
+        fail("--alpha", f"must be > 0 (got {args.alpha})")
+    if not args.beta >= 0:
+        fail("--beta", f"must be >= 0 (got {args.beta})")
+    if not args.z < 0:
+        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
+    if not 0 <= args.bsc <= 1:
+        fail("--bsc", f"is a probability, must be in [0, 1] (got {args.bsc})")
+    for name in ("num_envs", "num_steps", "total_timesteps", "log_every"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
+    for name, ok, rule in (("learning_rate", args.learning_rate > 0, "> 0"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+                           ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("ent_coef", args.ent_coef >= 0, ">= 0"),
+                           ("vf_coef", args.vf_coef >= 0, ">= 0"), ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
+                           ("rmsprop_decay", 0 <= args.rmsprop_decay < 1, "in [0, 1)"),
+                           ("optimizer_eps", args.optimizer_eps > 0, "> 0")):
+        if not ok:
+            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
+    batch_size = args.num_envs * args.num_steps
+    if args.total_timesteps < batch_size:
+        fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
+    if args.checkpoint_every < 0:
+        fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
+    if args.stop_after_updates is not None and args.stop_after_updates < 1:
+        fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
+    return args, checkpoint
+
+
+# ------------------------------------------------------------------------------------------------
+# Environment: the SB3 AtariWrapper pipeline the paper used, written out so that every wrapper's state
+# can be checkpointed. Inner to outer: raw score -> no-op starts -> skip 4 + max-pool -> episodic life
+# -> FIRE on reset -> 84x84 grey -> 4-frame stack. Reward clipping and BSC noise happen in main(),
+# where they are visible, so the logged score stays the raw one. Frames come grey from the ALE (its
+# palette's luminance, max-pooled in grey, as gymnasium's AtariPreprocessing does); SB3 max-pools RGB
+# and converts with OpenCV's weights, which gives slightly different pixel values.
+# ------------------------------------------------------------------------------------------------
+class Stateful:
+    """Mixin: the attributes named in `state_keys` are what a checkpoint needs to continue this wrapper."""
+
+    state_keys: tuple = ()
+
+    def get_state(self):
+        return {k: copy.deepcopy(getattr(self, k)) for k in self.state_keys}
+
+    def set_state(self, state):
+        for k, v in state.items():
+            setattr(self, k, copy.deepcopy(v))
+
+
+class EpisodeScore(Stateful, gym.Wrapper):
+    """Innermost: sums the raw, unclipped, noise-free reward over a whole game (all lives).
+
+    On game over (or the 108k-frame truncation) it puts {"r": score, "l": frames} in info["episode"];
+    the length is in emulator frames (4 per agent step), as in CleanRL.
+    """
+
+    state_keys = ("score", "frames")
+
+    def reset(self, **kwargs):
+        self.score, self.frames = 0.0, 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.score += float(reward)
+        self.frames += 1
+        if terminated or truncated:
+            info["episode"] = {"r": self.score, "l": self.frames}
+        return obs, reward, terminated, truncated, info
+
+
+class NoopReset(gym.Wrapper):
+    """After a real reset, take U{1..noop_max} no-ops (drawn from the game's own seeded RNG)."""
+
+    def __init__(self, env, noop_max=30):
+        super().__init__(env)
+        self.noop_max = noop_max
+        assert env.unwrapped.get_action_meanings()[0] == "NOOP"
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        for _ in range(self.unwrapped.np_random.integers(1, self.noop_max + 1)):
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        return obs, info
+
+
+class MaxAndSkip(Stateful, gym.Wrapper):
+    """Repeat the action `skip` frames, sum the rewards, max-pool the last two frames (flicker)."""
+
+    state_keys = ("frames",)  # an early game over pools with the previous step's frame
+
+    def __init__(self, env, skip=4):
+        super().__init__(env)
+        self.skip = skip
+        self.frames = np.zeros((2, *env.observation_space.shape), dtype=np.uint8)
+
+    def step(self, action):
+        total, terminated, truncated, info = 0.0, False, False, {}
+        for i in range(self.skip):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if i >= self.skip - 2:
+                self.frames[i - (self.skip - 2)] = obs
+            total += float(reward)
+            if terminated or truncated:
+                break
+        # on an early stop the last frame is paired with a stale one, as in SB3/baselines
+        return self.frames.max(axis=0), total, terminated, truncated, info
+
+
+class EpisodicLife(Stateful, gym.Wrapper):
+    """A lost life ends the *training* episode (terminated, no bootstrap); the game resets only at game over."""
+
+    state_keys = ("lives", "game_over")
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.lives, self.game_over = 0, True
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.game_over = terminated or truncated
+        lives = self.unwrapped.ale.lives()
+        if 0 < lives < self.lives:
+            terminated = True
+        self.lives = lives
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, **kwargs):
+        if self.game_over:
+            obs, info = self.env.reset(**kwargs)
+        else:  # continue the same game from the state after the lost life
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:  # rare: the no-op itself ended the game (its score is not logged)
+                obs, info = self.env.reset(**kwargs)
+        self.game_over = False
+        self.lives = self.unwrapped.ale.lives()
+        return obs, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE after every reset (real or life loss) in games that need it to start."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        assert env.unwrapped.get_action_meanings()[1] == "FIRE" and env.action_space.n >= 3
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        for action in (1, 2):  # FIRE, then another action, as in SB3/baselines
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
+        return obs, info
+
+
+class GreyResize(gym.ObservationWrapper):
+    def __init__(self, env, size=84):
+        super().__init__(env)
+        self.size = size
+        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
+
+    def observation(self, obs):
+        return cv2.resize(obs, (self.size, self.size), interpolation=cv2.INTER_AREA)
+
+
+class FrameStack(Stateful, gym.Wrapper):
+    """Last `k` frames, channel-first; zero-padded after a reset, like SB3's VecFrameStack."""
+
+    state_keys = ("stack",)
+
+    def __init__(self, env, k=4):
+        super().__init__(env)
+        self.stack = np.zeros((k, *env.observation_space.shape), dtype=np.uint8)
+        self.observation_space = gym.spaces.Box(0, 255, self.stack.shape, np.uint8)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.stack[:] = 0
+        self.stack[-1] = obs
+        return self.stack.copy(), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.stack[:-1] = self.stack[1:]
+        self.stack[-1] = obs
+        return self.stack.copy(), reward, terminated, truncated, info
+
+
+def make_env(env_id):
+    def thunk():
+        # frameskip=1: MaxAndSkip does the skipping. A v5 id keeps its sticky actions (0.25); v4 has none.
+        env = gym.make(env_id, obs_type="grayscale", frameskip=1)
+        env = EpisodeScore(env)
+        env = NoopReset(env, noop_max=30)
+        env = MaxAndSkip(env, skip=4)
+        env = EpisodicLife(env)
+        if "FIRE" in env.unwrapped.get_action_meanings():
+            env = FireReset(env)
+        env = GreyResize(env, 84)
+        return FrameStack(env, 4)
+
+    return thunk
+
+
+def get_env_state(env) -> dict:
+    """Everything needed to continue one environment exactly: emulator + its RNG, and each wrapper's state."""
+    state = {"ale": env.unwrapped.clone_state(include_rng=True), "np_random": env.unwrapped.np_random.bit_generator.state}
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, Stateful):
+            state[type(env).__name__] = env.get_state()
+        env = env.env
+    return state
+
+
+def set_env_state(env, state: dict):
+    env.unwrapped.restore_state(state["ale"])
+    env.unwrapped.np_random.bit_generator.state = state["np_random"]
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, Stateful):
+            env.set_state(state[type(env).__name__])
+        env = env.env
+
+
+# ------------------------------------------------------------------------------------------------
+# Network: the Nature CNN shared by actor and critic, orthogonal init (as SB3 and CleanRL).
+# ------------------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, num_actions):
+        super().__init__()
+        self.network = nn.Sequential(
+            layer_init(nn.Conv2d(4, 32, 8, stride=4)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+            nn.ReLU(),
+            nn.Flatten(),
+            layer_init(nn.Linear(64 * 7 * 7, 512)),
+            nn.ReLU(),
+        )
+        self.actor = layer_init(nn.Linear(512, num_actions), std=0.01)
+        self.critic = layer_init(nn.Linear(512, 1), std=1)
+
+    def get_value(self, x):
+        return self.critic(self.network(x.float() / 255.0)).squeeze(-1)
+
+    def get_logits_and_value(self, x):
+        hidden = self.network(x.float() / 255.0)
+        return self.actor(hidden), self.critic(hidden).squeeze(-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# The optimizer: RMSprop as TensorFlow computes it, which is what the paper's A2C runs used (rl-zoo3 sets
+# SB3's RMSpropTFLike for Atari). torch.optim.RMSprop is a different optimizer in two places, see below.
+# ------------------------------------------------------------------------------------------------
+class RMSpropTF(torch.optim.Optimizer):
+    """v <- rho * v + (1 - rho) * g^2  (v starts at 1),   p <- p - lr * g / sqrt(v + eps).
+
+    torch.optim.RMSprop starts v at 0 and adds eps outside the root (lr * g / (sqrt(v) + eps)). From v = 0
+    its first step moves every weight by about lr / sqrt(1 - rho) = 10 lr whatever the gradient's size;
+    from v = 1 the first steps are about lr * g, and the average warms up from there.
+    """
+
+    def __init__(self, params, lr, rho=0.99, eps=1e-5):
+        super().__init__(params, dict(lr=lr, rho=rho, eps=eps))
+
+    @torch.no_grad()
+    def step(self):
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state[p]
+                if not state:
+                    state["square_avg"] = torch.ones_like(p)
+                square_avg = state["square_avg"]
+                square_avg.mul_(group["rho"]).addcmul_(p.grad, p.grad, value=1 - group["rho"])
+                p.addcdiv_(p.grad, square_avg.add(group["eps"]).sqrt_(), value=-group["lr"])
+
+
+# ------------------------------------------------------------------------------------------------
+# The loss
+# ------------------------------------------------------------------------------------------------
+def sa2c_loss(logits, actions, advantages, values, returns, *, alpha, beta, z, ent_coef, vf_coef, norm_adv=False):
+    """Symmetric A2C loss on one batch:  alpha * L_a2c + beta * L_ra2c + vf_coef * L_V - ent_coef * H.
+
+    L_a2c  = mean( -A log pi(a) )                  (A2C's policy gradient)
+    L_ra2c = mean( -A * Z * (1 - pi(a)) )          (reverse A2C)
+
+    `1 - pi(a)` is the probability of all the other actions (sum_{j != a} pi_j), the reverse cross
+    entropy's "log 0 = Z" term weighted by the advantage. Unlike SPPO's there is no pi_old and no mask:
+    A2C takes one gradient step on data from the current policy. A is used as computed (n-step returns
+    minus values) unless `norm_adv`, which standardises it over the batch (mean, std + 1e-8).
+
+    No case split on the sign of A. The paper's Eq. for L_ra2c reads "-sum_{j!=i} pi_j A Z if A > 0,
+    +sum_{j!=i} pi_j A Z if A < 0"; taken literally its A < 0 branch would *raise* pi(a) for a bad action,
+    contradicting the paper's own Appendix B (for A < 0 the reverse gradient is aligned with A2C's and
+    lowers pi(a)) and the authors' code. The single formula above matches both.
+
+    Gradient w.r.t. the logits (i = sampled action, any sign of A), Appendix A:
+        dL_a2c/dz_y  = A (pi_i - 1)            (y = i),     A pi_y             (y != i)
+        dL_ra2c/dz_y = -A Z pi_i (pi_i - 1)    (y = i),     -A Z pi_y pi_i     (y != i)
+    so per sample grad L_ra2c = (-Z pi_i) grad L_a2c: the same direction for every logit, weighted by the
+    probability of the sampled action. Samples whose action the policy finds unlikely move it less, as
+    the reverse cross entropy does with noisy labels. (In SPPO, with Z = -1, the two gradients coincide.)
+
+    Returns (loss, stats): stats holds gradient-free batch means and the advantage sign-change counts.
+    """
+    dist = Categorical(logits=logits)
+    logprobs = dist.log_prob(actions)
+    entropy = dist.entropy().mean()
+
+    raw = advantages
+    if norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    # Fig. 2's confusion: samples whose advantage sign flips under normalisation (exact zeros ignored)
+    nonzero = raw != 0
+    sign_changes = (nonzero & (torch.sign(raw) != torch.sign(advantages))).sum()
+
+    pg_loss = -(advantages * logprobs).mean()
+    other_prob = 1.0 - logprobs.exp()
+    reverse_loss = (-advantages * z * other_prob).mean()
+    v_loss = ((values - returns) ** 2).mean()  # SB3's F.mse_loss
+
+    actor_loss = alpha * pg_loss + (beta * reverse_loss if beta != 0 else 0.0)  # beta = 0: plain A2C's graph
+    loss = actor_loss + vf_coef * v_loss - ent_coef * entropy
+
+    stats = {
+        "policy_loss": pg_loss,
+        "reverse_loss": reverse_loss,
+        "actor_loss": actor_loss,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "sign_changes": sign_changes,
+        "nonzero_advantages": nonzero.sum(),
+    }
+    return loss, {k: v.detach() for k, v in stats.items()}
+
+
+def gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
+    """GAE(lambda). dones[t] = 1 if obs[t] starts a new episode (the step before it ended one).
+
+    With lambda = 1 (the default here) the returns are A2C's n-step returns, R_t = r_t + gamma R_{t+1}
+    within an episode, bootstrapped with V(next_obs) after the rollout's last step, and A_t = R_t - V(s_t).
+    """
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(rewards.shape[0])):
+        if t == rewards.shape[0] - 1:
+            nextnonterminal, nextvalues = 1.0 - next_done, next_value
+        else:
+            nextnonterminal, nextvalues = 1.0 - dones[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def bootstrap_truncated(reward, terminations, truncations, final_obs, value_fn, gamma):
+    """A time limit is not a real end: r_T += gamma * V(s_T) where an episode was truncated, not terminated.
+
+    (SB3 does this; CleanRL treats truncation as termination.) Terminated episodes get no bootstrap.
+    """
+    trunc = np.flatnonzero(truncations & ~terminations)
+    if len(trunc):
+        reward = reward.copy()
+        reward[trunc] += gamma * value_fn(np.stack(final_obs[trunc]))
+    return reward
+
+
+def bsc(rewards, p, rng):
+    """Binary symmetric channel on clipped rewards: r <- 1 - r with probability p, per env per step.
+
+    Flips 0 <-> 1 as the paper describes; the authors' code applies the same formula to -1 (-> 2).
+    Returns (noisy rewards, flip mask).
+    """
+    flips = rng.random(rewards.shape) < p
+    return np.where(flips, 1.0 - rewards, rewards), flips
+
+
+def new_window():
+    """What the scalars logged every `--log-every` updates average over (part of a checkpoint, so that a resumed
+    run logs the numbers an uninterrupted one would)."""
+    return {"updates": 0, "flips": 0, "sums": {}, "ev": np.zeros(5)}  # ev: n, sum y, sum y^2, sum e, sum e^2
+
+
+def main(args: Args, checkpoint: Optional[dict] = None):
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+
+    if checkpoint is None:
+        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_path = os.path.join(args.run_dir, run_name)
+    else:
+        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+    os.makedirs(run_path, exist_ok=True)
+    ckpt_path = os.path.join(run_path, "checkpoint.pt")
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # SAME_STEP autoreset: the step that ends an episode returns the reset observation and puts the last
+    # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
+    agent = Agent(envs.single_action_space.n).to(device)
+    if args.optimizer == "rmsprop":
+        optimizer = RMSpropTF(agent.parameters(), lr=args.learning_rate, rho=args.rmsprop_decay, eps=args.optimizer_eps)
+    else:
+        optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.optimizer_eps)
+    noise_rng = np.random.default_rng(args.seed)
+
+    @torch.no_grad()
+    def value_fn(x):
+        return agent.get_value(torch.as_tensor(x, device=device)).cpu().numpy()
+
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_done = np.zeros(args.num_envs, dtype=bool)
+    start_iteration, global_step = 1, 0
+    recent_returns = deque(maxlen=10)
+    window = new_window()
+    if checkpoint is not None:
+        agent.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:
+            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+        noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
+        for env, state in zip(envs.envs, checkpoint["envs"]):
+            set_env_state(env, state)
+        next_obs, next_done = checkpoint["next_obs"], checkpoint["next_done"]
+        start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
+        recent_returns.extend(checkpoint["recent_returns"])
+        window = checkpoint["window"]
+        window["sums"] = {k: v.to(device) for k, v in window["sums"].items()}
+        print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
+
+    # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
+    writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        table = {**vars(args), "batch_size": batch_size, "num_iterations": num_iterations}
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
+    print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+          f"{args.optimizer}, {args.env_id}, {device}")
+
+    def snapshot(iteration):
+        """The full state at an update boundary: what a resume continues from."""
+        return {
+            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args),
+            "iteration": iteration, "global_step": global_step,
+            "model": copy.deepcopy(agent.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
+                    "noise": noise_rng.bit_generator.state},
+            "envs": [get_env_state(env) for env in envs.envs],
+            "next_obs": next_obs.copy(), "next_done": next_done.copy(), "recent_returns": list(recent_returns),
+            "window": copy.deepcopy(window),
+        }
+
+    def save(state):
+        torch.save(state, ckpt_path + ".tmp")
+        os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
+
+    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8)
+    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    dones = torch.zeros((args.num_steps, args.num_envs))
+    values = torch.zeros((args.num_steps, args.num_envs))
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt -> checkpoint
+    start_time, start_step = time.time(), global_step
+    state = snapshot(start_iteration - 1)
+    iteration = start_iteration - 1
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            frac = 1.0 - (iteration - 1.0) / num_iterations
+            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+            optimizer.param_groups[0]["lr"] = lr
+
+            for step in range(args.num_steps):
+                global_step += args.num_envs
+                obs[step] = torch.as_tensor(next_obs)
+                dones[step] = torch.as_tensor(next_done, dtype=torch.float32)
+                with torch.no_grad():
+                    logits, value = agent.get_logits_and_value(torch.as_tensor(next_obs, device=device))
+                    action = Categorical(logits=logits).sample()
+                values[step], actions[step] = value.cpu(), action.cpu()
+
+                next_obs, raw_reward, terminations, truncations, infos = envs.step(actions[step].numpy())
+                reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
+                window["flips"] += int(flipped.sum())
+                next_done = np.logical_or(terminations, truncations)
+                if "final_info" in infos:
+                    reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                    episode = infos["final_info"].get("episode")
+                    for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                        recent_returns.append(float(episode["r"][i]))
+                        writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                        writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+
+            with torch.no_grad():
+                next_value = agent.get_value(torch.as_tensor(next_obs, device=device)).cpu()
+            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32),
+                                      args.gamma, args.gae_lambda)
+
+            b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
+            b_actions, b_advantages, b_returns, b_values = actions.reshape(-1), advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+
+            # one gradient step on the whole rollout
+            logits, newvalue = agent.get_logits_and_value(b_obs.to(device))
+            loss, stats = sa2c_loss(
+                logits, b_actions.to(device), b_advantages.to(device), newvalue, b_returns.to(device),
+                alpha=args.alpha, beta=args.beta, z=args.z, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                norm_adv=args.norm_adv,
+            )
+            optimizer.zero_grad()
+            what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
+            if what is None:
+                loss.backward()
+                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+            if what is not None:  # checked before the step: the weights are still finite
+                save(state)
+                print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; "
+                      f"saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
+                sys.exit(3)
+            optimizer.step()
+
+            for k, v in stats.items():  # summed on the device: no host sync per update
+                window["sums"][k] = window["sums"].get(k, 0.0) + v
+            window["updates"] += 1
+            y_pred, y_true = b_values.numpy().astype(np.float64), b_returns.numpy().astype(np.float64)
+            window["ev"] += [len(y_true), y_true.sum(), (y_true ** 2).sum(), (y_true - y_pred).sum(), ((y_true - y_pred) ** 2).sum()]
+
+            if iteration % args.log_every == 0 or iteration == num_iterations:
+                sums, n = {k: float(v) for k, v in window["sums"].items()}, window["updates"]
+                count, y_sum, y_sq, e_sum, e_sq = window["ev"]
+                var_y, var_e = y_sq / count - (y_sum / count) ** 2, e_sq / count - (e_sum / count) ** 2
+                explained_var = np.nan if var_y <= 0 else 1 - var_e / var_y
+                sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+                sps = int((global_step - start_step) / (time.time() - start_time))
+
+                writer.add_scalar("charts/learning_rate", lr, global_step)
+                for k, v in sums.items():
+                    writer.add_scalar(f"losses/{k}", v / n, global_step)
+                writer.add_scalar("losses/explained_variance", explained_var, global_step)
+                writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+                writer.add_scalar("charts/bsc_flip_rate", window["flips"] / (n * batch_size), global_step)
+                writer.add_scalar("charts/SPS", sps, global_step)
+                writer.flush()
+                mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                      f"actor {sums['actor_loss'] / n:.4f}  reverse {sums['reverse_loss'] / n:.4f}  "
+                      f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%", flush=True)
+                window = new_window()
+
+            state = snapshot(iteration)
+            if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                save(state)
+            if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                save(state)
+                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                break
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (a cluster's time limit or preemption): keep the last update
+        save(state)
+        print(f"\ninterrupted; saved the state after update {state['iteration']} to {ckpt_path}", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        envs.close()
+        writer.close()
+
+    if iteration == num_iterations:
+        save(state)
+        if args.save_model:
+            model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
+            torch.save(agent.state_dict(), model_path)
+            print(f"model saved to {model_path}")
+    return run_path
+
+
+if __name__ == "__main__":
+    main(*parse_args())
