@@ -1,0 +1,731 @@
+"""Symmetric PPO on MuJoCo and Box2D with discretised actions (DSPPO), and the DPPO / Gaussian PPO baselines.
+
+Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales".
+Single-file, CleanRL-style; reads top to bottom: Args -> env and normalisation -> network -> loss -> main().
+
+  python sppo_continuous_discrete.py --env-id Hopper                                  # DSPPO, 11 bins, beta 20
+  python sppo_continuous_discrete.py --env-id Hopper --beta 50 --reward-noise-std 0.05
+  python sppo_continuous_discrete.py --env-id Hopper --alpha 1 --beta 0               # DPPO
+  python sppo_continuous_discrete.py --env-id Hopper --alpha 1 --beta 0 --actions gaussian   # Gaussian PPO
+"""
+import contextlib
+import copy
+import difflib
+import io
+import os
+import random
+import re
+import signal
+import sys
+import time
+import warnings
+from collections import deque
+from dataclasses import asdict, dataclass, fields
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.distributions.categorical import Categorical
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+
+SCRIPT = "sppo_continuous_discrete"
+CHECKPOINT_VERSION = 1
+# the paper's environments: short name -> the id it used (-v5 MuJoCo ids and other full ids are accepted too)
+PAPER_ENVS = {
+    "Ant": "Ant-v4", "HalfCheetah": "HalfCheetah-v4", "Hopper": "Hopper-v4", "HumanoidStandup": "HumanoidStandup-v4",
+    "InvertedDoublePendulum": "InvertedDoublePendulum-v4", "Swimmer": "Swimmer-v4", "Walker2d": "Walker2d-v4",
+    "BipedalWalker": "BipedalWalker-v3", "LunarLanderContinuous": "LunarLanderContinuous-v3",
+}
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment (torch, numpy, python, the environments and the reward noise)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, use CUDA when it is available (a 64x64 MLP is faster on the CPU)"""
+    run_dir: str = "runs"
+    """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
+    checkpoint_every: int = 10
+    """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
+    resume: Optional[str] = None
+    """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
+    stop_after_updates: Optional[int] = None
+    """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
+    save_model: bool = False
+    """if toggled, save the final model and normalisation statistics to `{exp_name}.cleanrl_model` in the run directory"""
+
+    # Algorithm-specific arguments: SB3's PPO defaults with VecNormalize, as in the paper (rl-zoo3 MuJoCo blocks)
+    env_id: str = "Hopper"
+    """a short name of the paper's (`Hopper` = Hopper-v4, `BipedalWalker`, `LunarLanderContinuous`) or a full id"""
+    total_timesteps: int = 2_000_000
+    """total environment steps of the experiment"""
+    actions: Literal["discrete", "gaussian"] = "discrete"
+    """`discrete`: `--bins` values per action dimension, one categorical each; `gaussian`: the Gaussian baseline"""
+    bins: int = 11
+    """number of evenly spaced values per action dimension, from low to high inclusive (`--actions discrete`)"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer (Adam, eps 1e-5)"""
+    num_envs: int = 1
+    """the number of parallel environments"""
+    num_steps: int = 2048
+    """the number of steps to run in each environment per policy rollout"""
+    anneal_lr: bool = False
+    """if toggled, the learning rate decays linearly to 0 over the run"""
+    gamma: float = 0.99
+    """the discount factor gamma (also the reward normaliser's)"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    num_minibatches: int = 32
+    """the number of mini-batches per epoch (2048 steps / 32 = the paper's minibatch of 64)"""
+    update_epochs: int = 10
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """if toggled, standardise advantages per minibatch (as the paper's PPO and SPPO do)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient epsilon"""
+    clip_vloss: bool = False
+    """if toggled, use a clipped value loss (off in the paper's runs: SB3's clip_range_vf=None)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the global gradient clipping"""
+    norm_obs: bool = True
+    """if toggled, normalise observations by their running mean and variance (VecNormalize), clipped to +-clip_obs"""
+    norm_reward: bool = True
+    """if toggled, scale rewards by the running std of the discounted return (VecNormalize), clipped to +-clip_reward"""
+    clip_obs: float = 10.0
+    """the bound of the normalised observations"""
+    clip_reward: float = 10.0
+    """the bound of the normalised rewards"""
+    reward_noise_std: float = 0.0
+    """sigma of N(0, sigma^2) noise added to the (normalised) training reward; the paper's noisy setting is 0.05"""
+    eval_every: int = 25_000
+    """evaluate the deterministic policy every this many steps (and at the end); 0 only at the end"""
+    eval_episodes: int = 10
+    """episodes per evaluation (fixed seeds, frozen normalisation statistics, no noise)"""
+    eval_only: bool = False
+    """with `--resume`: evaluate that checkpoint's policy (as its run's evaluations do), print the result, and stop"""
+
+    # Symmetric RL loss
+    alpha: float = 0.5
+    """weight of the PPO clipped-surrogate actor loss (alpha > 0)"""
+    beta: float = 20.0
+    """weight of the reverse RL loss on the joint action probability (beta >= 0; 0 with `--actions gaussian`)"""
+    z: float = -1.0
+    """the constant Z < 0 standing for log 0 in the reverse loss; only beta * Z matters"""
+
+
+# Flags that may differ between a run and its `--resume`: bookkeeping only.
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "eval_only",
+                     "eval_episodes"}
+
+
+def fail(flag: str, message: str):
+    """One line on stderr, exit code 2 (as argparse does), before any work is started."""
+    print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def resolve_env_id(name: str) -> str:
+    """`Hopper`/`hopper` -> Hopper-v4 (the paper's ids); a registered id with a bounded Box action space passes."""
+    short = {k.lower(): v for k, v in PAPER_ENVS.items()}
+    env_id = short.get(name.replace("_", "").replace("-", "").lower(), name)
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(name, list(PAPER_ENVS) + list(PAPER_ENVS.values()), n=3)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise ValueError(f"unknown environment {name!r}{hint}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            env = gym.make(env_id)
+        except Exception as e:  # e.g. MuJoCo or Box2D not installed
+            raise ValueError(f"cannot make {env_id!r}: {type(e).__name__}: {e}") from None
+    space = env.action_space
+    env.close()
+    if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+        raise ValueError(f"{env_id!r} has action space {space}, not a bounded Box")
+    return env_id
+
+
+def find_checkpoint(path: str) -> str:
+    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+
+
+def tyro_cli(argv, default):
+    """tyro's parser, with its boxed multi-line parse errors condensed to our one-line form."""
+    if "-h" in argv or "--help" in argv:
+        return tyro.cli(Args, args=argv, default=default, description=__doc__)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv, default=default, description=__doc__)
+    except SystemExit:
+        lines = [line.strip(" │|") for line in captured.getvalue().splitlines()]
+        lines = [line for line in lines[1:] if line.strip("─-╭╮╰╯+ ")]  # drop the title and the rules
+        message = lines[0] if lines else "cannot parse the arguments"
+        flag = re.search(r"--[\w-]+", message)
+        flag = flag.group(0) if flag else "arguments"
+        fail(flag, message.removeprefix(f"Error parsing {flag}: "))
+
+
+def parse_args(argv=None):
+    """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
+
+    Returns (args, checkpoint or None). Every input error exits with code 2 before training starts.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    checkpoint, default = None, Args()
+    for i, token in enumerate(argv):
+        if token == "--resume" or token.startswith("--resume="):
+            path = token.split("=", 1)[1] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
+            path = find_checkpoint(path)
+            if not os.path.isfile(path):
+                fail("--resume", f"no checkpoint at {path!r}")
+            try:  # our own file: it holds numpy RNG states, hence weights_only=False
+                checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            except Exception as e:
+                fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+            if not isinstance(checkpoint, dict) or "args" not in checkpoint:
+                fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
+            if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
+                fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+            checkpoint["path"] = path
+            default = Args(**checkpoint["args"])
+    args = tyro_cli(argv, default)
+    if checkpoint is not None:
+        for f in fields(Args):
+            new, old = getattr(args, f.name), checkpoint["args"][f.name]
+            if f.name not in RESUME_MAY_CHANGE and new != old:
+                fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
+    if args.eval_only and checkpoint is None:
+        fail("--eval-only", "needs --resume CHECKPOINT: the policy to evaluate")
+    if not args.alpha > 0:
+        fail("--alpha", f"must be > 0 (got {args.alpha})")
+    if not args.beta >= 0:
+        fail("--beta", f"must be >= 0 (got {args.beta})")
+    if args.actions == "gaussian" and args.beta != 0:
+        fail("--beta", f"must be 0 with --actions gaussian: the reverse loss needs action probabilities, a Gaussian "
+                       f"has densities (got {args.beta})")
+    if not args.z < 0:
+        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
+    if args.bins < 2:
+        fail("--bins", f"must be >= 2: the two bounds of each dimension (got {args.bins})")
+    if not args.reward_noise_std >= 0:
+        fail("--reward-noise-std", f"must be >= 0 (got {args.reward_noise_std})")
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps", "eval_episodes"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
+    for name, ok, rule in (("learning_rate", args.learning_rate > 0, "> 0"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+                           ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("clip_coef", args.clip_coef > 0, "> 0"),
+                           ("ent_coef", args.ent_coef >= 0, ">= 0"), ("vf_coef", args.vf_coef >= 0, ">= 0"),
+                           ("max_grad_norm", args.max_grad_norm > 0, "> 0"), ("clip_obs", args.clip_obs > 0, "> 0"),
+                           ("clip_reward", args.clip_reward > 0, "> 0"), ("eval_every", args.eval_every >= 0, ">= 0")):
+        if not ok:
+            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        fail("--num-minibatches", f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}")
+    if args.total_timesteps < batch_size:
+        fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
+    if args.checkpoint_every < 0:
+        fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
+    if args.stop_after_updates is not None and args.stop_after_updates < 1:
+        fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
+    try:  # last: it makes the environment once, to check it exists and has a bounded Box action space
+        args.env_id = resolve_env_id(args.env_id)
+    except ValueError as e:
+        fail("--env-id", str(e))
+    return args, checkpoint
+
+
+# ------------------------------------------------------------------------------------------------
+# Environment. The env itself is gymnasium's (its 1000-step TimeLimit truncates, and is bootstrapped);
+# RecordEpisodeStatistics sees the raw reward. Action discretisation, normalisation and reward noise
+# happen in main(), where they are visible, so the logged return stays the raw, noise-free one.
+# ------------------------------------------------------------------------------------------------
+def make_env(env_id):
+    def thunk():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the paper's -v4 MuJoCo ids are deprecated in gymnasium 1.x
+            env = gym.make(env_id)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
+
+
+def bin_values(low, high, bins):
+    """(d, bins) table: for each action dimension, `bins` evenly spaced values from low to high inclusive."""
+    return np.linspace(low, high, bins, axis=-1).astype(np.asarray(low).dtype)
+
+
+class RunningMeanStd:
+    """Running mean and variance over batches (Chan et al.'s parallel update), as in SB3's VecNormalize."""
+
+    def __init__(self, shape=()):
+        self.mean, self.var, self.count = np.zeros(shape, np.float64), np.ones(shape, np.float64), 1e-4
+
+    def update(self, x):
+        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta, total = batch_mean - self.mean, self.count + n
+        m2 = self.var * self.count + batch_var * n + delta ** 2 * self.count * n / total
+        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
+
+
+class Normalizer:
+    """VecNormalize's semantics: obs <- clip((obs - mean) / sqrt(var + 1e-8)); reward <- clip(r / sqrt(var_R + 1e-8))
+    with var_R the running variance of the discounted return R <- gamma R + r (reset at episode ends). Statistics
+    are updated only from the training envs' clean rewards and observations; evaluation uses them frozen."""
+
+    def __init__(self, obs_shape, num_envs, args):
+        self.obs_rms, self.ret_rms = RunningMeanStd(obs_shape), RunningMeanStd()
+        self.returns = np.zeros(num_envs)
+        self.gamma, self.norm_obs, self.norm_reward = args.gamma, args.norm_obs, args.norm_reward
+        self.clip_obs, self.clip_reward = args.clip_obs, args.clip_reward
+
+    def obs(self, obs, update=False):
+        if not self.norm_obs:
+            return obs.astype(np.float32)
+        if update:
+            self.obs_rms.update(obs)
+        return np.clip((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8), -self.clip_obs, self.clip_obs).astype(np.float32)
+
+    def reward(self, reward, dones):
+        """Update the return statistics with this step's clean rewards, then scale them."""
+        self.returns = self.returns * self.gamma + reward
+        self.ret_rms.update(self.returns)
+        self.returns[dones] = 0.0
+        if not self.norm_reward:
+            return reward
+        return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -self.clip_reward, self.clip_reward)
+
+    def state_dict(self):
+        return {"obs_rms": vars(self.obs_rms).copy(), "ret_rms": vars(self.ret_rms).copy(), "returns": self.returns.copy()}
+
+    def load_state_dict(self, state):
+        vars(self.obs_rms).update(state["obs_rms"])
+        vars(self.ret_rms).update(state["ret_rms"])
+        self.returns = state["returns"].copy()
+
+
+# ------------------------------------------------------------------------------------------------
+# Network: SB3's MlpPolicy (separate [64, 64] tanh actor and critic, orthogonal init). The discrete actor
+# has one linear head of d x bins logits: d independent categoricals. The Gaussian one has a
+# state-independent log-std (initialised at 0).
+# ------------------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def mlp(n_in, n_out, out_std):
+    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(),
+                         layer_init(nn.Linear(64, n_out), std=out_std))
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim, action_dim, bins=None):
+        super().__init__()
+        self.action_dim, self.bins = action_dim, bins
+        self.critic = mlp(obs_dim, 1, 1.0)
+        self.actor = mlp(obs_dim, action_dim * bins if bins else action_dim, 0.01)
+        if not bins:
+            self.log_std = nn.Parameter(torch.zeros(action_dim))
+
+    def get_value(self, x):
+        return self.critic(x).squeeze(-1)
+
+    def dist(self, x):
+        """Per-dimension distributions, batch shape (N, d): Categorical over the bins, or Normal."""
+        out = self.actor(x)
+        if self.bins:
+            return Categorical(logits=out.view(*out.shape[:-1], self.action_dim, self.bins))
+        return Normal(out, self.log_std.exp().expand_as(out))
+
+    def act(self, x, deterministic=False):
+        """(action, joint log-prob): bin indices (N, d) or real actions; argmax per dimension / the mean if deterministic."""
+        dist = self.dist(x)
+        if deterministic:
+            action = dist.probs.argmax(-1) if self.bins else dist.mean
+        else:
+            action = dist.sample()
+        return action, dist.log_prob(action).sum(-1)
+
+    def evaluate(self, x, action):
+        """Joint log-prob and entropy (sums over the independent dimensions), and the value."""
+        dist = self.dist(x)
+        return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.get_value(x)
+
+
+class Policy:
+    """The agent as the environment sees it: raw observation in, env action out (bins -> values, or clipped)."""
+
+    def __init__(self, agent, normalizer, space, bins, device):
+        self.agent, self.normalizer, self.space, self.device = agent, normalizer, space, device
+        self.table = torch.as_tensor(bin_values(space.low, space.high, bins)) if bins else None
+
+    def to_env(self, action):
+        if self.table is not None:
+            return self.table[torch.arange(self.table.shape[0]), action.cpu()].numpy()
+        return np.clip(action.cpu().numpy(), self.space.low, self.space.high)  # SB3 clips, and stores the unclipped one
+
+
+@torch.no_grad()
+def evaluate(policy, env_id, episodes, seed):
+    """Raw returns of the deterministic policy (argmax per dimension / the Gaussian mean), one fresh env, episode i
+    seeded `seed + i`: the same episodes at every evaluation. Normalisation statistics are frozen; no noise."""
+    env = make_env(env_id)()
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            x = torch.as_tensor(policy.normalizer.obs(obs[None]), device=policy.device)
+            action, _ = policy.agent.act(x, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(policy.to_env(action)[0])
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return returns
+
+
+# ------------------------------------------------------------------------------------------------
+# The loss
+# ------------------------------------------------------------------------------------------------
+def sppo_loss(logprobs, entropy, old_logprobs, advantages, values, returns, old_values, *, alpha, beta, z,
+              clip_coef, ent_coef, vf_coef, norm_adv=True, clip_vloss=False):
+    """Symmetric PPO loss on one minibatch:  alpha * L_clip + beta * L_rppo + vf_coef * L_V - ent_coef * H.
+
+    L_clip = mean( max(-A r, -A clip(r, 1-eps, 1+eps)) ),  r = pi(a)/pi_old(a)         (PPO)
+    L_rppo = mean( m * (-A * Z * (1 - pi(a))) / pi_old(a) )                            (reverse PPO)
+
+    Here a = (a_1..a_d) is the whole action and pi(a) = prod_d pi_d(a_d) its *joint* probability: `logprobs`
+    are sums over the independent dimensions (as is `entropy`). The ratio, the clip and the reverse loss are
+    all on the joint probability, as in the authors' code. `1 - pi(a)` is the probability of every other
+    joint action. m is 1 (no gradient) exactly where the clipped-min objective passes a gradient.
+    A is standardised per minibatch (mean, std + 1e-8) when `norm_adv`.
+
+    No case split on the sign of A. The paper's Eq. for L_rppo reads "-sum_{j!=i} pi_j A Z / pi_old if
+    A > 0, +sum_{j!=i} pi_j A Z / pi_old if A < 0"; taken literally its A < 0 branch would *raise* pi(a)
+    for a bad action, contradicting the paper's own Appendix B and the authors' code. The single formula
+    above matches both.
+
+    With Z = -1 the gradient of L_rppo is that of the clipped surrogate, -A grad(pi(a)) / pi_old, sample by
+    sample: SPPO(alpha, beta) takes PPO's steps with the actor term scaled by alpha + beta * (-Z) (which with
+    the paper's beta = 20 mostly changes the balance against the value loss and the gradient-norm clip).
+
+    Returns (loss, stats): stats holds gradient-free minibatch means and the advantage sign-change counts.
+    """
+    entropy = entropy.mean()
+    raw = advantages
+    if norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    # Fig. 2's confusion: samples whose advantage sign flips under normalisation (exact zeros ignored)
+    nonzero = raw != 0
+    sign_changes = (nonzero & (torch.sign(raw) != torch.sign(advantages))).sum()
+
+    logratio = logprobs - old_logprobs
+    ratio = logratio.exp()
+    surrogate = -advantages * ratio
+    surrogate_clipped = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
+    pg_loss = torch.max(surrogate, surrogate_clipped).mean()
+
+    with torch.no_grad():
+        mask = ((ratio >= 1 - clip_coef) & (ratio <= 1 + clip_coef)) | (surrogate >= surrogate_clipped)
+    other_prob = 1.0 - logprobs.exp()
+    reverse_loss = (mask * (-advantages * z * other_prob) / old_logprobs.exp()).mean()
+
+    if clip_vloss:
+        v_clipped = old_values + torch.clamp(values - old_values, -clip_coef, clip_coef)
+        v_loss = torch.max((values - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = ((values - returns) ** 2).mean()  # SB3's F.mse_loss (CleanRL halves it)
+
+    actor_loss = alpha * pg_loss + (beta * reverse_loss if beta != 0 else 0.0)  # beta = 0: plain PPO's graph
+    loss = actor_loss + vf_coef * v_loss - ent_coef * entropy
+
+    stats = {
+        "policy_loss": pg_loss,
+        "reverse_loss": reverse_loss,
+        "actor_loss": actor_loss,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "old_approx_kl": (-logratio).mean(),
+        "approx_kl": ((ratio - 1) - logratio).mean(),
+        "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean(),
+        "sign_changes": sign_changes,
+        "nonzero_advantages": nonzero.sum(),
+    }
+    return loss, {k: v.detach() for k, v in stats.items()}
+
+
+def gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
+    """GAE(lambda). dones[t] = 1 if obs[t] starts a new episode (the step before it ended one)."""
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(rewards.shape[0])):
+        if t == rewards.shape[0] - 1:
+            nextnonterminal, nextvalues = 1.0 - next_done, next_value
+        else:
+            nextnonterminal, nextvalues = 1.0 - dones[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def bootstrap_truncated(reward, terminations, truncations, final_obs, value_fn, gamma):
+    """A time limit is not a real end: r_T += gamma * V(s_T) where an episode was truncated, not terminated.
+
+    (SB3 does this; CleanRL treats truncation as termination.) Terminated episodes get no bootstrap.
+    """
+    trunc = np.flatnonzero(truncations & ~terminations)
+    if len(trunc):
+        reward = reward.copy()
+        reward[trunc] += gamma * value_fn(np.stack(final_obs[trunc]))
+    return reward
+
+
+def main(args: Args, checkpoint: Optional[dict] = None):
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = args.total_timesteps // batch_size
+    bins = args.bins if args.actions == "discrete" else None
+
+    if checkpoint is None:
+        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_path = os.path.join(args.run_dir, run_name)
+    else:
+        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+    os.makedirs(run_path, exist_ok=True)
+    ckpt_path = os.path.join(run_path, "checkpoint.pt")
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # SAME_STEP autoreset: the step that ends an episode returns the reset observation and puts the last
+    # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    space = envs.single_action_space
+    obs_dim, action_dim = envs.single_observation_space.shape[0], space.shape[0]
+    agent = Agent(obs_dim, action_dim, bins).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    normalizer = Normalizer(envs.single_observation_space.shape, args.num_envs, args)
+    policy = Policy(agent, normalizer, space, bins, device)
+    noise_rng = np.random.default_rng(args.seed)
+    eval_seed = 1_000_000 + 1000 * args.seed  # apart from the training envs' seeds
+
+    @torch.no_grad()
+    def value_fn(x):
+        return agent.get_value(torch.as_tensor(normalizer.obs(x), device=device)).cpu().numpy()
+
+    start_iteration, global_step = 1, 0
+    next_eval = args.eval_every or None
+    recent_returns = deque(maxlen=10)
+    if checkpoint is not None:
+        agent.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        normalizer.load_state_dict(checkpoint["normalizer"])
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
+        start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
+        next_eval = checkpoint["next_eval"]
+        recent_returns.extend(checkpoint["recent_returns"])
+        if args.eval_only:
+            returns = evaluate(policy, args.env_id, args.eval_episodes, eval_seed)
+            print(f"eval of {checkpoint['path']} (step {global_step}): mean return {np.mean(returns):.1f} "
+                  f"+- {np.std(returns):.1f} over {len(returns)} episodes")
+            envs.close()
+            return returns
+        print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
+    # MuJoCo and Box2D states cannot be saved and restored exactly, so a resumed run starts new episodes (from
+    # seeds that depend on the step); the episode in flight at the checkpoint is dropped. What learns (model,
+    # optimiser, normalisation statistics, RNGs, step counters) continues exactly.
+    next_obs, _ = envs.reset(seed=args.seed + global_step)
+    normalizer.returns[:] = 0.0
+    next_obs = normalizer.obs(next_obs, update=True)
+    next_done = np.zeros(args.num_envs, dtype=bool)
+
+    # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
+    writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        table = {**vars(args), "batch_size": batch_size, "minibatch_size": minibatch_size, "num_iterations": num_iterations}
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
+    print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+          f"minibatch {minibatch_size}, {args.env_id}, {args.actions} actions{f' ({bins} bins)' if bins else ''}, {device}")
+
+    def run_evaluation():
+        returns = evaluate(policy, args.env_id, args.eval_episodes, eval_seed)
+        writer.add_scalar("eval/episodic_return", np.mean(returns), global_step)
+        writer.add_scalar("eval/episodic_return_std", np.std(returns), global_step)
+        print(f"eval at step {global_step}: mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
+              f"over {len(returns)} episodes", flush=True)
+
+    def snapshot(iteration):
+        """The full learning state at an update boundary: what a resume continues from."""
+        return {
+            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args),
+            "iteration": iteration, "global_step": global_step, "next_eval": next_eval,
+            "model": copy.deepcopy(agent.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
+            "normalizer": copy.deepcopy(normalizer.state_dict()),
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+                    "noise": noise_rng.bit_generator.state},
+            "recent_returns": list(recent_returns),
+        }
+
+    def save(state):
+        torch.save(state, ckpt_path + ".tmp")
+        os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
+
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
+    actions = torch.zeros((args.num_steps, args.num_envs, action_dim), dtype=torch.long if bins else torch.float32)
+    logprobs = torch.zeros((args.num_steps, args.num_envs))
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    dones = torch.zeros((args.num_steps, args.num_envs))
+    values = torch.zeros((args.num_steps, args.num_envs))
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt -> checkpoint
+    start_time, start_step = time.time(), global_step
+    state = snapshot(start_iteration - 1)
+    iteration = start_iteration - 1
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            frac = 1.0 - (iteration - 1.0) / num_iterations
+            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+            optimizer.param_groups[0]["lr"] = lr
+
+            for step in range(args.num_steps):
+                global_step += args.num_envs
+                obs[step] = torch.as_tensor(next_obs)
+                dones[step] = torch.as_tensor(next_done, dtype=torch.float32)
+                with torch.no_grad():
+                    x = torch.as_tensor(next_obs, device=device)
+                    action, logprob = agent.act(x)
+                    value = agent.get_value(x)
+                values[step], actions[step], logprobs[step] = value.cpu(), action.cpu(), logprob.cpu()
+
+                raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
+                next_done = np.logical_or(terminations, truncations)
+                # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
+                # noise on top of the normalised reward (the paper's placement)
+                reward = normalizer.reward(raw_reward, next_done)
+                if args.reward_noise_std > 0:
+                    reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
+                next_obs = normalizer.obs(raw_obs, update=True)
+                if "final_info" in infos:
+                    reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                    episode = infos["final_info"].get("episode")
+                    for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                        recent_returns.append(float(episode["r"][i]))
+                        writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                        writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+
+            with torch.no_grad():
+                next_value = agent.get_value(torch.as_tensor(next_obs, device=device)).cpu()
+            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32),
+                                      args.gamma, args.gae_lambda)
+
+            b_obs, b_actions = obs.reshape(-1, obs_dim), actions.reshape(-1, action_dim)
+            b_logprobs, b_advantages = logprobs.reshape(-1), advantages.reshape(-1)
+            b_returns, b_values = returns.reshape(-1), values.reshape(-1)
+
+            sums, n_minibatches = {}, 0
+            b_inds = np.arange(batch_size)
+            for epoch in range(args.update_epochs):
+                np.random.shuffle(b_inds)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = torch.as_tensor(b_inds[start:start + minibatch_size])
+                    newlogprob, entropy, newvalue = agent.evaluate(b_obs[mb].to(device), b_actions[mb].to(device))
+                    loss, stats = sppo_loss(
+                        newlogprob, entropy, b_logprobs[mb].to(device), b_advantages[mb].to(device),
+                        newvalue, b_returns[mb].to(device), b_values[mb].to(device),
+                        alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=args.clip_coef, ent_coef=args.ent_coef,
+                        vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
+                    )
+                    optimizer.zero_grad()
+                    what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
+                    if what is None:
+                        loss.backward()
+                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                        what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+                    if what is not None:  # checked before the step: the weights are still finite
+                        save(state)
+                        print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, epoch {epoch + 1}, step "
+                              f"{global_step}; saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
+                        sys.exit(3)
+                    optimizer.step()
+                    for k, v in stats.items():  # summed on the device: no host sync per minibatch
+                        sums[k] = sums.get(k, 0.0) + v
+                    n_minibatches += 1
+            sums = {k: float(v) for k, v in sums.items()}
+            if not bins:
+                sums.pop("reverse_loss")  # a Gaussian has densities, not probabilities: no reverse loss
+
+            y_pred, y_true = b_values.numpy(), b_returns.numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+            sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+            sps = int((global_step - start_step) / (time.time() - start_time))
+
+            writer.add_scalar("charts/learning_rate", lr, global_step)
+            for k, v in sums.items():
+                writer.add_scalar(f"losses/{k}", v / n_minibatches, global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            if not bins:
+                writer.add_scalar("charts/action_std", agent.log_std.exp().mean().item(), global_step)
+            mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+            print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                  f"actor {sums['actor_loss'] / n_minibatches:.4f}  value {sums['value_loss'] / n_minibatches:.4f}  "
+                  f"sign-change {sign_change_rate:.1f}%", flush=True)
+            if iteration == num_iterations or (next_eval is not None and global_step >= next_eval):
+                run_evaluation()
+                next_eval = next_eval and (global_step // args.eval_every + 1) * args.eval_every
+            writer.flush()
+
+            state = snapshot(iteration)
+            if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                save(state)
+            if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                save(state)
+                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                break
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (a cluster's time limit or preemption): keep the last update
+        save(state)
+        print(f"\ninterrupted; saved the state after update {state['iteration']} to {ckpt_path}", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        envs.close()
+        writer.close()
+
+    if iteration == num_iterations:
+        save(state)
+        if args.save_model:
+            model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
+            torch.save({"model": agent.state_dict(), "normalizer": normalizer.state_dict(), "args": asdict(args)}, model_path)
+            print(f"model saved to {model_path}")
+    return run_path
+
+
+if __name__ == "__main__":
+    main(*parse_args())

@@ -1,0 +1,157 @@
+"""The mathematics of sppo_continuous_discrete.py and sa2c_continuous_discrete.py: the action bins, the
+factorised categorical's joint log-prob and entropy, the symmetric losses on the joint probability, and the
+VecNormalize-style normaliser."""
+import itertools
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import sa2c_continuous_discrete as sa2c
+import sppo_continuous_discrete as sppo
+
+
+@pytest.fixture(autouse=True)
+def float64():
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+def test_bin_values_endpoints_count_dtype_and_per_dimension_bounds(module):
+    low = np.array([-1.0, 0.0, -0.4], dtype=np.float32)
+    high = np.array([1.0, 2.0, 0.4], dtype=np.float32)   # an asymmetric box: each dimension its own bounds
+    table = module.bin_values(low, high, 11)
+    assert table.shape == (3, 11) and table.dtype == np.float32
+    np.testing.assert_array_equal(table[:, 0], low)
+    np.testing.assert_array_equal(table[:, -1], high)
+    np.testing.assert_allclose(table[0], np.linspace(-1, 1, 11), atol=1e-7)   # -1, -0.8, ..., 1: 0 is a bin
+    np.testing.assert_allclose(table[1], np.arange(11) * 0.2, atol=1e-6)
+    np.testing.assert_allclose(np.diff(table[2]), 0.08, atol=1e-6)
+    np.testing.assert_array_equal(module.bin_values(low, high, 2), np.stack([low, high], axis=1))  # K = 2: the bounds
+
+    # the agent's bin indices map to these values, dimension by dimension
+    space = SimpleNamespace(low=low, high=high)
+    policy = module.Policy(None, None, space, 11, "cpu")
+    action = torch.tensor([[0, 10, 5], [3, 0, 10]])
+    np.testing.assert_allclose(policy.to_env(action), [[-1.0, 2.0, 0.0], [-0.4, 0.0, 0.4]], atol=1e-6)
+    gaussian = module.Policy(None, None, space, None, "cpu")
+    np.testing.assert_array_equal(gaussian.to_env(torch.tensor([[-5.0, 1.0, 0.1]])), [[-1.0, 1.0, 0.1]])
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+def test_joint_log_prob_and_entropy_of_the_factorised_categorical(module):
+    torch.manual_seed(0)
+    d, k, n = 3, 4, 5
+    agent = module.Agent(obs_dim=6, action_dim=d, bins=k)
+    x = torch.randn(n, 6)
+    action = torch.randint(0, k, (n, d))
+    logprob, entropy, value = agent.evaluate(x, action)
+    probs = torch.softmax(agent.actor(x).view(n, d, k), -1)
+    # direct computation: the joint distribution over all k^d actions
+    for row in range(n):
+        joint = {a: np.prod([probs[row, i, a[i]].item() for i in range(d)]) for a in itertools.product(range(k), repeat=d)}
+        assert abs(sum(joint.values()) - 1) < 1e-12
+        assert logprob[row].item() == pytest.approx(np.log(joint[tuple(action[row].tolist())]), abs=1e-12)
+        assert entropy[row].item() == pytest.approx(-sum(p * np.log(p) for p in joint.values()), abs=1e-10)
+    assert value.shape == (n,)
+    greedy, _ = agent.act(x, deterministic=True)
+    assert torch.equal(greedy, probs.argmax(-1))
+
+
+def joint_inputs(n=300, d=2, k=5, seed=0, spread=0.4):
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(n, d, k, generator=g)
+    actions = torch.randint(0, k, (n, d), generator=g)
+    old = torch.distributions.Categorical(logits=logits + spread * torch.randn(n, d, k, generator=g))
+    return logits, actions, old.log_prob(actions).sum(-1), torch.randn(n, generator=g)
+
+
+def sppo_grad(logits, actions, old_logprobs, advantages, **kw):
+    logits = logits.clone().requires_grad_(True)
+    dist = torch.distributions.Categorical(logits=logits)
+    zeros = torch.zeros(len(actions))
+    opts = dict(alpha=1.0, beta=0.0, z=-1.0, clip_coef=0.2, ent_coef=0.0, vf_coef=0.0, norm_adv=False)
+    opts.update(kw)
+    loss, _ = sppo.sppo_loss(dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), old_logprobs, advantages,
+                             zeros, zeros, zeros, **opts)
+    loss.backward()
+    return logits.grad
+
+
+def test_sppo_z_minus_one_reverse_gradient_equals_clipped_surrogate_gradient_on_the_joint_probability():
+    logits, actions, old_logprobs, advantages = joint_inputs()
+    g_clip = sppo_grad(logits, actions, old_logprobs, advantages, alpha=1.0, beta=0.0)
+    g_rev = sppo_grad(logits, actions, old_logprobs, advantages, alpha=0.0, beta=20.0)
+    torch.testing.assert_close(g_rev, 20.0 * g_clip, rtol=1e-9, atol=1e-12)
+    # the joint ratio is clipped: some samples pass no gradient through either term, the others do
+    ratio = (torch.distributions.Categorical(logits=logits).log_prob(actions).sum(-1) - old_logprobs).exp()
+    clipped = ((ratio > 1.2) & (advantages > 0)) | ((ratio < 0.8) & (advantages < 0))
+    assert 10 < clipped.sum() < 290
+    assert (g_rev[clipped] == 0).all() and (g_rev[~clipped].abs().sum((1, 2)) > 0).all()
+    # and it is the joint probability, not a per-dimension one: closed form of -A Z grad(pi(a)) / pi_old
+    logits_ = logits.clone().requires_grad_(True)
+    joint = torch.distributions.Categorical(logits=logits_).log_prob(actions).sum(-1).exp()
+    (-(advantages * -1.0 * joint / old_logprobs.exp()) * ~clipped).mean().backward()
+    torch.testing.assert_close(g_rev / 20.0, -logits_.grad, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("z", [-1.0, -0.3])
+def test_ra2c_closed_form_on_the_joint_probability(z):
+    logits, actions, _, advantages = joint_inputs(n=64, d=3, k=4, seed=2)
+    n, d, k = logits.shape
+
+    def grad(alpha, beta):
+        lg = logits.clone().requires_grad_(True)
+        dist = torch.distributions.Categorical(logits=lg)
+        zeros = torch.zeros(n)
+        loss, _ = sa2c.sa2c_loss(dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), advantages, zeros, zeros,
+                                 alpha=alpha, beta=beta, z=z, ent_coef=0.0, vf_coef=0.0)
+        loss.backward()
+        return lg.grad
+
+    pi = torch.softmax(logits, -1)                                          # (n, d, k)
+    onehot = torch.nn.functional.one_hot(actions, k).to(pi.dtype)
+    joint = (pi * onehot).sum(-1).prod(-1)                                  # pi(a) = prod_d pi_d(a_d)
+    A = advantages[:, None, None]
+    # d pi(a) / d z_{d,y} = pi(a) (1[y = a_d] - pi_{d,y}); L_ra2c = mean(-A Z (1 - pi(a)))
+    expected_rev = (A * z * joint[:, None, None] * (onehot - pi)) / n
+    expected_a2c = (-A * (onehot - pi)) / n                                 # L_a2c = mean(-A sum_d log pi_d(a_d))
+    torch.testing.assert_close(grad(0.0, 1.0), expected_rev, rtol=1e-10, atol=1e-13)
+    torch.testing.assert_close(grad(1.0, 0.0), expected_a2c, rtol=1e-10, atol=1e-13)
+    # the same direction for every logit as A2C's, weighted per sample by -Z pi(a)
+    torch.testing.assert_close(grad(0.0, 1.0), -z * joint[:, None, None] * grad(1.0, 0.0), rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+def test_normalizer_matches_vecnormalize_semantics(module):
+    args = SimpleNamespace(gamma=0.9, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0)
+    norm = module.Normalizer((2,), 2, args)
+    rng = np.random.default_rng(0)
+    obs_seen, returns_seen, ret = [], [], np.zeros(2)
+    for t in range(50):
+        obs = rng.normal(3.0, 2.0, size=(2, 2))
+        out = norm.obs(obs, update=True)
+        obs_seen.append(obs)
+        allobs = np.concatenate(obs_seen)
+        # the running statistics equal the batch statistics of everything seen (up to the 1e-4 prior count)
+        np.testing.assert_allclose(norm.obs_rms.mean, allobs.mean(0), rtol=1e-3)
+        np.testing.assert_allclose(out, np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + 1e-8), -10, 10))
+        reward, dones = rng.normal(size=2), np.array([t % 7 == 6, t % 11 == 10])
+        ret = ret * 0.9 + reward
+        returns_seen.append(ret.copy())
+        scaled = norm.reward(reward, dones)
+        ret[dones] = 0.0
+        np.testing.assert_allclose(norm.ret_rms.var, np.concatenate(returns_seen).var(), rtol=1e-3)
+        np.testing.assert_allclose(scaled, reward / np.sqrt(norm.ret_rms.var + 1e-8))   # scaled, not centred
+    np.testing.assert_array_equal(norm.returns, ret)
+    frozen = norm.state_dict()
+    norm.obs(rng.normal(size=(2, 2)))                                      # update=False: statistics frozen
+    assert norm.obs_rms.count == frozen["obs_rms"]["count"]
+    clone = module.Normalizer((2,), 2, args)
+    clone.load_state_dict(frozen)
+    x = rng.normal(size=(1, 2))
+    np.testing.assert_array_equal(clone.obs(x), norm.obs(x))
