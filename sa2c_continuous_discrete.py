@@ -1,8 +1,7 @@
 """Symmetric A2C on MuJoCo and Box2D with discretised actions (DSA2C), and the DA2C / Gaussian A2C baselines.
 
 Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales".
-Single-file, CleanRL-style; reads top to bottom: Args -> env and normalisation -> network -> optimizer -> loss
--> main().
+Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> network -> optimizer -> loss -> main().
 
   python sa2c_continuous_discrete.py --env-id Hopper                                  # DSA2C, 11 bins, beta 0.2
   python sa2c_continuous_discrete.py --env-id Hopper --beta 10 --reward-noise-std 0.05

@@ -1,7 +1,7 @@
 """Symmetric PPO on MuJoCo and Box2D with discretised actions (DSPPO), and the DPPO / Gaussian PPO baselines.
 
 Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales".
-Single-file, CleanRL-style; reads top to bottom: Args -> env and normalisation -> network -> loss -> main().
+Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> network -> loss -> main().
 
   python sppo_continuous_discrete.py --env-id Hopper                                  # DSPPO, 11 bins, beta 20
   python sppo_continuous_discrete.py --env-id Hopper --beta 50 --reward-noise-std 0.05

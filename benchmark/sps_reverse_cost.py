@@ -1,16 +1,21 @@
-"""What the reverse RL loss costs in sppo_atari.py / sa2c_atari.py: beta = 0 (the plain PPO / A2C graph) vs
-beta > 0, as ratios.
+"""What the reverse RL loss costs: beta = 0 (the plain PPO / A2C graph, the reverse term not differentiated) vs
+beta > 0 of the same script, as ratios.
 
 Two measurements, each interleaved A/B/B/A in this one process so that machine noise hits both arms alike:
-  1. the update phase alone on a fixed rollout, the paper's geometry: for SPPO 4 epochs x 4 minibatches
-     of 256; for SA2C 100 updates, each one gradient step on a batch of 16 envs x 5 steps;
-  2. end-to-end training SPS of the script on Breakout (rollout + update), read from charts/SPS.
+  1. the update phase alone on a fixed random rollout in the paper's geometry:
+       sppo_atari                 4 epochs x 4 minibatches of 256 (Nature CNN)
+       sa2c_atari                 100 updates, each one gradient step on 16 envs x 5 steps
+       sppo_continuous_discrete   10 epochs x 32 minibatches of 64 (Hopper-sized MLP, 3 dims x 11 bins)
+       sa2c_continuous_discrete   100 updates, each one gradient step on 4 envs x 8 steps
+  2. end-to-end training SPS of the script (rollout + update; Breakout or Hopper), read from charts/SPS.
 
-    python benchmark/sps_reverse_cost.py                          # SPPO, beta 1 vs 0, ~5 min on 2 cores
-    python benchmark/sps_reverse_cost.py --script sa2c_atari      # SA2C, beta 5 vs 0
-    python benchmark/sps_reverse_cost.py --repeats 5 --timesteps 16384
+    python benchmark/sps_reverse_cost.py                                # SPPO Atari, beta 1 vs 0, ~5 min on 2 cores
+    python benchmark/sps_reverse_cost.py --script sa2c_atari            # beta 5 vs 0
+    python benchmark/sps_reverse_cost.py --script sppo_continuous_discrete   # beta 20 vs 0
+    python benchmark/sps_reverse_cost.py --script sa2c_continuous_discrete   # beta 0.2 vs 0
 """
 import argparse
+import importlib
 import os
 import statistics
 import subprocess
@@ -22,24 +27,70 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import sa2c_atari  # noqa: E402
-import sppo_atari  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
+# script -> (default beta > 0, update geometry (epochs, minibatch, updates), end-to-end flags, default steps)
+SCRIPTS = {
+    "sppo_atari": (1.0, dict(epochs=4, size=256), ["--env-id", "Breakout"], 8192),
+    "sa2c_atari": (5.0, dict(epochs=1, size=80, updates=100), ["--env-id", "Breakout"], 16000),
+    "sppo_continuous_discrete": (20.0, dict(epochs=10, size=64), ["--env-id", "Hopper", "--eval-every", "0",
+                                                                  "--eval-episodes", "1"], 16384),
+    "sa2c_continuous_discrete": (0.2, dict(epochs=1, size=32, updates=100), ["--env-id", "Hopper", "--eval-every", "0",
+                                                                             "--eval-episodes", "1"], 16000),
+}
 
-def time_sppo_update(agent, optimizer, batch, beta, epochs=4, minibatches=4):
+
+def make_batch(script, module, n):
+    """A model, its optimiser, and a rollout of n random samples (observations, actions from the policy)."""
+    torch.manual_seed(0)
+    if script.endswith("atari"):
+        agent = module.Agent(4)
+        obs = torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8)
+        with torch.no_grad():
+            logits, values = agent.get_logits_and_value(obs)
+        dist = torch.distributions.Categorical(logits=logits)
+        actions = dist.sample()
+        logprobs = dist.log_prob(actions)
+    else:
+        agent = module.Agent(11, 3, 11)
+        obs = torch.randn(n, 11)
+        with torch.no_grad():
+            actions, logprobs = agent.act(obs)
+            values = agent.get_value(obs)
+    if script.startswith("sppo"):
+        optimizer = torch.optim.Adam(agent.parameters(), lr=2.5e-4, eps=1e-5)
+    else:
+        optimizer = module.RMSpropTF(agent.parameters(), lr=7e-4, rho=0.99, eps=1e-5)
+    return agent, optimizer, (obs, actions, logprobs, torch.randn(n), torch.randn(n), values)
+
+
+def time_update(script, module, agent, optimizer, batch, beta, epochs, size, updates=None):
     obs, actions, logprobs, advantages, returns, values = batch
     n = len(actions)
-    size = n // minibatches
     start = time.perf_counter()
     for _ in range(epochs):
         perm = torch.randperm(n)
-        for i in range(0, n, size):
-            mb = perm[i:i + size]
-            logits, newvalue = agent.get_logits_and_value(obs[mb])
-            loss, _ = sppo_atari.sppo_loss(logits, actions[mb], logprobs[mb], advantages[mb], newvalue, returns[mb],
-                                           values[mb], alpha=0.5, beta=beta, z=-1.0, clip_coef=0.1, ent_coef=0.01,
-                                           vf_coef=0.5)
+        chunks = [perm[i:i + size] for i in range(0, n, size)] if updates is None else \
+            [torch.arange(u * size, (u + 1) * size) % n for u in range(updates)]
+        for mb in chunks:
+            if script.endswith("atari"):
+                logits, newvalue = agent.get_logits_and_value(obs[mb])
+                dist = torch.distributions.Categorical(logits=logits)
+                newlogprob, entropy = dist.log_prob(actions[mb]), dist.entropy()
+            else:
+                newlogprob, entropy, newvalue = agent.evaluate(obs[mb], actions[mb])
+            if script == "sppo_atari":
+                loss, _ = module.sppo_loss(logits, actions[mb], logprobs[mb], advantages[mb], newvalue, returns[mb],
+                                           values[mb], alpha=0.5, beta=beta, z=-1.0, clip_coef=0.1, ent_coef=0.01, vf_coef=0.5)
+            elif script == "sa2c_atari":
+                loss, _ = module.sa2c_loss(logits, actions[mb], advantages[mb], newvalue, returns[mb], alpha=0.5,
+                                           beta=beta, z=-1.0, ent_coef=0.01, vf_coef=0.25)
+            elif script == "sppo_continuous_discrete":
+                loss, _ = module.sppo_loss(newlogprob, entropy, logprobs[mb], advantages[mb], newvalue, returns[mb],
+                                           values[mb], alpha=0.5, beta=beta, z=-1.0, clip_coef=0.2, ent_coef=0.0, vf_coef=0.5)
+            else:
+                loss, _ = module.sa2c_loss(newlogprob, entropy, advantages[mb], newvalue, returns[mb], alpha=0.5,
+                                           beta=beta, z=-1.0, ent_coef=0.0, vf_coef=0.5)
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
@@ -47,43 +98,16 @@ def time_sppo_update(agent, optimizer, batch, beta, epochs=4, minibatches=4):
     return time.perf_counter() - start
 
 
-def time_sa2c_updates(agent, optimizer, batch, beta, updates=100, size=80):
-    obs, actions, _, advantages, returns, _ = batch
-    start = time.perf_counter()
-    for u in range(updates):
-        mb = slice((u * size) % len(actions), (u * size) % len(actions) + size)
-        logits, newvalue = agent.get_logits_and_value(obs[mb])
-        loss, _ = sa2c_atari.sa2c_loss(logits, actions[mb], advantages[mb], newvalue, returns[mb], alpha=0.5,
-                                       beta=beta, z=-1.0, ent_coef=0.01, vf_coef=0.25)
-        optimizer.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
-        optimizer.step()
-    return time.perf_counter() - start
-
-
 def update_phase(script, beta, repeats):
-    torch.manual_seed(0)
-    n, k = 1024, 4
-    if script == "sppo_atari":
-        agent = sppo_atari.Agent(k)
-        optimizer = torch.optim.Adam(agent.parameters(), lr=2.5e-4, eps=1e-5)
-        time_update = time_sppo_update
-    else:
-        agent = sa2c_atari.Agent(k)
-        optimizer = sa2c_atari.RMSpropTF(agent.parameters(), lr=7e-4, rho=0.99, eps=1e-5)
-        time_update = time_sa2c_updates
-    obs = torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8)
-    with torch.no_grad():
-        logits, values = agent.get_logits_and_value(obs)
-    dist = torch.distributions.Categorical(logits=logits)
-    actions = dist.sample()
-    batch = (obs, actions, dist.log_prob(actions), torch.randn(n), torch.randn(n), values)
-    time_update(agent, optimizer, batch, beta)  # warm-up
+    module = importlib.import_module(script)
+    geometry = SCRIPTS[script][1]
+    n = 1024 if script.endswith("atari") else 2048
+    agent, optimizer, batch = make_batch(script, module, n)
+    time_update(script, module, agent, optimizer, batch, beta, **geometry)  # warm-up
     times = {0.0: [], beta: []}
     for r in range(repeats):
         for b in ((0.0, beta) if r % 2 == 0 else (beta, 0.0)):  # ABBA: drifts hit both arms alike
-            times[b].append(time_update(agent, optimizer, batch, b))
+            times[b].append(time_update(script, module, agent, optimizer, batch, b, **geometry))
     return {b: statistics.median(t) for b, t in times.items()}
 
 
@@ -93,7 +117,7 @@ def end_to_end_sps(script, beta, repeats, timesteps):
         for r in range(repeats):
             for b in ((0.0, beta) if r % 2 == 0 else (beta, 0.0)):
                 run_dir = os.path.join(tmp, f"{b}_{r}")
-                subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), "--env-id", "Breakout",
+                subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *SCRIPTS[script][2],
                                 "--total-timesteps", str(timesteps), "--beta", str(b), "--run-dir", run_dir,
                                 "--checkpoint-every", "0"], check=True, capture_output=True)
                 (path,) = [os.path.join(run_dir, d) for d in os.listdir(run_dir)]
@@ -105,18 +129,18 @@ def end_to_end_sps(script, beta, repeats, timesteps):
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--script", choices=["sppo_atari", "sa2c_atari"], default="sppo_atari")
-    parser.add_argument("--beta", type=float, default=None, help="the beta > 0 arm (default: 1 for SPPO, 5 for SA2C)")
+    parser.add_argument("--script", choices=list(SCRIPTS), default="sppo_atari")
+    parser.add_argument("--beta", type=float, default=None, help="the beta > 0 arm (default: the paper's for the script)")
     parser.add_argument("--repeats", type=int, default=4)
-    parser.add_argument("--timesteps", type=int, default=8192)
+    parser.add_argument("--timesteps", type=int, default=None, help="steps per end-to-end run (default: per script)")
     args = parser.parse_args()
-    beta = args.beta if args.beta is not None else (1.0 if args.script == "sppo_atari" else 5.0)
+    beta = args.beta if args.beta is not None else SCRIPTS[args.script][0]
+    timesteps = args.timesteps or SCRIPTS[args.script][3]
     print(f"{args.script}: torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores")
 
-    what = "16 minibatches of 256" if args.script == "sppo_atari" else "100 updates of 80"
     t = update_phase(args.script, beta, args.repeats)
-    print(f"update phase ({what}), median of {args.repeats}: beta=0 {t[0.0]:.3f} s, beta={beta:g} {t[beta]:.3f} s, "
-          f"cost of the reverse term {100 * (t[beta] / t[0.0] - 1):+.1f}%")
-    s = end_to_end_sps(args.script, beta, args.repeats, args.timesteps)
-    print(f"end-to-end Breakout, {args.timesteps} steps, median of {args.repeats}: SPS beta=0 {s[0.0]:.0f}, "
+    print(f"update phase ({SCRIPTS[args.script][1]}), median of {args.repeats}: beta=0 {t[0.0]:.3f} s, "
+          f"beta={beta:g} {t[beta]:.3f} s, cost of the reverse term {100 * (t[beta] / t[0.0] - 1):+.1f}%")
+    s = end_to_end_sps(args.script, beta, args.repeats, timesteps)
+    print(f"end-to-end {SCRIPTS[args.script][2][1]}, {timesteps} steps, median of {args.repeats}: SPS beta=0 {s[0.0]:.0f}, "
           f"beta={beta:g} {s[beta]:.0f}, ratio beta>0 / beta=0 = {s[beta] / s[0.0]:.3f}")
