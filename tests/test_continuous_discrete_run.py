@@ -229,12 +229,22 @@ BAD_CASES = [("sppo_continuous_discrete", *b) for b in BAD + SPPO_BAD] + [("sa2c
 
 
 @pytest.mark.parametrize("script,argv,flag,message", BAD_CASES, ids=[f"{c[0][:4]} {' '.join(c[1])}" for c in BAD_CASES])
-def test_bad_input_one_line_error_exit_2(script, argv, flag, message, trained):
+def test_bad_input_one_line_error_exit_2(script, argv, flag, message, trained, capsys):
+    # in-process (parse_args is all that runs before any work); tests/test_sppo_atari_run.py runs them as processes
     other = "sa2c_continuous_discrete" if script.startswith("sppo") else "sppo_continuous_discrete"
     argv = [a.format(d=trained, run=only_run(trained / script), other=only_run(trained / other)) for a in argv]
-    p = run(script, *argv, check=False)
-    assert p.returncode == 2, p.stdout + p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1, p.stderr
+    with pytest.raises(SystemExit) as exit_info:
+        MODULES[script].parse_args(argv)
+    assert exit_info.value.code == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
     assert lines[0].startswith(f"{script}.py: error: {flag}") and message in lines[0], lines[0]
-    assert p.stdout == ""                                                   # nothing started
+    assert out == ""                                                        # nothing started
+
+
+def test_bad_input_from_the_command_line():
+    p = run("sppo_continuous_discrete", "--actions", "gaussian", check=False)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip() == ("sppo_continuous_discrete.py: error: --beta: must be 0 with --actions gaussian: the "
+                                "reverse loss needs action probabilities, a Gaussian has densities (got 20.0)")
