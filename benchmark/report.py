@@ -1,0 +1,234 @@
+"""Paper-style tables and curves from the tensorboard logs of a sweep (or any folder of runs of these scripts).
+
+    python benchmark/report.py sweeps/cpu_smoke                     # -> sweeps/cpu_smoke/report/
+    python benchmark/report.py sweeps/atari_ppo --baseline PPO --exclude-above 1000
+
+Each run is identified from the arguments it logged (the `hyperparameters` text): the environment, the method
+(`--exp-name`, which benchmark/run.sh sets to the preset's method name), the noise (`--bsc` or
+`--reward-noise-std`) and the seed. Its final score is its last evaluation (`eval/episodic_return`, the
+continuous scripts) or else the mean of its last 10 training episodes (`charts/episodic_return`); every table
+says which. Writes, into `--out` (default `<sweep>/report`):
+
+  report.md      per noise level: env x method, mean +- standard error across seeds (n); wins of each symmetric
+                 method over its baseline ("16 / 22"); % improvement over `--baseline` per method (the mean
+                 over envs of (method - baseline) / |baseline|; `--exclude-above P` leaves out improvements
+                 above P %, as the paper does for PPO's failed runs; off by default)
+  scores.csv     one row per (env, noise, method): n, mean, se, which score
+  curves_<env>_<noise>.png       learning curves, mean +- s.e. across seeds
+  sign_change_<env>_<noise>.png  charts/adv_sign_change_rate, mean +- s.e. (the paper's Fig. 2)
+
+Runs that cannot be read (no event file, no logged arguments, no finished episode, a corrupt file) are listed
+in report.md with the reason, and skipped.
+"""
+import argparse
+import csv
+import glob
+import math
+import os
+import re
+import sys
+import warnings
+from collections import defaultdict
+
+import numpy as np
+
+# baseline -> symmetric counterpart, by the preset's method names
+PAIRS = [("PPO", "SPPO"), ("A2C", "SA2C"), ("DPPO", "DSPPO"), ("DA2C", "DSA2C")]
+GRID = 100  # points of the common step grid for the curves
+
+
+def find_runs(root):
+    """Folders holding tensorboard event files."""
+    return sorted({os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "events.out.tfevents.*"), recursive=True)})
+
+
+def read_run(path):
+    """-> dict(env, method, noise, seed, final, kind, curve, sign_change) or raises ValueError(reason)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(path, size_guidance={"scalars": 0, "tensors": 0})
+    try:
+        acc.Reload()
+    except Exception as e:  # a truncated or garbage event file
+        raise ValueError(f"unreadable event file ({type(e).__name__}: {e})") from None
+    tags = acc.Tags()
+    if "hyperparameters/text_summary" not in tags.get("tensors", []):
+        raise ValueError("no logged arguments (hyperparameters text): not a run of these scripts")
+    text = acc.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
+    params = dict(re.findall(r"^\|([^|]+)\|([^|]*)\|$", text, flags=re.M))
+    scalars = set(tags.get("scalars", []))
+
+    def series(tag):
+        events = acc.Scalars(tag) if tag in scalars else []
+        return np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64)
+
+    if "eval/episodic_return" in scalars:
+        steps, values = series("eval/episodic_return")
+        final, kind = float(values[-1]), "last evaluation"
+    else:
+        steps, values = series("charts/episodic_return")
+        if len(values) == 0:
+            raise ValueError("no finished training episode yet")
+        final, kind = float(values[-10:].mean()), "mean of the last 10 training episodes"
+        # the curve: the running mean of the last 10 episodes
+        values = np.array([values[max(0, i - 9):i + 1].mean() for i in range(len(values))])
+    noise = float(params.get("bsc", 0) or 0) or float(params.get("reward_noise_std", 0) or 0)
+    return {
+        "env": params.get("env_id", "?"), "method": params.get("exp_name", "?"), "noise": noise,
+        "seed": params.get("seed", "?"), "final": final, "kind": kind, "curve": (steps, values),
+        "sign_change": series("charts/adv_sign_change_rate"), "path": path,
+    }
+
+
+def mean_se(values):
+    values = np.asarray(values, dtype=np.float64)
+    se = values.std(ddof=1) / math.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return float(values.mean()), float(se)
+
+
+def fmt(mean, se, n):
+    return f"{mean:.1f} ± {se:.1f} ({n})" if not math.isnan(se) else f"{mean:.1f} ({n})"
+
+
+def on_grid(curves, grid):
+    """Each (steps, values) as a step function on the grid (the last value at or before each point; nan before)."""
+    out = np.full((len(curves), len(grid)), np.nan)
+    for i, (steps, values) in enumerate(curves):
+        if len(steps):
+            idx = np.searchsorted(steps, grid, side="right") - 1
+            out[i] = np.where(idx >= 0, values[np.clip(idx, 0, None)], np.nan)
+    return out
+
+
+def plot(groups, ylabel, title, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    top = max((c[0][-1] for runs in groups.values() for c in runs if len(c[0])), default=1)
+    grid = np.linspace(0, top, GRID)
+    for method, curves in sorted(groups.items()):
+        y = on_grid(curves, grid)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-nan columns before the first episode
+            n = np.sum(~np.isnan(y), axis=0)
+            mean = np.nanmean(y, axis=0)
+            se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
+        ax.plot(grid, mean, label=f"{method} ({len(curves)} seeds)")
+        ax.fill_between(grid, mean - se, mean + se, alpha=0.25)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("sweep", help="a sweep directory (or any folder holding runs)")
+    parser.add_argument("--out", help="output folder (default: <sweep>/report)")
+    parser.add_argument("--baseline", default=None, help="method the % improvements are computed against "
+                                                         "(default: PPO, A2C, DPPO or DA2C, the first present)")
+    parser.add_argument("--exclude-above", type=float, default=None,
+                        help="leave improvements above this many % out of the averages (the paper's outlier rule)")
+    parser.add_argument("--no-plots", action="store_true", help="tables only")
+    args = parser.parse_args(argv)
+    if not os.path.isdir(args.sweep):
+        parser.error(f"{args.sweep!r} is not a directory")
+    out = args.out or os.path.join(args.sweep, "report")
+    os.makedirs(out, exist_ok=True)
+
+    runs, unreadable = [], []
+    for path in find_runs(args.sweep):
+        if os.path.abspath(path).startswith(os.path.abspath(out)):
+            continue
+        try:
+            runs.append(read_run(path))
+        except ValueError as e:
+            unreadable.append((path, str(e)))
+    # a run folder with no event file at all (a job that died before logging) is a failure to report too
+    for job in sorted(glob.glob(os.path.join(args.sweep, "jobs", "*"))):
+        if os.path.isdir(job) and not any(os.path.abspath(r["path"]).startswith(os.path.abspath(job)) for r in runs) \
+                and not any(os.path.abspath(p).startswith(os.path.abspath(job)) for p, _ in unreadable):
+            unreadable.append((job, "no event file (the job did not start logging)"))
+
+    cells = defaultdict(list)  # (noise, env, method) -> runs
+    for r in runs:
+        cells[(r["noise"], r["env"], r["method"])].append(r)
+    lines = [f"# Report: {args.sweep}", "", f"{len(runs)} runs read, {len(unreadable)} could not be read.", ""]
+    rows = []
+    for noise in sorted({k[0] for k in cells}):
+        envs = sorted({k[1] for k in cells if k[0] == noise})
+        methods = sorted({k[2] for k in cells if k[0] == noise})
+        kinds = {r["kind"] for k, rs in cells.items() if k[0] == noise for r in rs}
+        lines += [f"## Noise {noise:g}", "", "Final score of each run as the last column says; mean ± standard error "
+                  "across seeds (number of seeds).", "", "| env | " + " | ".join(methods) + " | final score |",
+                  "|---|" + "---|" * (len(methods) + 1)]
+        means = {}
+        for env in envs:
+            row = [env]
+            for m in methods:
+                rs = cells.get((noise, env, m), [])
+                if not rs:
+                    row.append("–")
+                    continue
+                mean, se = mean_se([r["final"] for r in rs])
+                means[(env, m)] = mean
+                row.append(fmt(mean, se, len(rs)))
+                rows.append({"env": env, "noise": noise, "method": m, "n": len(rs), "mean": mean, "se": se,
+                             "score": rs[0]["kind"] if len({r["kind"] for r in rs}) == 1 else "mixed",
+                             "seeds": " ".join(sorted(str(r["seed"]) for r in rs))})
+            env_kinds = {r["kind"] for m in methods for r in cells.get((noise, env, m), [])}
+            lines.append("| " + " | ".join(row) + " | " + " / ".join(sorted(env_kinds)) + " |")
+        lines.append("")
+
+        pairs = [(b, s) for b, s in PAIRS if b in methods and s in methods]
+        for base, sym in pairs:
+            both = [e for e in envs if (e, base) in means and (e, sym) in means]
+            wins = sum(means[(e, sym)] > means[(e, base)] for e in both)
+            lines.append(f"- {sym} beats {base} on **{wins} / {len(both)}** environments")
+        baseline = args.baseline or next((b for b, _ in PAIRS if b in methods), None)
+        if baseline in methods:
+            lines += ["", f"% improvement over {baseline} (mean over environments of (method − {baseline}) / "
+                      f"|{baseline}|{'; improvements above %g %% left out' % args.exclude_above if args.exclude_above is not None else ''}):", "",
+                      "| method | improvement | environments used |", "|---|---|---|"]
+            for m in methods:
+                if m == baseline:
+                    continue
+                gains = [100.0 * (means[(e, m)] - means[(e, baseline)]) / abs(means[(e, baseline)])
+                         for e in envs if (e, m) in means and (e, baseline) in means and means[(e, baseline)] != 0]
+                if not gains:  # no environment in common with the baseline
+                    continue
+                kept = [g for g in gains if args.exclude_above is None or g <= args.exclude_above]
+                value = f"{np.mean(kept):+.2f} %" if kept else "n/a"
+                lines.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
+        lines.append("")
+
+        if not args.no_plots:
+            for env in envs:
+                curves = {m: [r["curve"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
+                label = "evaluation return" if "last evaluation" in kinds else "episodic return (last 10)"
+                safe = re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
+                plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"))
+                signs = {m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
+                plot(signs, "advantage sign change (%)", f"{env}, noise {noise:g}", os.path.join(out, f"sign_change_{safe}.png"))
+    if unreadable:
+        lines += ["## Runs that could not be read", ""] + [f"- `{p}`: {why}" for p, why in unreadable] + [""]
+
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("\n".join(lines))
+    with open(os.path.join(out, "scores.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["env", "noise", "method", "n", "mean", "se", "score", "seeds"])
+        writer.writeheader()
+        writer.writerows(rows)
+    print("\n".join(lines))
+    print(f"written to {out}/ (report.md, scores.csv{', PNGs' if not args.no_plots else ''})")
+    return 0 if runs else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""benchmark/report.py on synthetic tensorboard logs: known means, standard errors, wins and improvements come
+out exactly; an empty or corrupt run is reported, not fatal."""
+import csv
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from torch.utils.tensorboard import SummaryWriter
+
+from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import report  # noqa: E402
+
+
+def fake_run(root, env, method, seed, finals=None, evals=None, noise_flag="bsc", noise=0.0):
+    """A run folder as the scripts write it: the arguments table, episodes (or evaluations), sign changes."""
+    path = os.path.join(root, "jobs", f"{env}_{method}_{noise}_{seed}", f"{env}__{method}__{seed}")
+    w = SummaryWriter(path)
+    args = {"exp_name": method, "env_id": env, "seed": seed, noise_flag: noise, "alpha": 0.5}
+    w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in args.items()))
+    for i, r in enumerate(finals or []):
+        w.add_scalar("charts/episodic_return", r, 100 * (i + 1))
+    for i, r in enumerate(evals or []):
+        w.add_scalar("eval/episodic_return", r, 1000 * (i + 1))
+    for step in (100, 200, 300):
+        w.add_scalar("charts/adv_sign_change_rate", 5.0 + seed, step)
+    w.close()
+    return path
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    root = str(tmp_path / "sweep")
+    # Atari-like: final = mean of the last 10 episodes. 12 episodes: the first 2 must not count.
+    for seed, last10 in ((1, 10.0), (2, 20.0), (3, 30.0)):
+        fake_run(root, "Alien", "PPO", seed, finals=[1000.0, 1000.0] + [last10] * 10)
+        fake_run(root, "Alien", "SPPO", seed, finals=[0.0, 0.0] + [last10 + 30.0] * 10)
+    for seed, value in ((1, 100.0), (2, 300.0)):
+        fake_run(root, "Pong", "PPO", seed, finals=[value] * 10)
+        fake_run(root, "Pong", "SPPO", seed, finals=[value - 50.0] * 10)
+    fake_run(root, "Alien", "PPO", 1, finals=[5.0] * 10, noise=0.1)              # another noise level
+    fake_run(root, "Alien", "SPPO", 1, finals=[500.0] * 10, noise=0.1)           # +9900 %: an outlier
+    fake_run(root, "Pong", "PPO", 1, finals=[10.0] * 10, noise=0.1)
+    fake_run(root, "Pong", "SPPO", 1, finals=[11.0] * 10, noise=0.1)             # +10 %
+    # continuous-like: final = last evaluation, not the training episodes
+    fake_run(root, "Hopper-v4", "DPPO", 1, finals=[5.0] * 10, evals=[100.0, 2000.0], noise_flag="reward_noise_std")
+    fake_run(root, "Hopper-v4", "DSPPO", 1, finals=[5.0] * 10, evals=[100.0, 2500.0], noise_flag="reward_noise_std")
+    # broken ones
+    empty = os.path.join(root, "jobs", "empty_job")
+    os.makedirs(empty)
+    corrupt = os.path.join(root, "jobs", "corrupt_job", "run")
+    os.makedirs(corrupt)
+    with open(os.path.join(corrupt, "events.out.tfevents.123.host"), "wb") as f:
+        f.write(b"\x00garbage" * 10)
+    fake_run(root, "Alien", "SPPO", 9)                                            # no episode finished
+    return root
+
+
+def test_report_numbers_wins_improvements_and_broken_runs(sweep):
+    assert report.main([sweep, "--no-plots"]) == 0
+    with open(os.path.join(sweep, "report", "scores.csv")) as f:
+        rows = {(r["env"], r["noise"], r["method"]): r for r in csv.DictReader(f)}
+    alien = rows[("Alien", "0.0", "PPO")]
+    assert int(alien["n"]) == 3 and float(alien["mean"]) == pytest.approx(20.0)
+    assert float(alien["se"]) == pytest.approx(10.0 / np.sqrt(3))                # std(10, 20, 30) = 10
+    assert float(rows[("Alien", "0.0", "SPPO")]["mean"]) == pytest.approx(50.0)
+    assert float(rows[("Pong", "0.0", "PPO")]["se"]) == pytest.approx(100.0)       # std(100, 300) / sqrt(2)
+    hopper = rows[("Hopper-v4", "0.0", "DSPPO")]
+    assert float(hopper["mean"]) == 2500.0 and hopper["score"] == "last evaluation"
+    assert alien["score"] == "mean of the last 10 training episodes"
+
+    md = open(os.path.join(sweep, "report", "report.md")).read()
+    noise0 = md.split("## Noise 0.1")[0]
+    assert "SPPO beats PPO on **1 / 2** environments" in noise0                   # Alien yes, Pong no
+    assert "DSPPO beats DPPO on **1 / 1** environments" in noise0
+    # Alien +150 %, Pong (250 - 200) / 200 = -25 %: mean +62.5 %
+    assert "| SPPO | +62.50 % | 2 of 2 |" in noise0
+    noise1 = md.split("## Noise 0.1")[1]
+    assert "SPPO beats PPO on **2 / 2** environments" in noise1
+    assert "| SPPO | +4955.00 % | 2 of 2 |" in noise1                             # (9900 + 10) / 2
+    assert "20.0 ± 5.8 (3)" in noise0
+    # the broken runs are named with their reasons, and did not stop the report
+    assert "empty_job`: no event file" in md
+    assert "corrupt_job" in md
+    assert "no finished training episode yet" in md
+
+
+def test_outlier_exclusion_and_plots(sweep, tmp_path):
+    out = str(tmp_path / "out")
+    assert report.main([sweep, "--exclude-above", "1000", "--out", out]) == 0
+    md = open(os.path.join(out, "report.md")).read()
+    assert "| SPPO | +10.00 % | 1 of 2 |" in md.split("## Noise 0.1")[1]         # the +9900 % left out
+    pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
+    assert "curves_Alien_0.png" in pngs and "sign_change_Alien_0.png" in pngs and "curves_Hopper-v4_0.png" in pngs
+    assert all(os.path.getsize(os.path.join(out, f)) > 5000 for f in pngs)
+
+
+def test_report_command_line_on_a_missing_folder():
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "report.py"), "/nonexistent"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "is not a directory" in p.stderr
