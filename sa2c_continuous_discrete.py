@@ -204,6 +204,10 @@ def parse_args(argv=None):
             checkpoint["path"] = path
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
+    try:  # makes the environment once, to check that it exists and has a bounded Box action space
+        args.env_id = resolve_env_id(args.env_id)
+    except ValueError as e:
+        fail("--env-id", str(e))
     if checkpoint is not None:
         for f in fields(Args):
             new, old = getattr(args, f.name), checkpoint["args"][f.name]
@@ -242,10 +246,6 @@ def parse_args(argv=None):
         fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
     if args.stop_after_updates is not None and args.stop_after_updates < 1:
         fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
-    try:  # last: it makes the environment once, to check it exists and has a bounded Box action space
-        args.env_id = resolve_env_id(args.env_id)
-    except ValueError as e:
-        fail("--env-id", str(e))
     return args, checkpoint
 
 

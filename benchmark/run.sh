@@ -1,0 +1,180 @@
+#!/usr/bin/env bash
+# Sweep driver: scripts x envs x seeds x (alpha, beta) x noise, each job in its own run directory under one
+# sweep directory, with its own log. Locally (N jobs at once) or as a Slurm array.
+#
+#   benchmark/run.sh --preset cpu_smoke                            # a preset (benchmark/presets/*.sh)
+#   benchmark/run.sh --preset atari_ppo --dry-run                  # the job list only
+#   benchmark/run.sh --script sppo_atari --envs "Alien Pong" --seeds "1 2 3" \
+#                    --methods "PPO=1:0 SPPO=0.5:1" --noise "0 0.1" -- --total-timesteps 1000000
+#   benchmark/run.sh --preset atari_ppo --slurm --max-parallel 50 --partition cpu --time 24:00:00 --cpus 2
+#   benchmark/run.sh --summary sweeps/atari_ppo                    # done / failed / pending of a sweep
+#
+# Re-running the same sweep skips the jobs that completed and resumes (--resume) those that left a checkpoint.
+# Flags after `--` go to every job. Each local job runs with OMP_NUM_THREADS=1. The run ends with a summary
+# (done / failed / skipped, and the failed jobs' log tails) and exits non-zero if any job failed.
+# Then: python benchmark/report.py SWEEP_DIR
+set -euo pipefail
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+ROOT="$(dirname "$HERE")"
+PYTHON="${PYTHON:-python}"
+
+die() { echo "run.sh: error: $*" >&2; exit 2; }
+
+# ---- one job: line $2 of $1/jobs.tsv (name, script, flags...) -------------------------------------------
+run_job() {
+  local sweep="$1" index="$2" line name script
+  line="$(sed -n "${index}p" "$sweep/jobs.tsv")"
+  [ -n "$line" ] || die "no job $index in $sweep/jobs.tsv"
+  IFS=$'\t' read -r -a fields <<<"$line"
+  name="${fields[0]}"; script="${fields[1]}"
+  local flags=("${fields[@]:2}")
+  local dir="$sweep/jobs/$name" log="$sweep/logs/$name.log" status="$sweep/status/$name"
+  mkdir -p "$dir" "$sweep/logs" "$sweep/status"
+  if [ -f "$dir/DONE" ]; then echo skipped >"$status"; return 0; fi
+  local ckpt resume=()
+  ckpt="$(ls -t "$dir"/*/checkpoint.pt 2>/dev/null | head -n 1 || true)"
+  [ -n "$ckpt" ] && resume=(--resume "$ckpt")
+  echo running >"$status"
+  {
+    echo "# $(date -u +%FT%TZ) $(hostname) job $index: $script ${flags[*]} ${resume[*]}"
+  } >>"$log"
+  if OMP_NUM_THREADS="${OMP_NUM_THREADS_JOB:-1}" "$PYTHON" "$ROOT/$script.py" "${flags[@]}" --run-dir "$dir" \
+      "${resume[@]}" >>"$log" 2>&1; then
+    if tail -n 3 "$log" | grep -q "^stopped after"; then  # --stop-after-updates: resumable, not finished
+      echo "stopped (resumable)" >"$status"
+    else
+      touch "$dir/DONE"; echo "done${ckpt:+ (resumed)}" >"$status"
+    fi
+  else
+    echo "failed (exit $?)" >"$status"
+  fi
+  return 0
+}
+
+summary() {
+  local sweep="$1" total done=0 resumed=0 skipped=0 failed=0 pending=0 name
+  total=$(wc -l <"$sweep/jobs.tsv")
+  local failures=()
+  while IFS=$'\t' read -r name _; do
+    case "$(cat "$sweep/status/$name" 2>/dev/null || echo pending)" in
+      "done (resumed)") done=$((done + 1)); resumed=$((resumed + 1)) ;;
+      done*) done=$((done + 1)) ;;
+      skipped) skipped=$((skipped + 1)) ;;
+      failed*) failed=$((failed + 1)); failures+=("$name") ;;
+      *) pending=$((pending + 1)) ;;
+    esac
+  done <"$sweep/jobs.tsv"
+  echo "== $sweep: $total jobs: $done done ($resumed resumed), $skipped skipped (already complete), $failed failed, $pending pending or stopped"
+  for name in "${failures[@]}"; do
+    echo "-- failed: $name ($(cat "$sweep/status/$name")); last lines of $sweep/logs/$name.log:"
+    tail -n 8 "$sweep/logs/$name.log" | sed 's/^/   /'
+  done
+  [ "$failed" -eq 0 ] && [ "$pending" -eq 0 ]
+}
+
+# ---- internal entry points (used by the local pool and by Slurm array tasks) ---------------------------
+if [ "${1:-}" = "--run-job" ]; then run_job "$2" "$3"; exit 0; fi
+if [ "${1:-}" = "--summary" ]; then [ -f "${2:-}/jobs.tsv" ] || die "no sweep at ${2:-}"; summary "$2"; exit $?; fi
+
+# ---- the sweep's job list -------------------------------------------------------------------------------
+JOBS=()
+# job METHOD SCRIPT ENV SEED NOISE [flags...]: one run. The method name is the run's --exp-name, which
+# benchmark/report.py groups by; NOISE is BSC's p for Atari scripts, sigma for the continuous ones.
+job() {
+  local method="$1" script="$2" env="$3" seed="$4" noise="$5"; shift 5
+  local noise_flag=--bsc
+  [[ "$script" == *continuous* ]] && noise_flag=--reward-noise-std
+  local name="${method}__${env}__n${noise}__s${seed}"
+  local line="$name"$'\t'"$script"$'\t'--exp-name$'\t'"$method"$'\t'--env-id$'\t'"$env"$'\t'--seed$'\t'"$seed"
+  line+=$'\t'"$noise_flag"$'\t'"$noise"
+  local f
+  for f in "$@" "${PASS[@]}"; do line+=$'\t'"$f"; done
+  JOBS+=("$line")
+}
+
+PRESET="" SCRIPT="" ENVS="" SEEDS="1" METHODS="" NOISE="0" SWEEP="" WORKERS="$(nproc 2>/dev/null || echo 2)"
+DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --preset) PRESET="$2"; shift 2 ;;
+    --script) SCRIPT="${2%.py}"; shift 2 ;;
+    --envs) ENVS="$2"; shift 2 ;;
+    --seeds) SEEDS="$2"; shift 2 ;;
+    --methods) METHODS="$2"; shift 2 ;;
+    --noise) NOISE="$2"; shift 2 ;;
+    --sweep-dir) SWEEP="$2"; shift 2 ;;
+    --workers) WORKERS="$2"; shift 2 ;;
+    --dry-run) DRY=1; shift ;;
+    --slurm) SLURM=1; shift ;;
+    --max-parallel) MAXPAR="$2"; shift 2 ;;
+    --partition) PARTITION="$2"; shift 2 ;;
+    --time) TIME="$2"; shift 2 ;;
+    --cpus) CPUS="$2"; shift 2 ;;
+    --) shift; PASS=("$@"); break ;;
+    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) die "unknown option $1 (see --help)" ;;
+  esac
+done
+[[ "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer (got $WORKERS)"
+
+if [ -n "$PRESET" ]; then
+  [ -f "$HERE/presets/$PRESET.sh" ] || die "no preset $PRESET (have: $(ls "$HERE/presets" | sed 's/\.sh$//' | tr '\n' ' '))"
+  # shellcheck source=/dev/null
+  source "$HERE/presets/$PRESET.sh"
+  SWEEP="${SWEEP:-sweeps/$PRESET}"
+elif [ -n "$SCRIPT" ]; then
+  [ -f "$ROOT/$SCRIPT.py" ] || die "no script $SCRIPT.py"
+  [ -n "$ENVS" ] || die "--envs is required with --script"
+  METHODS="${METHODS:-a1_b0=1:0}"
+  for env in $ENVS; do for seed in $SEEDS; do for noise in $NOISE; do for m in $METHODS; do
+    [[ "$m" == *=*:* ]] || die "--methods takes NAME=ALPHA:BETA entries (got $m)"
+    ab="${m#*=}"
+    job "${m%%=*}" "$SCRIPT" "$env" "$seed" "$noise" --alpha "${ab%%:*}" --beta "${ab#*:}"
+  done; done; done; done
+  SWEEP="${SWEEP:-sweeps/$SCRIPT}"
+else
+  die "give --preset NAME or --script SCRIPT (see --help)"
+fi
+[ "${#JOBS[@]}" -gt 0 ] || die "the sweep has no jobs"
+
+if [ "$DRY" -eq 1 ]; then
+  for line in "${JOBS[@]}"; do
+    IFS=$'\t' read -r -a f <<<"$line"
+    echo "${f[0]}: python ${f[1]}.py ${f[*]:2}"
+  done
+  echo "${#JOBS[@]} jobs -> $SWEEP"
+  exit 0
+fi
+
+mkdir -p "$SWEEP/logs" "$SWEEP/status" "$SWEEP/jobs"
+SWEEP="$(cd "$SWEEP" && pwd)"
+printf '%s\n' "${JOBS[@]}" >"$SWEEP/jobs.tsv.new"
+if [ -f "$SWEEP/jobs.tsv" ] && ! cmp -s "$SWEEP/jobs.tsv" "$SWEEP/jobs.tsv.new"; then
+  echo "run.sh: note: the job list of $SWEEP changed; jobs with the same name keep their runs" >&2
+fi
+mv "$SWEEP/jobs.tsv.new" "$SWEEP/jobs.tsv"
+N=${#JOBS[@]}
+rm -f "$SWEEP"/status/*  # this invocation's statuses only
+
+if [ "$SLURM" -eq 1 ]; then
+  command -v sbatch >/dev/null || die "--slurm: sbatch not found"
+  array="1-$N"; [ "$MAXPAR" -gt 0 ] && array+="%$MAXPAR"
+  {
+    echo "#!/usr/bin/env bash"
+    echo "#SBATCH --job-name=symrl_$(basename "$SWEEP")"
+    echo "#SBATCH --array=$array"
+    echo "#SBATCH --cpus-per-task=$CPUS"
+    echo "#SBATCH --output=$SWEEP/logs/slurm_%A_%a.out"
+    [ -n "$PARTITION" ] && echo "#SBATCH --partition=$PARTITION"
+    [ -n "$TIME" ] && echo "#SBATCH --time=$TIME"
+    echo "export PYTHON=\"$(command -v "$PYTHON")\" OMP_NUM_THREADS_JOB=$CPUS"
+    echo "exec bash \"$HERE/run.sh\" --run-job \"$SWEEP\" \"\$SLURM_ARRAY_TASK_ID\""
+  } >"$SWEEP/sbatch.sh"
+  id="$(sbatch --parsable "$SWEEP/sbatch.sh")" || die "sbatch failed"
+  echo "submitted array job $id ($N tasks) from $SWEEP/sbatch.sh; progress: benchmark/run.sh --summary $SWEEP"
+  exit 0
+fi
+
+echo "$N jobs, $WORKERS at a time -> $SWEEP (logs in $SWEEP/logs)"
+seq 1 "$N" | xargs -P "$WORKERS" -I{} bash "$HERE/run.sh" --run-job "$SWEEP" {}
+summary "$SWEEP"

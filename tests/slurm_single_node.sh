@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Configure and start a single-node Slurm on this machine (munge auth, slurmctld + slurmd), for the sweep
+# driver's test. Idempotent. Exit 0: Slurm answers; exit 3 with a reason on stdout: it cannot be had here.
+set -u
+command -v slurmctld >/dev/null && command -v slurmd >/dev/null && command -v munged >/dev/null \
+  || { echo "Slurm is not installed (Debian: apt-get install slurm-wlm munge)"; exit 3; }
+[ "$(id -u)" -eq 0 ] || { echo "starting slurmctld/slurmd needs root"; exit 3; }
+if sinfo -h -o %T 2>/dev/null | grep -q idle; then exit 0; fi
+
+host="$(hostname -s)"
+mkdir -p /etc/slurm /var/spool/slurmctld /var/spool/slurmd /var/log/slurm /run/munge /var/lib/munge /var/log/munge
+if [ ! -s /etc/munge/munge.key ]; then
+  mkdir -p /etc/munge
+  dd if=/dev/urandom of=/etc/munge/munge.key bs=1024 count=1 status=none
+fi
+chown -R munge:munge /etc/munge /run/munge /var/lib/munge /var/log/munge 2>/dev/null
+chmod 400 /etc/munge/munge.key
+pgrep -x munged >/dev/null || runuser -u munge -- munged || { echo "munged did not start"; exit 3; }
+
+cat >/etc/slurm/slurm.conf <<CONF
+ClusterName=symrl-test
+SlurmctldHost=$host
+AuthType=auth/munge
+SlurmUser=root
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+JobAcctGatherType=jobacct_gather/none
+AccountingStorageType=accounting_storage/none
+SchedulerType=sched/backfill
+SelectType=select/cons_tres
+SelectTypeParameters=CR_CPU
+ReturnToService=2
+MpiDefault=none
+SlurmctldPidFile=/run/slurmctld.pid
+SlurmdPidFile=/run/slurmd.pid
+SlurmdSpoolDir=/var/spool/slurmd
+StateSaveLocation=/var/spool/slurmctld
+SlurmctldLogFile=/var/log/slurm/slurmctld.log
+SlurmdLogFile=/var/log/slurm/slurmd.log
+NodeName=$host CPUs=$(nproc) State=UNKNOWN
+PartitionName=debug Nodes=$host Default=YES MaxTime=INFINITE State=UP
+CONF
+pgrep -x slurmctld >/dev/null || slurmctld || { echo "slurmctld did not start: $(tail -n 3 /var/log/slurm/slurmctld.log)"; exit 3; }
+pgrep -x slurmd >/dev/null || slurmd || { echo "slurmd did not start: $(tail -n 3 /var/log/slurm/slurmd.log)"; exit 3; }
+for _ in $(seq 1 30); do
+  sinfo -h -o %T 2>/dev/null | grep -q idle && exit 0
+  scontrol update nodename="$host" state=resume >/dev/null 2>&1
+  sleep 1
+done
+echo "the node did not become idle: $(sinfo 2>&1 | tail -n 2) $(tail -n 3 /var/log/slurm/slurmd.log)"
+exit 3
