@@ -132,7 +132,7 @@ def main(argv=None):
     parser.add_argument("sweep", help="a sweep directory (or any folder holding runs)")
     parser.add_argument("--out", help="output folder (default: <sweep>/report)")
     parser.add_argument("--baseline", default=None, help="method the % improvements are computed against "
-                                                         "(default: PPO, A2C, DPPO or DA2C, the first present)")
+                                                         "(default: each of PPO, A2C, DPPO, DA2C present)")
     parser.add_argument("--exclude-above", type=float, default=None,
                         help="leave improvements above this many % out of the averages (the paper's outlier rule)")
     parser.add_argument("--no-plots", action="store_true", help="tables only")
@@ -191,21 +191,22 @@ def main(argv=None):
             both = [e for e in envs if (e, base) in means and (e, sym) in means]
             wins = sum(means[(e, sym)] > means[(e, base)] for e in both)
             lines.append(f"- {sym} beats {base} on **{wins} / {len(both)}** environments")
-        baseline = args.baseline or next((b for b, _ in PAIRS if b in methods), None)
-        if baseline in methods:
-            lines += ["", f"% improvement over {baseline} (mean over environments of (method − {baseline}) / "
-                      f"|{baseline}|{'; improvements above %g %% left out' % args.exclude_above if args.exclude_above is not None else ''}):", "",
-                      "| method | improvement | environments used |", "|---|---|---|"]
+        baselines = [args.baseline] if args.baseline else [b for b, _ in PAIRS if b in methods]
+        for baseline in (b for b in baselines if b in methods):
+            table = []
             for m in methods:
-                if m == baseline:
-                    continue
                 gains = [100.0 * (means[(e, m)] - means[(e, baseline)]) / abs(means[(e, baseline)])
                          for e in envs if (e, m) in means and (e, baseline) in means and means[(e, baseline)] != 0]
-                if not gains:  # no environment in common with the baseline
+                if m == baseline or not gains:  # no environment in common with the baseline
                     continue
                 kept = [g for g in gains if args.exclude_above is None or g <= args.exclude_above]
                 value = f"{np.mean(kept):+.2f} %" if kept else "n/a"
-                lines.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
+                table.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
+            if table:
+                rule = "; improvements above %g %% left out" % args.exclude_above if args.exclude_above is not None else ""
+                lines += ["", f"% improvement over {baseline} (mean over environments of (method − {baseline}) / "
+                          f"|{baseline}|{rule}):", "", "| method | improvement | environments used |", "|---|---|---|",
+                          *table]
         lines.append("")
 
         if not args.no_plots:

@@ -78,6 +78,7 @@ def test_report_numbers_wins_improvements_and_broken_runs(sweep):
     assert "DSPPO beats DPPO on **1 / 1** environments" in noise0
     # Alien +150 %, Pong (250 - 200) / 200 = -25 %: mean +62.5 %
     assert "| SPPO | +62.50 % | 2 of 2 |" in noise0
+    assert "% improvement over DPPO" in noise0 and "| DSPPO | +25.00 % | 1 of 1 |" in noise0   # 2500 vs 2000
     noise1 = md.split("## Noise 0.1")[1]
     assert "SPPO beats PPO on **2 / 2** environments" in noise1
     assert "| SPPO | +4955.00 % | 2 of 2 |" in noise1                             # (9900 + 10) / 2
