@@ -182,8 +182,10 @@ def test_sigterm_saves_a_checkpoint(script, tmp_path):
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, f"{script}.py"), "--env-id", "InvertedDoublePendulum",
                              *GEOMETRY[script], "--total-timesteps", "100000", "--run-dir", str(tmp_path),
                              "--checkpoint-every", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    for line in proc.stdout:
-        if line.startswith("update "):
+    updates = 0
+    for line in proc.stdout:  # the second progress line: update 1's state is complete by then
+        updates += line.startswith("update ")
+        if updates == 2:
             proc.send_signal(signal.SIGTERM)
             break
     _, err = proc.communicate(timeout=120)
