@@ -212,7 +212,8 @@ def main(argv=None):
         if not args.no_plots:
             for env in envs:
                 curves = {m: [r["curve"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
-                label = "evaluation return" if "last evaluation" in kinds else "episodic return (last 10)"
+                env_kinds = {r["kind"] for rs in (cells.get((noise, env, m), []) for m in methods) for r in rs}
+                label = "evaluation return" if env_kinds == {"last evaluation"} else "training return (mean of last 10)"
                 safe = re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
                 plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"))
                 signs = {m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
