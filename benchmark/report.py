@@ -164,11 +164,10 @@ def main(argv=None):
     for noise in sorted({k[0] for k in cells}):
         envs = sorted({k[1] for k in cells if k[0] == noise})
         methods = sorted({k[2] for k in cells if k[0] == noise})
-        kinds = {r["kind"] for k, rs in cells.items() if k[0] == noise for r in rs}
         lines += [f"## Noise {noise:g}", "", "Final score of each run as the last column says; mean ± standard error "
                   "across seeds (number of seeds).", "", "| env | " + " | ".join(methods) + " | final score |",
                   "|---|" + "---|" * (len(methods) + 1)]
-        means = {}
+        means, env_kinds = {}, {}
         for env in envs:
             row = [env]
             for m in methods:
@@ -182,8 +181,8 @@ def main(argv=None):
                 rows.append({"env": env, "noise": noise, "method": m, "n": len(rs), "mean": mean, "se": se,
                              "score": rs[0]["kind"] if len({r["kind"] for r in rs}) == 1 else "mixed",
                              "seeds": " ".join(sorted(str(r["seed"]) for r in rs))})
-            env_kinds = {r["kind"] for m in methods for r in cells.get((noise, env, m), [])}
-            lines.append("| " + " | ".join(row) + " | " + " / ".join(sorted(env_kinds)) + " |")
+            env_kinds[env] = {r["kind"] for m in methods for r in cells.get((noise, env, m), [])}
+            lines.append("| " + " | ".join(row) + " | " + " / ".join(sorted(env_kinds[env])) + " |")
         lines.append("")
 
         pairs = [(b, s) for b, s in PAIRS if b in methods and s in methods]
@@ -212,8 +211,7 @@ def main(argv=None):
         if not args.no_plots:
             for env in envs:
                 curves = {m: [r["curve"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
-                env_kinds = {r["kind"] for rs in (cells.get((noise, env, m), []) for m in methods) for r in rs}
-                label = "evaluation return" if env_kinds == {"last evaluation"} else "training return (mean of last 10)"
+                label = "evaluation return" if env_kinds[env] == {"last evaluation"} else "training return (mean of last 10)"
                 safe = re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
                 plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"))
                 signs = {m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
