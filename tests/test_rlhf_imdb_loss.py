@@ -7,7 +7,15 @@ import torch
 
 import sppo_rlhf_imdb as m
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def float64():
+    """Exact comparisons in double precision, for these tests only (not leaking into other test files)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def batch(seed=0, B=3, G=4, V=7, pad_last=True):

@@ -109,8 +109,7 @@ def test_resume_continues_exactly(tiny, two_updates):
     b = scalars(path)
     for tag in ("charts/reward", "losses/actor_loss", "losses/reverse_loss", "losses/value_loss", "eval/reward"):
         assert [s for s, _ in b[tag]] == [s for s, _ in a[tag]], tag  # no duplicated or missing steps
-        for (_, v1), (_, v2) in zip(a[tag], b[tag]):
-            assert v1 == pytest.approx(v2, rel=1e-5, abs=1e-7), tag
+        assert b[tag] == a[tag], tag  # bit for bit
     assert json.load(open(os.path.join(path, "summary.json")))["final"]["update"] == 2
 
 
@@ -250,7 +249,11 @@ def test_unloadable_inputs_fail_in_one_line(tiny, tmp_path):
     for extra, message in ((["--policy", str(empty)], "--policy: cannot load"),
                            (["--reward-model", str(empty)], "--reward-model: cannot load"),
                            (["--dataset", str(textless)], "has no `text` column"),
-                           (["--resume", str(garbage)], "--resume: cannot read checkpoint")):
+                           (["--resume", str(garbage)], "--resume: cannot read checkpoint"),
+                           # hub ids without the hub (the tests run with HF_HUB_OFFLINE=1)
+                           (["--policy", "gpt2"], "--policy: cannot load 'gpt2'"),
+                           (["--reward-model", "lvwerra/distilbert-imdb"], "--reward-model: cannot load 'lvwerra/distilbert-imdb'"),
+                           (["--dataset", "imdb"], "--dataset: cannot use 'imdb'")):
         p = run(*tiny["flags"], *extra, "--run-dir", str(tmp_path / "runs"), check=False)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])
@@ -260,3 +263,82 @@ def test_unloadable_inputs_fail_in_one_line(tiny, tmp_path):
 def test_resume_refuses_a_contradicting_flag(tiny, two_updates):
     p = run("--resume", two_updates[0], "--beta", "0", check=False)
     assert p.returncode == 2 and "--beta: is 0.0 but the checkpoint was trained with 0.4" in p.stderr
+
+
+LAUNCH = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+          "--mixed_precision", "no", "--dynamo_backend", "no"]
+
+
+def test_two_processes_take_the_one_process_step(tiny, tmp_path):
+    check = os.path.join(ROOT, "tests", "rlhf_ddp_check.py")
+    policy = tiny["flags"][1]
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+    one, two = str(tmp_path / "one.pt"), str(tmp_path / "two.pt")
+    subprocess.run([sys.executable, check, policy, one], check=True, env=env, timeout=300, capture_output=True)
+    p = subprocess.run([*LAUNCH, "--main_process_port", "29519", check, policy, two], env=env, timeout=300,
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    a, b = torch.load(one), torch.load(two)
+    moved = 0
+    for name, w in a["params"].items():
+        assert torch.allclose(w, b["params"][name], rtol=1e-5, atol=1e-7), name
+    # the step is not trivially zero: the weights moved away from the checkpoint's
+    from transformers import AutoModelForCausalLM
+    init = AutoModelForCausalLM.from_pretrained(policy).state_dict()
+    for name, w in a["params"].items():
+        if name.startswith("lm.") and name[3:] in init:
+            moved += int(not torch.equal(w, init[name[3:]]))
+    assert moved > 10
+    assert torch.allclose(a["sums"], b["sums"], rtol=1e-5)  # the same loss sums and token count
+    assert a["sums"][8] == 30  # 5+3+5+1+4+5+2+5 valid tokens
+    # a NaN on one process only: both refuse the step and stop, neither hangs
+    p = subprocess.run([*LAUNCH, "--main_process_port", "29521", check, policy, two, "--poison-rank", "1"], env=env,
+                       timeout=300, capture_output=True, text=True)
+    assert p.returncode != 0 and "rank 0: non-finite" in p.stdout and "rank 1: non-finite" in p.stdout, p.stdout + p.stderr[-2000:]
+
+
+def test_generation_and_the_training_forward_agree_on_every_token(tiny):
+    """The logits that sampled each token (left-padded prompts) = the training forward's: no off-by-one."""
+    from transformers import AutoModelForCausalLM, AutoTokenizer, GenerationConfig
+
+    policy_dir = tiny["flags"][1]
+    tok = AutoTokenizer.from_pretrained(policy_dir)
+    tok.padding_side = tok.truncation_side = "left"
+    tok.pad_token = tok.eos_token
+    policy = sppo_rlhf_imdb.PolicyWithValue(AutoModelForCausalLM.from_pretrained(policy_dir)).eval()
+    ids, attn = sppo_rlhf_imdb.encode_prompts(tok, ["a short one", "a somewhat longer prompt than that"], 12, "cpu")
+    assert (attn == 0).any()  # left padding is exercised
+    torch.manual_seed(0)
+    out = policy.lm.generate(input_ids=ids, attention_mask=attn, generation_config=GenerationConfig(
+        do_sample=True, top_k=0, max_new_tokens=6, min_new_tokens=6, pad_token_id=tok.pad_token_id,
+        eos_token_id=tok.eos_token_id), output_logits=True, return_dict_in_generate=True)
+    responses = out.sequences[:, 12:]
+    at_generation = torch.log_softmax(torch.stack(out.logits, 1).float(), -1).gather(-1, responses.unsqueeze(-1)).squeeze(-1)
+    with torch.no_grad():
+        logits, values = policy(out.sequences, torch.cat([attn, torch.ones_like(responses)], 1), 6)
+    assert torch.allclose(sppo_rlhf_imdb.token_logprobs(logits, responses)[0], at_generation, atol=1e-4)
+    assert values.shape == responses.shape
+
+
+def test_the_reference_is_the_initial_policy_and_stays_frozen(tiny, two_updates):
+    s = scalars(two_updates[0])
+    (step1, kl1), (step2, kl2) = s["charts/kl"]
+    assert kl1 == 0.0 and kl2 != 0.0  # the first rollout's policy is the reference; after a step it is not
+    parent = os.path.join(tiny["root"], "lora-kl")
+    run(*tiny["flags"], "--num-updates", "2", "--lora-r", "4", "--run-dir", parent)
+    (_, kl1), (_, kl2) = scalars(only_run(parent))["charts/kl"]
+    assert kl1 == 0.0 and kl2 != 0.0  # the adapter starts as the identity; switched off it is the reference
+
+
+def test_more_bad_inputs(tiny, two_updates):
+    for extra, message in ((["--seed", "-1"], "--seed: must be in [0, 2**31)"),
+                           (["--eval-prompts", "9"], "--eval-prompts: 9 is more than the validation split's --val-size 8"),
+                           (["--prompt-len", "250"], "is more than the policy's 256 positions")):
+        p = run(*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad2"), check=False)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])
+    assert not os.path.exists(os.path.join(tiny["root"], "bad2"))
+    # a one-process checkpoint resumed by two processes: one line, from one process
+    p = run("--resume", two_updates[0], launcher=[*LAUNCH, "--main_process_port", "29523"], check=False)
+    assert "--resume: the checkpoint was written by 1 process(es), this run has 2" in p.stderr
+    assert p.stderr.count("sppo_rlhf_imdb.py: error:") == 1
