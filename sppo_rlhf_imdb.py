@@ -815,19 +815,28 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         """Trainable weights (all, or the LoRA adapter) + value head, optimiser, every process's RNGs."""
         rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None}
-        rngs = [None] * world
+        rngs = [rng] * world
         if world > 1:
             torch.distributed.all_gather_object(rngs, rng)
-        else:
-            rngs = [rng]
         if is_main:
             state = {"script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args), "update": update, "rng": rngs,
-                     "processes": world,
-                     "history": history, "optimizer": optimizer.state_dict(),
+                     "processes": world, "history": history, "optimizer": optimizer.state_dict(),
                      "model": {k: v for k, v in policy.state_dict().items() if k in trainable}}
             torch.save(state, ckpt_path + ".tmp")
             os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
         accelerator.wait_for_everyone()
+
+    @torch.no_grad()
+    def sample(prompts):
+        """Continuations of `prompts` with their mask, log pi_ref and reward: what rollout and evaluation share."""
+        ids, attn = encode_prompts(tokenizer, prompts, args.prompt_len, device)
+        responses = generate(policy.lm, tokenizer, ids, attn, args)
+        mask = response_mask(responses, tokenizer.eos_token_id)
+        texts_ = decode(tokenizer, ids, attn, responses, mask)
+        full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
+        return {"input_ids": full_ids, "attention_mask": full_mask, "responses": responses, "mask": mask,
+                "ref_logprobs": reference_logprobs(policy, reference_lm, full_ids, full_mask, responses, args.gen_len),
+                "scores": score(reward_model, rm_tokenizer, label, texts_, device)}, texts_
 
     # --- evaluation: fixed validation prompts and reviews, sampled with a fixed seed (same noise every time) ---
     val = splits["val"]
@@ -837,19 +846,14 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     @torch.no_grad()
     def evaluate(update):
         sums = torch.zeros(6, dtype=torch.float64)  # reward, prompts, ref NLL, generated tokens, review NLL, review tokens
-        sample = None
+        example = None
         with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []), accelerator.autocast():
             torch.manual_seed(int(np.random.SeedSequence([args.seed, rank, 2024]).generate_state(1)[0]))
             for i in range(0, len(eval_prompts), args.eval_batch_size):
-                ids, attn = encode_prompts(tokenizer, eval_prompts[i:i + args.eval_batch_size], args.prompt_len, device)
-                responses = generate(policy.lm, tokenizer, ids, attn, args)
-                mask = response_mask(responses, tokenizer.eos_token_id)
-                texts_ = decode(tokenizer, ids, attn, responses, mask)
-                sample = sample or texts_[0]
-                full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
-                ref = reference_logprobs(policy, reference_lm, full_ids, full_mask, responses, args.gen_len)
-                sums[:4] += torch.tensor([score(reward_model, rm_tokenizer, label, texts_, device).sum().item(), len(texts_),
-                                          -(ref * mask).sum().item(), mask.sum().item()], dtype=torch.float64)
+                s, texts_ = sample(eval_prompts[i:i + args.eval_batch_size])
+                example = example or texts_[0]
+                sums[:4] += torch.tensor([s["scores"].sum().item(), len(texts_), -(s["ref_logprobs"] * s["mask"]).sum().item(),
+                                          s["mask"].sum().item()], dtype=torch.float64)
             tokenizer.padding_side, tokenizer.truncation_side = "right", "right"  # a review's first --ppl-len tokens
             for i in range(0, len(ppl_reviews), args.eval_batch_size):
                 enc = tokenizer(ppl_reviews[i:i + args.eval_batch_size], truncation=True, max_length=args.ppl_len,
@@ -865,7 +869,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         if is_main:
             for k in ("reward", "gen_perplexity_ref", "review_perplexity"):
                 writer.add_scalar(f"eval/{k}", result[k], update)
-            writer.add_text("eval/sample", sample or "", update)
+            writer.add_text("eval/sample", example or "", update)
             writer.flush()
             print(f"eval update {update}: reward {result['reward']:.4f}  perplexity of generations under the reference "
                   f"{result['gen_perplexity_ref']:.2f}  of validation reviews {result['review_perplexity']:.2f}", flush=True)
@@ -884,24 +888,15 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             # --- rollout: this update's prompts are a seeded draw (the same on every process and after a resume) ---
             chosen = np.random.default_rng([args.seed, update]).choice(train_prompts, args.trajectories_per_update, replace=False)
             prompts = [make_prompt(texts[i], args.prompt_fraction) for i in chosen[rank::world]]
-            buf = {k: [] for k in ("input_ids", "attention_mask", "responses", "mask", "logprobs", "ref_logprobs", "values", "scores")}
+            chunks = []
             for i in range(0, local_batch, args.eval_batch_size):
-                ids, attn = encode_prompts(tokenizer, prompts[i:i + args.eval_batch_size], args.prompt_len, device)
-                with accelerator.autocast():
-                    responses = generate(policy.lm, tokenizer, ids, attn, args)
-                    mask = response_mask(responses, tokenizer.eos_token_id)
-                    full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
-                    with torch.no_grad():
-                        logits, values = policy(full_ids, full_mask, args.gen_len)
-                        buf["logprobs"].append(token_logprobs(logits, responses)[0])
-                        buf["values"].append(values)
-                        del logits
-                        buf["ref_logprobs"].append(reference_logprobs(policy, reference_lm, full_ids, full_mask, responses, args.gen_len))
-                        buf["scores"].append(score(reward_model, rm_tokenizer, label, decode(tokenizer, ids, attn, responses, mask), device))
-                for k, v in (("input_ids", full_ids), ("attention_mask", full_mask), ("responses", responses), ("mask", mask)):
-                    buf[k].append(v)
-            b = {k: torch.cat(v) for k, v in buf.items()}
-            b["values"] = b["values"] * b["mask"]
+                with torch.no_grad(), accelerator.autocast():
+                    c, _ = sample(prompts[i:i + args.eval_batch_size])
+                    logits, values = policy(c["input_ids"], c["attention_mask"], args.gen_len)
+                    c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
+                    del logits
+                chunks.append(c)
+            b = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
             rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
             b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
             rollout_time = time.time() - t0
@@ -944,10 +939,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                       f"({scalars['charts/update_tokens_per_s']:.0f} tok/s)", flush=True)
             if (args.eval_every and update % args.eval_every == 0) or update == args.num_updates:
                 history.append(evaluate(update))
-            if update == args.num_updates or (args.checkpoint_every and update % args.checkpoint_every == 0):
+            stop = bool(args.stop_after_updates) and update - start_update + 1 >= args.stop_after_updates and update < args.num_updates
+            if update == args.num_updates or stop or (args.checkpoint_every and update % args.checkpoint_every == 0):
                 save(update)
-            if args.stop_after_updates and update - start_update + 1 >= args.stop_after_updates and update < args.num_updates:
-                save(update)
+            if stop:
                 if is_main:
                     print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
                 break
