@@ -370,10 +370,10 @@ def offline_reward_model(cache_dir: str, texts, labels, splits, args: Args) -> s
         tokenizer = AutoTokenizer.from_pretrained(base)
         model = AutoModelForSequenceClassification.from_pretrained(
             base, num_labels=2, id2label={0: "NEGATIVE", 1: "POSITIVE"}, label2id={"NEGATIVE": 0, "POSITIVE": 1})
-        optimizer = torch.optim.AdamW(model.parameters(), lr=recipe["lr"], weight_decay=0.01)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=recipe["lr"], weight_decay=recipe["weight_decay"])
         bs, train = recipe["batch"], np.random.default_rng(recipe["seed"]).permutation(splits["rm_train"])
         steps = math.ceil(len(train) / bs)
-        warmup = max(1, int(0.06 * steps))  # linear warm-up then linear decay: the usual BERT fine-tuning schedule
+        warmup = max(1, int(recipe["warmup"] * steps))  # linear warm-up, then linear decay: BERT fine-tuning's usual schedule
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min(1.0, (s + 1) / warmup) * (steps - s) / steps)
         model.train()
         for step in range(steps):
@@ -382,7 +382,7 @@ def offline_reward_model(cache_dir: str, texts, labels, splits, args: Args) -> s
             loss = F.cross_entropy(model(**x).logits, torch.tensor([labels[i] for i in idx]))
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            nn.utils.clip_grad_norm_(model.parameters(), recipe["grad_clip"])
             optimizer.step()
             schedule.step()
             if step % 50 == 0 or step == steps - 1:

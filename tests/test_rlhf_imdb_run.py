@@ -181,8 +181,9 @@ def test_sigterm_keeps_the_last_checkpoint_and_resumes(tiny):
 
 
 def test_prepare_only_and_the_offline_reward_model_builder(tiny, tmp_path):
-    p = run(*tiny["flags"], "--prepare-only")
-    assert "reward model" in p.stdout and not glob.glob(os.path.join(ROOT, "runs", "imdb__*__*", "nothing"))
+    p = run(*tiny["flags"], "--prepare-only", "--run-dir", str(tmp_path / "runs"))
+    assert "reward model" in p.stdout and "no accuracy on record" in p.stdout
+    assert not (tmp_path / "runs").exists()  # nothing trained, no run directory
     texts, labels = sppo_rlhf_imdb.load_reviews(os.path.join(tiny["root"], "reviews.csv"))
     args = sppo_rlhf_imdb.Args(rm_train_size=16, rm_eval_size=16, val_size=8, trajectories_per_update=8, rm_max_len=32,
                                dataset=os.path.join(tiny["root"], "reviews.csv"))
