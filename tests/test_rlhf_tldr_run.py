@@ -1,0 +1,315 @@
+"""sppo_rlhf_tldr.py end to end with tiny random models (a GPT-2 with the real GPT-2 tokenizer, a BERT encoder)
+on 40 real BBC News articles: supervised warm start -> pairwise reward model -> two PPO updates -> evaluation
+JSON, with a local OpenAI-compatible judge; resume == uninterrupted, determinism, micro-batching == one batch,
+a 2-process `accelerate launch`, the NaN guard, SIGTERM, label noise, and bad inputs."""
+import glob
+import http.server
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import rlhf_fixtures
+import sppo_rlhf_tldr
+from conftest import ROOT
+
+SCRIPT = os.path.join(ROOT, "sppo_rlhf_tldr.py")
+GEOMETRY = ["--val-size", "8", "--test-size", "8", "--trajectories-per-update", "8", "--minibatch-size", "4",
+            "--micro-batch-size", "2", "--update-epochs", "2", "--prompt-len", "32", "--gen-len", "8", "--eval-prompts", "4",
+            "--test-prompts", "4", "--eval-batch-size", "4", "--sft-steps", "3", "--sft-batch-size", "4", "--rm-max-len", "48",
+            "--learning-rate", "1e-3"]
+TAGS = {
+    "charts/reward", "charts/kl", "charts/adv_sign_change_rate", "charts/learning_rate", "charts/generated_tokens_per_s",
+    "charts/update_tokens_per_s", "charts/response_length", "losses/policy_loss", "losses/reverse_loss",
+    "losses/actor_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+    "losses/value_clipfrac", "losses/explained_variance",
+    *(f"{split}/{k}" for split in ("eval", "test") for k in ("rm_score", "rm_win_rate", "rouge_l", "ref_perplexity",
+                                                             "gen_perplexity_ref", "response_length")),
+    "test/judge_win_rate", "test/judge_pairs", "test/judge_failures",
+}
+COMPARED = ("charts/reward", "losses/actor_loss", "losses/reverse_loss", "losses/value_loss", "eval/rm_score", "test/rouge_l")
+
+
+class Judge(http.server.BaseHTTPRequestHandler):
+    """A local OpenAI-compatible judge that prefers the shorter summary (a fixed, checkable rule)."""
+    seen = []
+
+    def do_POST(self):
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        text = body["messages"][0]["content"]
+        a = text.split("Summary A:\n", 1)[1].split("\n\nSummary B:", 1)[0]
+        b = text.split("Summary B:\n", 1)[1].split("\n\nFIRST", 1)[0]
+        type(self).seen.append((a, b))
+        choice = "A" if len(a) < len(b) else "B" if len(b) < len(a) else "tie"
+        out = json.dumps({"choices": [{"message": {"content": f"Comparison: shorter.\nPreferred: {choice}"}}]}).encode()
+        self.send_response(200)
+        self.send_header("Content-Length", str(len(out)))
+        self.end_headers()
+        self.wfile.write(out)
+
+    def log_message(self, *a):
+        pass
+
+
+@pytest.fixture(scope="module")
+def judge():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Judge)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{server.server_address[1]}/v1"
+    server.shutdown()
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tldr")
+    policy, rm_base, data = rlhf_fixtures.build_tldr(str(root))
+    return {"root": str(root), "cache": str(root / "cache"),
+            "flags": ["--policy", policy, "--rm-base", rm_base, "--dataset", data, "--cache-dir", str(root / "cache"), *GEOMETRY]}
+
+
+def run(*argv, check=True, launcher=None, timeout=300):
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false")
+    env.pop("OPENAI_API_KEY", None)
+    cmd = [*(launcher or [sys.executable]), SCRIPT, *argv]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
+    return p
+
+
+def scalars(run_dir):
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def only_run(parent):
+    (path,) = glob.glob(os.path.join(parent, "*"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def two_updates(tiny, judge):
+    parent = os.path.join(tiny["root"], "a")
+    Judge.seen.clear()
+    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--save-model", "--judge-url", judge)
+    return only_run(parent), p, list(Judge.seen)
+
+
+def test_sft_then_reward_model_then_two_updates_then_the_evaluation_json(tiny, two_updates):
+    path, p, seen = two_updates
+    # the supervised warm start and the reward model were built into the cache, with their held-out numbers
+    (sft,) = glob.glob(os.path.join(tiny["cache"], "policies", "sft-*", "sft.json"))
+    sft = json.load(open(sft))
+    assert sft["steps"] == 3 and sft["val_pairs"] == 8 and sft["val_summary_perplexity"] > 1
+    (rm,) = glob.glob(os.path.join(tiny["cache"], "reward_models", "minilm-headlines-*", "reward_model.json"))
+    rm = json.load(open(rm))
+    assert rm["train_pairs"] == 24 and rm["held_out_pairs"] == 8 and rm["flipped_pairs"] == 0
+    assert 0 <= rm["pairwise_accuracy"] <= 1
+    assert "SFT warm start: validation summary perplexity" in p.stdout and "held-out pairwise accuracy" in p.stdout
+    # every tag, at the right steps
+    s = scalars(path)
+    assert TAGS <= set(s), TAGS - set(s)
+    assert [step for step, _ in s["charts/reward"]] == [1, 2]
+    assert [step for step, _ in s["eval/rm_score"]] == [0, 2] and [step for step, _ in s["test/rouge_l"]] == [0, 2]
+    # the evaluation JSON: before and after, on validation and test, with the judge's win rate
+    summary = json.load(open(os.path.join(path, "summary.json")))
+    assert summary["initial"]["update"] == 0 and summary["final"]["update"] == 2 and len(summary["evaluations"]) == 2
+    for key in ("test_initial", "test_final"):
+        r = summary[key]
+        assert 0 <= r["rouge_l"] <= 1 and 0 <= r["rm_win_rate"] <= 1 and r["ref_perplexity"] > 1 and r["gen_perplexity_ref"] >= 1
+        assert r["judge_pairs"] == 4 and r["judge_failures"] == 0 and 0 <= r["judge_win_rate"] <= 1
+        assert 0 < r["response_length"] <= 8
+    assert summary["sft"]["steps"] == 3 and summary["reward_model"]["train_pairs"] == 24
+    assert "test (4 documents): RM score" in p.stdout and "judge win rate" in p.stdout
+    # the judge saw 1 preflight pair + 4 test pairs before and 4 after; the reference was in A and in B
+    assert len(seen) == 9
+    assert os.path.isfile(os.path.join(path, "model", "value_head.pt")) and os.path.isfile(os.path.join(path, "model", "adapter_config.json"))
+
+
+def test_the_judge_win_rate_is_recomputed_from_the_judges_choices(tiny, two_updates):
+    """The shorter summary wins (the fake judge's rule): recompute the win rate from the texts it was shown."""
+    _, _, seen = two_updates
+    summary = json.load(open(os.path.join(two_updates[0], "summary.json")))
+    documents, summaries, _ = sppo_rlhf_tldr.load_documents(tiny["flags"][5])
+    refs = set(summaries)
+    for pairs, key in ((seen[1:5], "test_initial"), (seen[5:9], "test_final")):
+        wins = []
+        for a, b in pairs:
+            policy_is_a = b in refs and a not in refs if (a in refs) != (b in refs) else None
+            if policy_is_a is None:  # both look like references (a generated headline equal to one): skip the check
+                return
+            policy, ref = (a, b) if policy_is_a else (b, a)
+            wins.append(1.0 if len(policy) < len(ref) else 0.0 if len(ref) < len(policy) else 0.5)
+        assert summary[key]["judge_win_rate"] == pytest.approx(sum(wins) / len(wins)), key
+
+
+def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny):
+    runs = {}
+    for name, extra in (("a", ["--micro-batch-size", "2"]), ("b", ["--micro-batch-size", "2"]), ("whole", ["--micro-batch-size", "0"])):
+        parent = os.path.join(tiny["root"], f"nodrop-{name}")
+        run(*tiny["flags"], "--num-updates", "2", "--lora-dropout", "0", *extra, "--run-dir", parent)
+        runs[name] = scalars(only_run(parent))
+    for tag in COMPARED:
+        assert runs["a"][tag] == runs["b"][tag], tag
+        for (s1, v1), (s2, v2) in zip(runs["a"][tag], runs["whole"][tag]):
+            assert s1 == s2 and v1 == pytest.approx(v2, rel=1e-4, abs=1e-6), tag
+
+
+def test_resume_continues_exactly(tiny, two_updates, judge):
+    a = scalars(two_updates[0])
+    parent = os.path.join(tiny["root"], "resumed")
+    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--stop-after-updates", "1", "--save-model",
+            "--judge-url", judge)
+    assert "stopped after 1 updates" in p.stdout
+    path = only_run(parent)
+    assert not os.path.exists(os.path.join(path, "summary.json"))
+    p = run("--resume", path)
+    assert "resuming" in p.stdout
+    b = scalars(path)
+    for tag in (*COMPARED, "test/judge_win_rate"):
+        assert [s for s, _ in b[tag]] == [s for s, _ in a[tag]], tag  # no duplicated or missing steps
+        assert b[tag] == a[tag], tag  # bit for bit (LoRA dropout included: the RNGs are in the checkpoint)
+    assert json.load(open(os.path.join(path, "summary.json")))["test_final"]["update"] == 2
+
+
+def test_lora_trains_only_the_adapter_and_the_reference_is_the_sft_policy(tiny, two_updates):
+    path = two_updates[0]
+    keys = set(torch.load(os.path.join(path, "checkpoint.pt"), weights_only=False)["model"])
+    assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
+    (_, kl1), (_, kl2) = scalars(path)["charts/kl"]
+    assert kl1 == 0.0 and kl2 != 0.0  # the adapter starts as the identity; switched off it is the reference
+
+
+def test_reward_model_label_noise_flips_the_stated_fraction(tiny, tmp_path):
+    p = run(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
+    (info,) = glob.glob(str(tmp_path / "reward_models" / "*" / "reward_model.json"))
+    info = json.load(open(info))
+    assert info["flipped_pairs"] == 6 and info["train_pairs"] == 24 and info["label_noise"] == 0.25
+    assert "6/24 training preferences flipped" in p.stdout
+    # another noise level is another cached model; the same one is found again
+    run(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
+    assert len(glob.glob(str(tmp_path / "reward_models" / "*"))) == 1
+
+
+def test_two_process_accelerate_launch(tiny):
+    parent = os.path.join(tiny["root"], "ddp")
+    launcher = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+                "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29527"]
+    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, launcher=launcher, timeout=400)
+    path = only_run(parent)  # one run directory for both processes
+    summary = json.load(open(os.path.join(path, "summary.json")))
+    assert summary["processes"] == 2 and summary["test_final"]["update"] == 2
+    assert "2 process(es)" in p.stdout and p.stdout.count("update 2/2") == 1  # only the main process prints
+    assert [step for step, _ in scalars(path)["losses/actor_loss"]] == [1, 2]
+
+
+def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
+    parent = os.path.join(tiny["root"], "nan")
+    args, ckpt = sppo_rlhf_tldr.parse_args([*tiny["flags"], "--num-updates", "2", "--run-dir", parent])
+    real = sppo_rlhf_tldr.sppo_token_loss
+
+    def poisoned(*a, **kw):
+        loss, stats = real(*a, **kw)
+        return loss * float("nan"), stats
+
+    monkeypatch.setattr(sppo_rlhf_tldr, "sppo_token_loss", poisoned)
+    with pytest.raises(SystemExit) as e:
+        sppo_rlhf_tldr.main(args, ckpt)
+    assert e.value.code == 3
+    assert "non-finite loss or gradient at update 1, epoch 1" in capsys.readouterr().err
+    assert torch.load(os.path.join(only_run(parent), "checkpoint.pt"), weights_only=False)["update"] == 0
+
+
+def test_sigterm_keeps_the_last_checkpoint_and_resumes(tiny):
+    parent = os.path.join(tiny["root"], "term")
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+    proc = subprocess.Popen([sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    seen = 0
+    for line in proc.stdout:
+        seen += line.startswith("update ")
+        if seen == 2:  # the checkpoint of update 1 is on disk before update 2 prints
+            break
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "resume from the last checkpoint" in err
+    path = only_run(parent)
+    done = torch.load(os.path.join(path, "checkpoint.pt"), weights_only=False)["update"]
+    assert done >= 1
+    p = run("--resume", path, "--stop-after-updates", "1")
+    assert f"resuming {path} at update {done + 1}" in p.stdout
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+BAD = [
+    (["--policy", "./no/such/model"], "--policy: no such file or folder"),
+    (["--dataset", "./missing.csv"], "--dataset: no such file or folder"),
+    (["--rm-base", "/no/such/encoder"], "--rm-base: no such file or folder"),
+    (["--reward-model", "/tmp", "--rm-label-noise", "0.1"], "applies to the offline reward model only, not to --reward-model"),
+    (["--rm-label-noise", "0.6"], "--rm-label-noise: must be in [0, 0.5]"),
+    (["--beta", "-0.1"], "--beta: must be >= 0"),
+    (["--alpha", "0"], "--alpha: must be > 0"),
+    (["--z", "1"], "--z: must be < 0"),
+    (["--gen-len", "0"], "--gen-len: must be >= 1"),
+    (["--lora-dropout", "1"], "--lora-dropout: must be in [0, 1)"),
+    (["--minibatch-size", "3"], "--minibatch-size: 3 does not divide --trajectories-per-update 8"),
+    (["--test-prompts", "9"], "--test-prompts: 9 is more than --test-size 8"),
+    (["--val-size", "1", "--eval-prompts", "1"], "--val-size: must be >= 2"),
+    (["--judge-url", "ftp://x"], "--judge-url: must be an http:// or https:// address"),
+    (["--sft-steps", "-1"], "--sft-steps: must be >= 0"),
+    (["--num-updates", "x"], "--num-updates"),
+    (["--resume", "/no/such/run"], "--resume: no checkpoint"),
+]
+
+
+@pytest.mark.parametrize("extra,message", BAD, ids=[b[1].split(":")[0] + str(i) for i, b in enumerate(BAD)])
+def test_bad_inputs_fail_in_one_line(tiny, extra, message):
+    p = run(*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad"), check=False)
+    assert p.returncode == 2, p.stderr[-2000:]
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sppo_rlhf_tldr.py: error: ") and message in lines[0], p.stderr
+    assert not os.path.exists(os.path.join(tiny["root"], "bad"))
+
+
+def test_inputs_found_wrong_on_loading_fail_in_one_line_before_any_training(tiny, tmp_path, two_updates):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    columnless = tmp_path / "columnless.csv"
+    columnless.write_text("body,title\nsome text,a title\n")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_text("not a checkpoint")
+    two_scores = os.path.join(tiny["root"], "tiny-rm")  # the IMDB fixtures' 2-class classifier
+    for extra, message in ((["--policy", str(empty)], "--policy: cannot build the SFT policy from"),
+                           (["--policy", str(empty), "--sft-steps", "0"], "--policy: cannot load"),
+                           (["--reward-model", str(empty)], "--reward-model: cannot load"),
+                           (["--reward-model", two_scores], "has 2 outputs; a reward model has one score"),
+                           (["--dataset", str(columnless)], "needs a document column"),
+                           (["--resume", str(garbage)], "--resume: cannot read checkpoint"),
+                           (["--judge-url", f"http://127.0.0.1:{free_port()}/v1"], "--judge-url: the judge does not answer: cannot reach"),
+                           (["--prompt-len", "250"], "is more than the policy's 256 positions"),
+                           (["--prompt-len", "5", "--sft-steps", "0"], "leaves no room for the document"),
+                           # hub ids without the hub (the tests run with HF_HUB_OFFLINE=1)
+                           (["--dataset", "CarperAI/openai_summarize_tldr"], "--dataset: cannot use 'CarperAI/openai_summarize_tldr'")):
+        flags = tiny["flags"]
+        if "--reward-model" in extra:  # --rm-base is refused with a reward model from elsewhere
+            i = flags.index("--rm-base")
+            flags = flags[:i] + flags[i + 2:]
+        p = run(*flags, *extra, "--run-dir", str(tmp_path / "runs"), check=False)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])
+    assert not (tmp_path / "runs").exists()
+    p = run("--resume", two_updates[0], "--beta", "0", check=False)
+    assert p.returncode == 2 and "--beta: is 0.0 but the checkpoint was trained with 0.2" in p.stderr
