@@ -170,12 +170,57 @@ def test_a_malformed_judge_reply_is_a_clear_error(judge_server, reply, status, m
         m.judge_pair(judge_server, "j", None, "d", "a", "b", 5)
 
 
+def test_a_reply_that_is_not_http_is_a_clear_error():
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+
+        def answer():
+            conn, _ = server.accept()
+            conn.recv(65536)
+            conn.sendall(b"garbage\r\n\r\n")
+            conn.close()
+
+        threading.Thread(target=answer, daemon=True).start()
+        with pytest.raises(m.JudgeError, match="BadStatusLine"):
+            m.judge_pair(f"http://127.0.0.1:{server.getsockname()[1]}/v1", "j", None, "d", "a", "b", 5)
+
+
+def test_server_errors_are_retried_and_client_errors_are_not(judge_server, monkeypatch):
+    monkeypatch.setattr(m.time, "sleep", lambda s: None)
+    FakeJudge.reply, FakeJudge.status = "Preferred: A", 503
+    with pytest.raises(m.JudgeError, match="answered HTTP 503"):
+        m.judge_pair(judge_server, "j", None, "d", "a", "b", 5, retries=2)
+    assert len(FakeJudge.requests) == 3  # the first try and two retries
+    FakeJudge.status = 400
+    with pytest.raises(m.JudgeError, match="answered HTTP 400"):
+        m.judge_pair(judge_server, "j", None, "d", "a", "b", 5, retries=2)
+    assert len(FakeJudge.requests) == 4  # no retry
+
+
 def test_an_unreachable_judge_is_a_clear_error():
     with socket.socket() as s:  # a port with nobody listening
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     with pytest.raises(m.JudgeError, match="cannot reach"):
-        m.judge_pair(f"http://127.0.0.1:{port}/v1", "j", None, "d", "a", "b", 5)
+        m.judge_pair(f"http://127.0.0.1:{port}/v1", "j", None, "d", "a", "b", 5, retries=0)
+
+
+def test_preference_pairs_without_topics_are_fast():
+    # a dataset without a `topic` column (CarperAI's 117k posts): every document shares one topic
+    n = 100_000
+    rejected = m.preference_pairs(np.arange(n), [str(i % 50_000) for i in range(n)], [""] * n, np.random.default_rng(0))
+    assert len(rejected) == n and all(r % 50_000 != i % 50_000 for i, r in zip(range(0, n, 997), rejected[::997]))
+
+
+def test_a_build_finished_twice_keeps_the_first(tmp_path):
+    target = tmp_path / "models" / "m"
+    for k in range(2):  # two runs that built the same recipe at once
+        tmp = tmp_path / f"m.tmp{k}"
+        tmp.mkdir()
+        (tmp / "info.json").write_text(str(k))
+        assert m.publish(str(tmp), str(target)) == str(target) and not tmp.exists()
+    assert (target / "info.json").read_text() == "0"
 
 
 # ---- prompts and summaries ----
@@ -261,7 +306,7 @@ def test_undiscounted_gae_ends_at_the_summarys_end_of_text(float64):
 
 def test_the_bbc_articles_load_deduplicated_and_split_disjointly():
     documents, summaries, topics = m.load_documents("bbc-news")
-    assert 2000 < len(documents) < 2225 and len(set(documents)) == len(documents)  # duplicates dropped
+    assert len(documents) == 2089 and len(set(documents)) == len(documents)  # 136 duplicated articles dropped
     assert set(topics) == {"business", "entertainment", "politics", "sports", "tech"}
     assert "Ad sales boost Time Warner profit" in summaries and all(s and "\n" not in s for s in summaries)
     splits = m.split_documents(len(documents), m.Args())

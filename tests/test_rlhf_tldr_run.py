@@ -143,10 +143,8 @@ def test_the_judge_win_rate_is_recomputed_from_the_judges_choices(tiny, two_upda
     for pairs, key in ((seen[1:5], "test_initial"), (seen[5:9], "test_final")):
         wins = []
         for a, b in pairs:
-            policy_is_a = b in refs and a not in refs if (a in refs) != (b in refs) else None
-            if policy_is_a is None:  # both look like references (a generated headline equal to one): skip the check
-                return
-            policy, ref = (a, b) if policy_is_a else (b, a)
+            assert (a in refs) != (b in refs)  # one reference and one generation (a tiny random model's: never a headline)
+            policy, ref = (b, a) if a in refs else (a, b)
             wins.append(1.0 if len(policy) < len(ref) else 0.0 if len(ref) < len(policy) else 0.5)
         assert summary[key]["judge_win_rate"] == pytest.approx(sum(wins) / len(wins)), key
 
@@ -197,6 +195,21 @@ def test_reward_model_label_noise_flips_the_stated_fraction(tiny, tmp_path):
     # another noise level is another cached model; the same one is found again
     run(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
     assert len(glob.glob(str(tmp_path / "reward_models" / "*"))) == 1
+
+
+def test_the_reward_model_reads_a_summary_longer_than_its_window(tiny):
+    from transformers import AutoModelForSequenceClassification, AutoTokenizer
+
+    base = tiny["flags"][tiny["flags"].index("--rm-base") + 1]
+    model = AutoModelForSequenceClassification.from_pretrained(base, num_labels=1).eval()
+    tok = AutoTokenizer.from_pretrained(base)
+    long = "word " * 300  # longer than the 48-token window by itself
+    scores = sppo_rlhf_tldr.rm_score(model, tok, [long, "a headline"], ["a document " * 50, "a document " * 50], 48, "cpu")
+    assert scores.shape == (2,) and torch.isfinite(scores).all()
+    # a short summary is read whole, the document cut: as only_second would (what the reward model was trained on)
+    a = tok(["a headline"], ["a document " * 50], truncation="longest_first", max_length=48).input_ids
+    b = tok(["a headline"], ["a document " * 50], truncation="only_second", max_length=48).input_ids
+    assert a == b
 
 
 def test_two_process_accelerate_launch(tiny):
@@ -269,6 +282,7 @@ BAD = [
     (["--test-prompts", "9"], "--test-prompts: 9 is more than --test-size 8"),
     (["--val-size", "1", "--eval-prompts", "1"], "--val-size: must be >= 2"),
     (["--judge-url", "ftp://x"], "--judge-url: must be an http:// or https:// address"),
+    (["--judge-url", "http://localhost:abc/v1"], "--judge-url: must be an http:// or https:// address"),
     (["--sft-steps", "-1"], "--sft-steps: must be >= 0"),
     (["--num-updates", "x"], "--num-updates"),
     (["--resume", "/no/such/run"], "--resume: no checkpoint"),
@@ -292,7 +306,7 @@ def test_inputs_found_wrong_on_loading_fail_in_one_line_before_any_training(tiny
     garbage = tmp_path / "garbage.pt"
     garbage.write_text("not a checkpoint")
     two_scores = os.path.join(tiny["root"], "tiny-rm")  # the IMDB fixtures' 2-class classifier
-    for extra, message in ((["--policy", str(empty)], "--policy: cannot build the SFT policy from"),
+    for extra, message in ((["--policy", str(empty)], "--policy: cannot load"),
                            (["--policy", str(empty), "--sft-steps", "0"], "--policy: cannot load"),
                            (["--reward-model", str(empty)], "--reward-model: cannot load"),
                            (["--reward-model", two_scores], "has 2 outputs; a reward model has one score"),
