@@ -1228,10 +1228,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     @torch.no_grad()
     def evaluate(update, split):
         local = np.arange(len(eval_sets[split]))[rank::world]  # positions in the split's list: the coin's index
-        # sums: RM score, RM win vs reference, ROUGE-L, summaries, NLL of generations under the reference, their
-        # tokens, NLL of the references under the policy, their tokens, judge wins, judged pairs, judge failures
-        sums = torch.zeros(11, dtype=torch.float64)
-        example, judge_error = None, None
+        # sums: RM score, ROUGE-L, summaries, NLL of generations under the reference, their tokens, NLL of the
+        # references under the policy, their tokens, lost judgements; and the outcomes vs the reference (1, 0, 0.5)
+        sums = torch.zeros(8, dtype=torch.float64)
+        rm_outcomes, judge_outcomes, example, judge_error = [], [], None, None
         with accelerator.autocast():
             for k in range(0, len(local), args.eval_batch_size):
                 pos = local[k:k + args.eval_batch_size]
@@ -1239,12 +1239,12 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 docs, refs = [documents[i] for i in idx], [summaries[i] for i in idx]
                 s, gens, (ids, attn) = sample(docs, greedy=True)
                 ref_scores = rm_score(reward_model, rm_tokenizer, refs, docs, args.rm_max_len, device)
-                rm_wins = [outcome("tie" if g == r else ("A" if g > r else "B"), True)
-                           for g, r in zip(s["scores"].tolist(), ref_scores.tolist())]
+                rm_outcomes += [outcome("tie" if g == r else ("A" if g > r else "B"), True)  # the policy as "A"
+                                for g, r in zip(s["scores"].tolist(), ref_scores.tolist())]
                 x = append_summaries(tokenizer, ids, attn, refs, args.gen_len)
                 nll, n_ref = continuation_nll(policy.lm, *x)
-                sums[:8] += torch.tensor([s["scores"].sum().item(), sum(rm_wins), sum(rouge_l(g, r) for g, r in zip(gens, refs)),
-                                          len(gens), -(s["ref_logprobs"] * s["mask"]).sum().item(), s["mask"].sum().item(),
+                sums[:7] += torch.tensor([s["scores"].sum().item(), sum(rouge_l(g, r) for g, r in zip(gens, refs)), len(gens),
+                                          -(s["ref_logprobs"] * s["mask"]).sum().item(), s["mask"].sum().item(),
                                           float(nll), float(n_ref)], dtype=torch.float64)
                 if split == "test" and args.judge_url is not None:
                     for j, (p, g, r) in enumerate(zip(pos, gens, refs)):
@@ -1252,18 +1252,22 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                         a, b = (g, r) if policy_is_a[p] else (r, g)
                         try:
                             choice = judge_pair(args.judge_url, args.judge_model, judge_key, shown.strip(), a, b, args.judge_timeout)
-                            sums[8:10] += torch.tensor([outcome(choice, bool(policy_is_a[p])), 1.0], dtype=torch.float64)
+                            judge_outcomes.append(outcome(choice, bool(policy_is_a[p])))
                         except JudgeError as e:  # a lost judgement is counted and reported, not a lost run
-                            sums[10] += 1
+                            sums[7] += 1
                             judge_error = judge_error or str(e)
                 example = example or f"{docs[0][:300]} ...\n\nTL;DR: {gens[0]}\n\n(reference: {refs[0]})"
         sums = all_reduce(sums).cpu()
-        result = {"update": update, "rm_score": float(sums[0] / sums[3]), "rm_win_rate": float(sums[1] / sums[3]),
-                  "rouge_l": float(sums[2] / sums[3]), "gen_perplexity_ref": math.exp(sums[4] / max(float(sums[5]), 1.0)),
-                  "ref_perplexity": math.exp(sums[6] / sums[7]), "response_length": float(sums[5] / sums[3])}
+        if world > 1:  # every process's outcomes: a win rate is their mean over all documents
+            gathered = [None] * world
+            torch.distributed.all_gather_object(gathered, (rm_outcomes, judge_outcomes))
+            rm_outcomes, judge_outcomes = ([o for part in gathered for o in part[k]] for k in (0, 1))
+        result = {"update": update, "rm_score": float(sums[0] / sums[2]), "rm_win_rate": win_rate(rm_outcomes),
+                  "rouge_l": float(sums[1] / sums[2]), "gen_perplexity_ref": math.exp(sums[3] / max(float(sums[4]), 1.0)),
+                  "ref_perplexity": math.exp(sums[5] / sums[6]), "response_length": float(sums[4] / sums[2])}
         if split == "test" and args.judge_url is not None:
-            result.update(judge_win_rate=float(sums[8] / sums[9]) if sums[9] > 0 else None, judge_pairs=int(sums[9]),
-                          judge_failures=int(sums[10]), judge_model=args.judge_model)
+            result.update(judge_win_rate=win_rate(judge_outcomes) if judge_outcomes else None, judge_pairs=len(judge_outcomes),
+                          judge_failures=int(sums[7]), judge_model=args.judge_model)
         if is_main:
             for k, v in result.items():
                 if k not in ("update", "judge_model") and v is not None:

@@ -212,14 +212,19 @@ def test_the_reward_model_reads_a_summary_longer_than_its_window(tiny):
     assert a == b
 
 
-def test_two_process_accelerate_launch(tiny):
+def test_two_process_accelerate_launch(tiny, judge):
     parent = os.path.join(tiny["root"], "ddp")
     launcher = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
                 "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29527"]
-    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, launcher=launcher, timeout=400)
+    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--judge-url", judge, launcher=launcher, timeout=400)
     path = only_run(parent)  # one run directory for both processes
     summary = json.load(open(os.path.join(path, "summary.json")))
     assert summary["processes"] == 2 and summary["test_final"]["update"] == 2
+    # each process judged its half of the 4 test pairs; the win rates are over all of them
+    for key in ("test_initial", "test_final"):
+        r = summary[key]
+        assert r["judge_pairs"] == 4 and r["judge_failures"] == 0
+        assert r["rm_win_rate"] * 4 == pytest.approx(round(r["rm_win_rate"] * 8) / 2)  # a mean of 4 outcomes in {0, ½, 1}
     assert "2 process(es)" in p.stdout and p.stdout.count("update 2/2") == 1  # only the main process prints
     assert [step for step, _ in scalars(path)["losses/actor_loss"]] == [1, 2]
 
