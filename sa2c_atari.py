@@ -28,6 +28,7 @@ import torch
 import torch.nn as nn
 import tyro
 from ale_py.registration import rom_id_to_name
+from ale_py.vector_env import AtariVectorEnv
 from torch.distributions.categorical import Categorical
 from torch.utils.tensorboard import SummaryWriter
 
@@ -56,6 +57,13 @@ class Args:
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
     """if toggled, save the final model weights to `{exp_name}.cleanrl_model` in the run's directory"""
+    env_backend: Literal["ale-vector", "gymnasium"] = "ale-vector"
+    """`ale-vector`: ale-py's C++ vector env (a thread pool, the fast path); `gymnasium`: the same pipeline as Python
+    wrappers over a SyncVectorEnv, step for step SB3's (the reference). The README says where the two differ"""
+    env_threads: int = 0
+    """threads of the `ale-vector` backend's pool (0: one per available core)"""
+    bf16: bool = False
+    """if toggled, run the network's forward passes under bfloat16 autocast (faster; not fp32-exact, so opt-in)"""
     log_every: int = 100
     """write the losses and charts, and print a progress line, every this many updates (SB3's log_interval)"""
 
@@ -105,7 +113,7 @@ class Args:
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
 # another device continues from the same state with that device's random streams, so not bit for bit.)
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "log_every"}
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "log_every", "env_threads"}
 
 
 def fail(flag: str, message: str):
@@ -171,6 +179,8 @@ def parse_args(argv=None):
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
             checkpoint["path"] = path
+            # checkpoints from before the ale-vector backend were made with the Python wrappers
+            checkpoint["args"] = {"env_backend": "gymnasium", "env_threads": 0, "bf16": False, **checkpoint["args"]}
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
     try:
@@ -205,6 +215,8 @@ def parse_args(argv=None):
         fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
     if args.checkpoint_every < 0:
         fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
+    if args.env_threads < 0:
+        fail("--env-threads", f"must be >= 0 (got {args.env_threads})")
     if args.stop_after_updates is not None and args.stop_after_updates < 1:
         fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
     return args, checkpoint
@@ -372,12 +384,13 @@ class FrameStack(Stateful, gym.Wrapper):
         return self.stack.copy(), reward, terminated, truncated, info
 
 
-def make_env(env_id):
+def make_env(env_id, noop_max=30):
     def thunk():
         # frameskip=1: MaxAndSkip does the skipping. A v5 id keeps its sticky actions (0.25); v4 has none.
         env = gym.make(env_id, obs_type="grayscale", frameskip=1)
         env = EpisodeScore(env)
-        env = NoopReset(env, noop_max=30)
+        if noop_max:  # (0: none, as the backend equivalence test pins them)
+            env = NoopReset(env, noop_max=noop_max)
         env = MaxAndSkip(env, skip=4)
         env = EpisodicLife(env)
         if "FIRE" in env.unwrapped.get_action_meanings():
@@ -407,6 +420,83 @@ def set_env_state(env, state: dict):
         env = env.env
 
 
+class AleVectorEnv:
+    """`--env-backend ale-vector`: the pipeline above, stepped by ale-py's C++ vector env (a thread pool that
+    emulates, skips 4 with max-pool, converts to grey, resizes 84x84 with OpenCV's INTER_AREA and stacks 4 frames).
+
+    Its step returns what SyncVectorEnv returns over the wrappers (SAME_STEP autoreset, `final_obs`, the raw
+    score in `final_info["episode"]`). What the C++ env does not do the way SB3's wrappers do is kept here:
+    - episodic life: ALE's own `episodic_life` resets the whole *game* on a life loss; SB3's ends the training
+      episode and plays on. So it runs with `episodic_life=False`, and a lost life is marked as a termination
+      here, with the frame stack zero-padded after it as FrameStack's reset does.
+    - the full-game raw score (all lives) and length: `reward_clipping=False`, summed here.
+    What cannot be matched, and the README lists: ALE presses FIRE for one frame *before* U{0..28} no-op frames
+    on a real reset (SB3: U{1..30} no-ops, then FIRE and action 2 as two skipped steps), and after a lost life
+    it does not press anything (SB3: NOOP, FIRE, 2, unseen by the agent): the agent presses FIRE itself. Its
+    108k-frame limit counts from after the reset's no-ops, and the emulator state cannot be saved (a resume
+    restarts the games).
+    """
+
+    def __init__(self, env_id, num_envs, threads=0, noop_max=30, fire_reset=True):  # (the test pins the no-ops)
+        spec = gym.registry[env_id].kwargs  # the id's game, sticky actions, action set and frame limit
+        self.envs = AtariVectorEnv(
+            spec["game"], num_envs, num_threads=threads, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+            repeat_action_probability=spec["repeat_action_probability"], full_action_space=spec["full_action_space"],
+            max_num_frames_per_episode=spec["max_num_frames_per_episode"], frameskip=4, maxpool=True, grayscale=True,
+            img_height=84, img_width=84, stack_num=4, noop_max=noop_max, use_fire_reset=fire_reset, episodic_life=False,
+            reward_clipping=False,
+        )
+        self.num_envs = num_envs
+        self.single_observation_space = self.envs.single_observation_space
+        self.single_action_space = self.envs.single_action_space
+        self.score = np.zeros(num_envs)
+        self.lives = np.zeros(num_envs, dtype=np.int32)
+        self.start = np.zeros(num_envs, dtype=np.int64)  # emulator frame at which each game began
+        self.fresh = np.zeros(num_envs, dtype=np.int64)  # frames in the stack since the training episode began
+
+    def _new_games(self, info, mask):
+        self.score[mask] = 0.0
+        self.start[mask] = (info["frame_number"] - info["episode_frame_number"])[mask]
+        self.fresh[mask] = 1
+
+    def reset(self, seed=None):
+        obs, info = self.envs.reset(seed=seed)
+        self.lives = info["lives"].copy()
+        self._new_games(info, np.ones(self.num_envs, dtype=bool))
+        return obs, {}
+
+    def step(self, actions):
+        obs, reward, game_over, truncated, info = self.envs.step(actions)
+        self.score += reward
+        lives = info["lives"]  # after a game over: the new game's
+        done = game_over | truncated
+        lost_life = ~done & (0 < lives) & (lives < self.lives)
+        self.lives = lives.copy()
+        self.fresh += 1
+        infos = {}
+        if done.any():
+            start = info["frame_number"] - info["episode_frame_number"]
+            infos["final_obs"] = np.array([info["final_obs"][i] if d else None for i, d in enumerate(done)], dtype=object)
+            infos["final_info"] = {"episode": {"r": self.score.copy(), "l": start - self.start}, "_episode": done}
+            self._new_games(info, done)
+        self.fresh[lost_life] = 1
+        pad = self.fresh < 4
+        if pad.any():  # frames from before a lost life are zeros, as after FrameStack's reset
+            obs[pad] *= (np.arange(4) >= 4 - self.fresh[pad, None])[:, :, None, None].astype(np.uint8)
+        return obs, reward.astype(np.float64), game_over | lost_life, truncated, infos
+
+    def close(self):
+        self.envs.close()
+
+
+def make_vector_env(env_id, num_envs, backend="ale-vector", threads=0):
+    """The training environments: SAME_STEP autoreset (the step that ends an episode returns the reset
+    observation and puts the last one in infos["final_obs"], so a truncation is bootstrapped in place)."""
+    if backend == "ale-vector":
+        return AleVectorEnv(env_id, num_envs, threads)
+    return gym.vector.SyncVectorEnv([make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
 # ------------------------------------------------------------------------------------------------
 # Network: the Nature CNN shared by actor and critic, orthogonal init (as SB3 and CleanRL).
 # ------------------------------------------------------------------------------------------------
@@ -433,11 +523,16 @@ class Agent(nn.Module):
         self.actor = layer_init(nn.Linear(512, num_actions), std=0.01)
         self.critic = layer_init(nn.Linear(512, 1), std=1)
 
+    def hidden(self, x):
+        # channels-last (NHWC) inputs for the convolutions, which main() also stores them in: faster on CPU (oneDNN)
+        # and GPU (cuDNN); the same fp32 function up to rounding
+        return self.network((x.float() / 255.0).contiguous(memory_format=torch.channels_last))
+
     def get_value(self, x):
-        return self.critic(self.network(x.float() / 255.0)).squeeze(-1)
+        return self.critic(self.hidden(x)).squeeze(-1)
 
     def get_logits_and_value(self, x):
-        hidden = self.network(x.float() / 255.0)
+        hidden = self.hidden(x)
         return self.actor(hidden), self.critic(hidden).squeeze(-1)
 
 
@@ -593,22 +688,22 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    # SAME_STEP autoreset: the step that ends an episode returns the reset observation and puts the last
-    # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-    )
+    envs = make_vector_env(args.env_id, args.num_envs, args.env_backend, args.env_threads)
     assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
-    agent = Agent(envs.single_action_space.n).to(device)
+    agent = Agent(envs.single_action_space.n).to(device, memory_format=torch.channels_last)
     if args.optimizer == "rmsprop":
         optimizer = RMSpropTF(agent.parameters(), lr=args.learning_rate, rho=args.rmsprop_decay, eps=args.optimizer_eps)
     else:
         optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.optimizer_eps)
     noise_rng = np.random.default_rng(args.seed)
 
-    @torch.no_grad()
+    def autocast():  # --bf16: bfloat16 forward passes; otherwise a no-op
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
+
+    @torch.inference_mode()
     def value_fn(x):
-        return agent.get_value(torch.as_tensor(x, device=device)).cpu().numpy()
+        with autocast():
+            return agent.get_value(torch.as_tensor(x, device=device)).float().cpu().numpy()
 
     next_obs, _ = envs.reset(seed=args.seed)
     next_done = np.zeros(args.num_envs, dtype=bool)
@@ -624,9 +719,13 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:
             torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
         noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
-        for env, state in zip(envs.envs, checkpoint["envs"]):
-            set_env_state(env, state)
-        next_obs, next_done = checkpoint["next_obs"], checkpoint["next_done"]
+        if args.env_backend == "gymnasium":
+            for env, state in zip(envs.envs, checkpoint["envs"]):
+                set_env_state(env, state)
+            next_obs, next_done = checkpoint["next_obs"], checkpoint["next_done"]
+        else:  # the C++ emulators' state cannot be saved: new games, seeded by the update the run is at
+            next_obs, _ = envs.reset(seed=args.seed + args.num_envs * checkpoint["iteration"])
+            next_done = np.ones(args.num_envs, dtype=bool)
         start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
         recent_returns.extend(checkpoint["recent_returns"])
         window = checkpoint["window"]
@@ -642,15 +741,16 @@ def main(args: Args, checkpoint: Optional[dict] = None):
           f"{args.optimizer}, {args.env_id}, {device}")
 
     def snapshot(iteration):
-        """The full state at an update boundary: what a resume continues from."""
+        """The full state at an update boundary: what a resume continues from. The weights and the optimizer are
+        the live tensors (saved at once, no copy per update); everything the rollout advances is copied."""
         return {
             "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args),
             "iteration": iteration, "global_step": global_step,
-            "model": copy.deepcopy(agent.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
+            "model": agent.state_dict(), "optimizer": optimizer.state_dict(),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
                     "noise": noise_rng.bit_generator.state},
-            "envs": [get_env_state(env) for env in envs.envs],
+            "envs": [get_env_state(env) for env in envs.envs] if args.env_backend == "gymnasium" else None,
             "next_obs": next_obs.copy(), "next_done": next_done.copy(), "recent_returns": list(recent_returns),
             "window": copy.deepcopy(window),
         }
@@ -659,18 +759,23 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         torch.save(state, ckpt_path + ".tmp")
         os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
 
-    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8)
-    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
-    rewards = torch.zeros((args.num_steps, args.num_envs))
-    dones = torch.zeros((args.num_steps, args.num_envs))
-    values = torch.zeros((args.num_steps, args.num_envs))
+    # the rollout lives on the device: one host->device copy of the observations per step
+    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8, device=device)
+    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
+    rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
+    dones = torch.zeros((args.num_steps, args.num_envs), device=device)
+    values = torch.zeros((args.num_steps, args.num_envs), device=device)
 
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt -> checkpoint
+    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
+    stop = []
+    handlers = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum)) for sig in (signal.SIGINT, signal.SIGTERM)}
     start_time, start_step = time.time(), global_step
-    state = snapshot(start_iteration - 1)
     iteration = start_iteration - 1
     try:
         for iteration in range(start_iteration, num_iterations + 1):
+            # what the NaN guard saves: the update's one optimizer step comes after the guard, so the live weights
+            # are still the ones from before it (no copy per update)
+            before = snapshot(iteration - 1)
             frac = 1.0 - (iteration - 1.0) / num_iterations
             lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
             optimizer.param_groups[0]["lr"] = lr
@@ -678,13 +783,13 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             for step in range(args.num_steps):
                 global_step += args.num_envs
                 obs[step] = torch.as_tensor(next_obs)
-                dones[step] = torch.as_tensor(next_done, dtype=torch.float32)
-                with torch.no_grad():
-                    logits, value = agent.get_logits_and_value(torch.as_tensor(next_obs, device=device))
-                    action = Categorical(logits=logits).sample()
-                values[step], actions[step] = value.cpu(), action.cpu()
+                dones[step] = torch.as_tensor(next_done)
+                with torch.inference_mode(), autocast():
+                    logits, value = agent.get_logits_and_value(obs[step])
+                    action = Categorical(logits=logits.float()).sample()
+                    values[step], actions[step] = value.float(), action
 
-                next_obs, raw_reward, terminations, truncations, infos = envs.step(actions[step].numpy())
+                next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
                 reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
                 window["flips"] += int(flipped.sum())
                 next_done = np.logical_or(terminations, truncations)
@@ -695,20 +800,20 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                         recent_returns.append(float(episode["r"][i]))
                         writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
                         writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
-                rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+                rewards[step] = torch.as_tensor(reward)
 
-            with torch.no_grad():
-                next_value = agent.get_value(torch.as_tensor(next_obs, device=device)).cpu()
-            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32),
+            next_value = torch.as_tensor(value_fn(next_obs), device=device)
+            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32, device=device),
                                       args.gamma, args.gae_lambda)
 
             b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
             b_actions, b_advantages, b_returns, b_values = actions.reshape(-1), advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
 
             # one gradient step on the whole rollout
-            logits, newvalue = agent.get_logits_and_value(b_obs.to(device))
+            with autocast():
+                logits, newvalue = agent.get_logits_and_value(b_obs)
             loss, stats = sa2c_loss(
-                logits, b_actions.to(device), b_advantages.to(device), newvalue, b_returns.to(device),
+                logits.float(), b_actions, b_advantages, newvalue.float(), b_returns,
                 alpha=args.alpha, beta=args.beta, z=args.z, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
                 norm_adv=args.norm_adv,
             )
@@ -719,7 +824,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                 what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
             if what is not None:  # checked before the step: the weights are still finite
-                save(state)
+                save(before)
                 print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; "
                       f"saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
                 sys.exit(3)
@@ -728,7 +833,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             for k, v in stats.items():  # summed on the device: no host sync per update
                 window["sums"][k] = window["sums"].get(k, 0.0) + v
             window["updates"] += 1
-            y_pred, y_true = b_values.numpy().astype(np.float64), b_returns.numpy().astype(np.float64)
+            y_pred, y_true = b_values.cpu().numpy().astype(np.float64), b_returns.cpu().numpy().astype(np.float64)
             window["ev"] += [len(y_true), y_true.sum(), (y_true ** 2).sum(), (y_true - y_pred).sum(), ((y_true - y_pred) ** 2).sum()]
 
             if iteration % args.log_every == 0 or iteration == num_iterations:
@@ -753,23 +858,24 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                       f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%", flush=True)
                 window = new_window()
 
-            state = snapshot(iteration)
             if args.checkpoint_every and iteration % args.checkpoint_every == 0:
-                save(state)
+                save(snapshot(iteration))
+            if stop:
+                save(snapshot(iteration))
+                print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
+                sys.exit(130)
             if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
-                save(state)
+                save(snapshot(iteration))
                 print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
                 break
-    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (a cluster's time limit or preemption): keep the last update
-        save(state)
-        print(f"\ninterrupted; saved the state after update {state['iteration']} to {ckpt_path}", file=sys.stderr)
-        sys.exit(130)
     finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
         envs.close()
         writer.close()
 
     if iteration == num_iterations:
-        save(state)
+        save(snapshot(iteration))
         if args.save_model:
             model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
             torch.save(agent.state_dict(), model_path)

@@ -50,7 +50,7 @@ def only_run(parent):
 
 
 def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
-    noisy = ["--bsc", "0.1", "--norm-adv"]
+    noisy = ["--bsc", "0.1", "--norm-adv", "--env-backend", "gymnasium"]  # its emulators' state is checkpointed: exact
     full = run(*TINY, "--run-dir", str(tmp_path / "full"), *noisy)
     assert full.stdout.count("update ") == 6 and "update 60/60" in full.stdout
     full_scalars, acc = scalars(only_run(tmp_path / "full"))
@@ -87,6 +87,20 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     again, _ = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == STEPS
     np.testing.assert_allclose([v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5)
+
+
+def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_path):
+    run(*TINY, "--run-dir", str(tmp_path), "--stop-after-updates", "15")   # the default backend: ale-vector
+    run_dir = only_run(tmp_path)
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["window"]["updates"] == 5
+    resumed = run("--resume", run_dir, "--stop-after-updates", "100")
+    assert "resuming" in resumed.stdout and "update 60/60" in resumed.stdout
+    after, _ = scalars(run_dir)
+    for tag in ("losses/value_loss", "losses/reverse_loss", "charts/SPS", "charts/bsc_flip_rate"):
+        assert [s for s, _ in after[tag]] == STEPS, tag                      # no gap, no duplicate
+    returns = after["charts/episodic_return"]
+    assert [s for s, _ in returns] == sorted(s for s, _ in returns) and returns[-1][0] > 300  # games after the resume
 
 
 def test_same_seed_same_losses_plain_a2c_path_and_adam(tmp_path):

@@ -91,7 +91,9 @@ def test_episodic_life_and_raw_score_on_breakout():
 
 
 def test_end_to_end_tags_resume_and_determinism(tmp_path):
-    full = run(*TINY, "--run-dir", str(tmp_path / "full"), "--beta", "10", "--bsc", "0.1")
+    # the Python-wrapper backend: its emulators' state is checkpointed, so a resume is exact
+    noisy = ["--beta", "10", "--bsc", "0.1", "--env-backend", "gymnasium"]
+    full = run(*TINY, "--run-dir", str(tmp_path / "full"), *noisy)
     assert full.stdout.count("update ") == 4 and "update 4/4" in full.stdout
     full_scalars, acc = scalars(only_run(tmp_path / "full"))
     assert TAGS <= set(full_scalars), TAGS - set(full_scalars)
@@ -102,7 +104,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     assert 0.04 < np.mean(flip_rates) < 0.16
 
     # the same run in two processes: stop after 2 updates with a checkpoint, then resume
-    part = run(*TINY, "--run-dir", str(tmp_path / "part"), "--beta", "10", "--bsc", "0.1", "--stop-after-updates", "2")
+    part = run(*TINY, "--run-dir", str(tmp_path / "part"), *noisy, "--stop-after-updates", "2")
     assert "update 2/4" in part.stdout and "update 3/4" not in part.stdout
     run_dir = only_run(tmp_path / "part")
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
@@ -122,10 +124,40 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
 
     # a crash after the checkpoint at update 2 left events for updates 3-4; resuming from it again must
     # not duplicate them (purge_step) and must reproduce them
+    # (a checkpoint from before the backends existed has no env_backend: it is the Python wrappers')
+    old = torch.load(os.path.join(run_dir, "at2.pt"), weights_only=False)
+    for key in ("env_backend", "env_threads", "bf16"):
+        del old["args"][key]
+    torch.save(old, os.path.join(run_dir, "at2.pt"))
     run("--resume", os.path.join(run_dir, "at2.pt"))
     again, _ = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == steps
     np.testing.assert_allclose([v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5)
+
+
+def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_path):
+    # 6 updates, stopped after 2: the games restarted by the resume last long enough to end (a random game ~175 steps)
+    six = [*GEOMETRY, "--total-timesteps", "1536", "--run-dir", str(tmp_path)]
+    run(*six, "--stop-after-updates", "2")                                   # the default backend: ale-vector
+    run_dir = only_run(tmp_path)
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["iteration"] == 2
+    before, _ = scalars(run_dir)
+    resumed = run("--resume", run_dir, "--env-threads", "1", "--stop-after-updates", "100")  # bookkeeping flags: may change
+    assert "resuming" in resumed.stdout and "update 3/6" in resumed.stdout and "update 6/6" in resumed.stdout
+    after, _ = scalars(run_dir)
+    for tag in ("losses/value_loss", "losses/reverse_loss", "charts/SPS", "charts/adv_sign_change_rate"):
+        assert [s for s, _ in after[tag]] == [256 * i for i in range(1, 7)], tag   # no gap, no duplicate
+        assert after[tag][:2] == before[tag][:2]                              # the first process's logs kept
+    returns = after["charts/episodic_return"]
+    assert [s for s, _ in returns] == sorted(s for s, _ in returns) and returns[-1][0] > 512  # games after the resume
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["global_step"] == 1536
+
+
+def test_bf16_is_an_opt_in_that_trains(tmp_path):
+    p = run(*GEOMETRY, "--total-timesteps", "256", "--bf16", "--run-dir", str(tmp_path))
+    losses = scalars(only_run(tmp_path))[0]
+    assert all(np.isfinite(v) for tag in ("losses/value_loss", "losses/policy_loss") for _, v in losses[tag]), p.stdout
 
 
 def test_same_seed_same_first_update_and_plain_ppo_path(tmp_path):
@@ -191,6 +223,9 @@ BAD = [
     (["--resume", "{d}/other.pt"], "--resume", "sa2c_atari checkpoint"),
     (["--resume", "{run}", "--beta", "5"], "--beta", "checkpoint was trained with 1.0"),
     (["--resume", "{run}", "--env-id", "Pong"], "--env-id", "checkpoint was trained with"),
+    (["--resume", "{run}", "--env-backend", "gymnasium"], "--env-backend", "checkpoint was trained with 'ale-vector'"),
+    (["--env-backend", "envpool"], "--env-backend", "envpool"),
+    (["--env-threads", "-1"], "--env-threads", ">= 0"),
 ]
 
 
