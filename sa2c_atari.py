@@ -58,8 +58,7 @@ class Args:
     save_model: bool = False
     """if toggled, save the final model weights to `{exp_name}.cleanrl_model` in the run's directory"""
     env_backend: Literal["ale-vector", "gymnasium"] = "ale-vector"
-    """`ale-vector`: ale-py's C++ vector env (a thread pool, the fast path); `gymnasium`: the same pipeline as Python
-    wrappers over a SyncVectorEnv, step for step SB3's (the reference). The README says where the two differ"""
+    """`ale-vector`: ale-py's C++ vector env, a thread pool (fast); `gymnasium`: the pipeline as Python wrappers, step for step SB3's (the reference). The README says where they differ"""
     env_threads: int = 0
     """threads of the `ale-vector` backend's pool (0: one per available core)"""
     bf16: bool = False
@@ -766,9 +765,16 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     dones = torch.zeros((args.num_steps, args.num_envs), device=device)
     values = torch.zeros((args.num_steps, args.num_envs), device=device)
 
-    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
+    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130. A flag, not
+    # an exception: the state to save is then the live one at an update boundary, with nothing copied per update.
     stop = []
-    handlers = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum)) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def request_stop(signum, frame):
+        if not stop:
+            print(f"\n{signal.Signals(signum).name}: stopping after this update, with a checkpoint", file=sys.stderr, flush=True)
+        stop.append(signum)
+
+    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     start_time, start_step = time.time(), global_step
     iteration = start_iteration - 1
     try:
