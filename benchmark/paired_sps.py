@@ -1,0 +1,902 @@
+"""Paired throughput: our scripts against the reference implementations a user would otherwise pick.
+
+    python benchmark/paired_sps.py --cleanrl-dir PATH --out paired_sps.md    # every setting, 3 rounds (~20-25 min on 2 idle cores)
+
+PATH is a checkout of vwxyzjn/cleanrl or its bare git directory; the pinned commit's files are copied into the cache.
+
+What runs, each peer UNMODIFIED in a side virtualenv the benchmark builds under --cache-dir (never in this
+environment), ours with this interpreter from the repository:
+  atari-ppo          Breakout (BreakoutNoFrameskip-v4), 8 envs x 128 steps, 4 minibatches x 4 epochs:
+                     sppo_atari.py (SPPO defaults, and --alpha 1 --beta 0 = PPO; each --env-backend when the script
+                     has one), CleanRL ppo_atari.py, SB3 PPO (CnnPolicy, AtariWrapper + VecFrameStack(4), rl-zoo3's
+                     Atari hyperparameters)
+  atari-a2c          Breakout, 16 envs x 5 steps, TF-style RMSprop (eps 1e-5), logged every 20 updates:
+                     sa2c_atari.py (SA2C, and A2C), SB3 A2C as rl-zoo3 runs it on Atari
+  hopper-ppo         Hopper-v4, 1 env x 2048 steps, 32 minibatches x 10 epochs, observation + reward normalisation:
+                     sppo_continuous_discrete.py (DSPPO, and Gaussian PPO), CleanRL ppo_continuous_action.py,
+                     SB3 PPO (MlpPolicy + VecNormalize)
+  halfcheetah-a2c    HalfCheetah-v4, 4 envs x 8 steps, TF-style RMSprop, logged every 100 updates:
+                     sa2c_continuous_discrete.py (DSA2C, and Gaussian A2C), SB3 A2C (MlpPolicy + VecNormalize)
+  atari-env-ceiling  the rollout loop with a zero-cost policy (uniform random actions), 8 and 32 envs, 1 thread and
+                     every core: our vector env (sppo_atari.make_vector_env, each backend) vs CleanRL's make_env in a
+                     SyncVectorEnv as CleanRL builds it
+
+How: one invocation runs A B C ... A B C ... for --rounds rounds (machine noise then hits every implementation alike),
+each run a fixed step budget. A run's SPS is the steps between its first and its last logged update divided by the
+wall time between them, so start-up (imports, env creation) and the first update are not counted: tensorboard's
+event times of charts/SPS for ours and CleanRL; for SB3 a KVWriter on SB3's own logger (no callback), stamped at
+each dump, from the first dump that follows a training phase. Every process gets the same --threads
+(OMP_NUM_THREADS, MKL_NUM_THREADS, torch threads, and our Atari envs' --env-threads) and the CPU unless --cuda.
+The table gives each implementation's median SPS and, per pair, the median over rounds of the per-round ratio
+ours / theirs with its min-max.
+
+    python benchmark/paired_sps.py --only atari-ppo --dry-run            # the commands, in order, nothing run
+    python benchmark/paired_sps.py --profile sppo_atari                  # where one update's time goes, in-process
+"""
+import argparse
+import contextlib
+import datetime
+import functools
+import glob
+import hashlib
+import importlib
+import importlib.metadata
+import json
+import os
+import platform
+import shlex
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+CLEANRL_REPO = "vwxyzjn/cleanrl"
+CLEANRL_COMMIT = "fe8d8a03c41a7ef5b523e2e354bd01c363e786bb"  # 2026-04-20, "docs: fix PPO title, ..." (#549)
+# the two scripts, and the package ppo_atari.py imports its Atari wrappers from (since #505 it no longer needs SB3)
+CLEANRL_FILES = ("cleanrl/ppo_atari.py", "cleanrl/ppo_continuous_action.py",
+                 "cleanrl_utils/__init__.py", "cleanrl_utils/atari_wrappers.py")
+SB3_VERSION = "2.9.2"
+# Exact pins, so that a rerun measures the same code. torch==2.13.0 resolves to the CPU wheel on this project's
+# machines; an open range would pull a multi-GB CUDA build.
+VENVS = {
+    # CleanRL's own era: gymnasium 0.29 (its ResizeObservation / GrayScaleObservation / FrameStack), ale-py 0.9,
+    # numpy 1.x; opencv for those wrappers, imageio for gymnasium 0.29's MuJoCo envs (CleanRL's extras pin both)
+    "cleanrl": ["torch==2.13.0", "gymnasium==0.29.1", "ale-py==0.9.1", "numpy==1.26.4", "mujoco==3.1.6",
+                "opencv-python-headless==4.10.0.84", "imageio==2.37.0", "tyro==1.0.16", "tensorboard==2.21.0"],
+    # SB3 on the same env libraries as ours (this environment's versions): the difference measured is SB3 itself;
+    # imageio and packaging are what gymnasium 1.x's MuJoCo envs import (its [mujoco] extra)
+    "sb3": ["torch==2.13.0", f"stable-baselines3=={SB3_VERSION}", "gymnasium==1.4.0", "ale-py==0.12.1",
+            "numpy==2.4.6", "mujoco==4.0.1", "opencv-python-headless==5.0.0.93", "imageio==2.38.2", "packaging==26.2"],
+}
+
+SETTINGS = ("atari-ppo", "atari-a2c", "hopper-ppo", "halfcheetah-a2c", "atari-env-ceiling")
+# Defaults sized so that all settings, 3 rounds, take about 20-25 min on 2 idle cores, each run still logging
+# 4-5 updates (3-4 measured intervals): a run is ~10-40 s, start-up included.
+DEFAULT_STEPS = {"atari-ppo": 5120, "atari-a2c": 6400, "hopper-ppo": 10240, "halfcheetah-a2c": 16000,
+                 "atari-env-ceiling": 4096}
+# steps between two logged updates: a run needs 3 of them (SB3 drops its first dump when that precedes any training)
+LOG_PERIOD = {"atari-ppo": 8 * 128, "atari-a2c": 16 * 5 * 20, "hopper-ppo": 2048, "halfcheetah-a2c": 4 * 8 * 100,
+              "atari-env-ceiling": 32}
+TITLES = {
+    "atari-ppo": "Breakout (BreakoutNoFrameskip-v4), PPO: 8 envs x 128 steps, 4 minibatches x 4 epochs",
+    "atari-a2c": "Breakout, A2C: 16 envs x 5 steps, TF-style RMSprop (eps 1e-5), logged every 20 updates",
+    "hopper-ppo": "Hopper-v4, PPO: 1 env x 2048 steps, 32 minibatches x 10 epochs, obs + reward normalisation",
+    "halfcheetah-a2c": "HalfCheetah-v4, A2C: 4 envs x 8 steps, TF-style RMSprop, obs + reward normalisation, logged every 100 updates",
+    "atari-env-ceiling": "Breakout rollout loop, random actions (no policy): env steps/s",
+}
+PROFILE_SCRIPTS = {  # script -> its default profile run: a few updates in the paper's geometry
+    "sppo_atari": ["--total-timesteps", "4096"],
+    "sa2c_atari": ["--total-timesteps", "8000"],
+    "sppo_continuous_discrete": ["--total-timesteps", "8192", "--eval-every", "0", "--eval-episodes", "1"],
+    "sa2c_continuous_discrete": ["--total-timesteps", "3200", "--eval-every", "0", "--eval-episodes", "1"],
+}
+
+
+class BenchError(Exception):
+    """Bad input or a broken peer: printed as one line, exit code 2."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Helper programs written into the cache. They run in the side venvs, so they import nothing from here.
+# ------------------------------------------------------------------------------------------------
+CLEANRL_LAUNCHER = '''\
+# Written by benchmark/paired_sps.py. Runs an unmodified CleanRL script: ale-py 0.9 registers the ALE ids with
+# gymnasium 0.29 only once imported, and the scripts import cleanrl_utils from the repository's root (this folder).
+import os, runpy, sys
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import ale_py  # noqa: F401
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+'''
+
+SB3_DRIVER = '''\
+# Written by benchmark/paired_sps.py. Trains SB3 for a fixed number of steps; at each of SB3's logger dumps it
+# records (steps so far, wall clock) through a KVWriter on SB3's own logger: no callback in the training loop.
+import json, sys, time
+cfg = json.loads(sys.argv[1])
+import torch
+torch.set_num_threads(cfg["threads"])
+import ale_py
+import gymnasium as gym
+import stable_baselines3 as sb3
+from stable_baselines3.common.env_util import make_atari_env, make_vec_env
+from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.sb2_compat.rmsprop_tf_like import RMSpropTFLike
+from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
+gym.register_envs(ale_py)
+
+points = []
+class Stamp(KVWriter):
+    def write(self, key_values, key_excluded, step=0):
+        points.append((key_values["time/total_timesteps"], key_values["time/iterations"], time.time()))
+    def close(self):
+        pass
+
+kwargs = dict(cfg["kwargs"])
+if cfg["atari"]:  # rl-zoo3: AtariWrapper (make_atari_env), then a 4-frame stack; CnnPolicy
+    env, policy = VecFrameStack(make_atari_env(cfg["env_id"], n_envs=cfg["n_envs"], seed=cfg["seed"]), n_stack=4), "CnnPolicy"
+else:  # the normalisation our scripts and CleanRL do, SB3's way
+    env, policy = VecNormalize(make_vec_env(cfg["env_id"], n_envs=cfg["n_envs"], seed=cfg["seed"]), gamma=0.99), "MlpPolicy"
+if cfg.get("linear_schedules"):  # rl-zoo3's lin_2.5e-4 and lin_0.1
+    lr, clip = kwargs.pop("learning_rate"), kwargs.pop("clip_range")
+    kwargs.update(learning_rate=lambda f: f * lr, clip_range=lambda f: f * clip)
+if cfg.get("rmsprop_tf"):
+    kwargs["policy_kwargs"] = dict(optimizer_class=RMSpropTFLike, optimizer_kwargs=dict(eps=1e-5))
+model = getattr(sb3, cfg["algo"])(policy, env, seed=cfg["seed"], device=cfg["device"], verbose=0, **kwargs)
+model.set_logger(Logger(None, [Stamp()]))
+model.learn(cfg["steps"], log_interval=cfg["log_interval"])
+with open(cfg["out"], "w") as f:
+    json.dump({"points": points}, f)
+'''
+
+CEILING_DRIVER = '''\
+# Written by benchmark/paired_sps.py. Steps a vector env with uniform random actions (a zero-cost policy) and
+# reports env steps/s for each env count, after a short warm-up.
+import json, os, sys, time
+cfg = json.loads(sys.argv[1])
+import numpy as np
+import gymnasium as gym
+if cfg["stack"] == "cleanrl":  # CleanRL's make_env, in a SyncVectorEnv as its ppo_atari.py builds it
+    import ale_py, runpy  # noqa: F401
+    sys.path.insert(0, cfg["cleanrl_root"])
+    make_env = runpy.run_path(cfg["script"], run_name="cleanrl_ppo_atari")["make_env"]
+    def make(n):
+        return gym.vector.SyncVectorEnv([make_env(cfg["env_id"], i, False, "ceiling") for i in range(n)])
+else:
+    sys.path.insert(0, cfg["root"])
+    import inspect, sppo_atari
+    def make(n):
+        if hasattr(sppo_atari, "make_vector_env"):
+            params = inspect.signature(sppo_atari.make_vector_env).parameters
+            extra = {k: v for k, v in (("seed", 1), ("backend", cfg["backend"]), ("threads", cfg["threads"])) if k in params}
+            return sppo_atari.make_vector_env(cfg["env_id"], n, **extra)
+        return gym.vector.SyncVectorEnv([sppo_atari.make_env(cfg["env_id"]) for _ in range(n)],
+                                        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+out = {}
+for n in cfg["num_envs"]:
+    envs = make(n)
+    envs.reset(seed=1)
+    rng, actions = np.random.default_rng(1), envs.single_action_space.n
+    for _ in range(20):
+        envs.step(rng.integers(actions, size=n))
+    k = max(1, cfg["steps"] // n)
+    start = time.perf_counter()
+    for _ in range(k):
+        envs.step(rng.integers(actions, size=n))
+    out[str(n)] = k * n / (time.perf_counter() - start)
+    envs.close()
+with open(cfg["out"], "w") as f:
+    json.dump(out, f)
+'''
+
+
+# ------------------------------------------------------------------------------------------------
+# The plan: which runs, in which order
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Run:
+    setting: str
+    impl: str          # the row's label
+    ours: bool
+    argv: list
+    metric: str        # "tb": tensorboard charts/SPS under run_dir; "sb3": the driver's stamps; "ceiling": its JSON
+    venv: str = None   # None: this interpreter
+    cwd_is_run_dir: bool = False  # CleanRL writes runs/ under its working directory
+    extra: dict = field(default_factory=dict)
+
+
+def help_text(script):
+    """The script's --help (cached): the benchmark passes a flag only where the script has it."""
+    if script not in _HELP:
+        p = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), "--help"], capture_output=True,
+                           text=True, env={**os.environ, "COLUMNS": "200"})
+        if p.returncode != 0:
+            raise BenchError(f"{script}.py --help failed: {(p.stderr or p.stdout).strip().splitlines()[-1:]}")
+        _HELP[script] = p.stdout
+    return _HELP[script]
+
+
+_HELP = {}
+
+
+def backends(script):
+    """Our Atari scripts' env backends, each a row; [None] (no flag passed) for a script without --env-backend."""
+    text = help_text(script)
+    if "--env-backend" not in text:
+        return [None]
+    # tyro prints the choices as {ale-vector,gymnasium}
+    start = text.index("--env-backend")
+    brace = text[start:].split("{", 1)[1].split("}", 1)[0]
+    return [b.strip() for b in brace.split(",") if b.strip()]
+
+
+def plan(args, paths):
+    """The runs in the order they execute: round-major, A B C ... A B C ..., settings in SETTINGS order."""
+    steps, t, cuda = args.steps, args.threads, args.cuda
+    py = sys.executable
+    dev = ["--cuda"] if cuda else ["--no-cuda"]
+    crl_py, sb3_py = paths["cleanrl_python"], paths["sb3_python"]
+    launcher = paths["launcher"]
+    crl = lambda f: os.path.join(paths["cleanrl_root"], "cleanrl", f)  # noqa: E731
+
+    def ours(script, label, flags):
+        rows = []
+        for backend in (backends(script) if script.endswith("atari") else [None]):
+            extra = []
+            if backend is not None:
+                extra = ["--env-backend", backend]
+                if backend != "gymnasium" and "--env-threads" in help_text(script):  # the thread pool's size
+                    extra += ["--env-threads", str(t)]
+            name = label if backend is None else f"{label} [{backend}]"
+            rows.append((name, [py, os.path.join(ROOT, f"{script}.py"), *flags, *extra, *dev, "--checkpoint-every", "0"]))
+        return rows
+
+    def sb3(setting, cfg):
+        cfg = {"threads": t, "device": "cuda" if cuda else "cpu", "seed": 1, "steps": steps[setting], **cfg}
+        return [sb3_py, paths["sb3_driver"], cfg]
+
+    per_setting = {}
+    s = steps["atari-ppo"]
+    geo = ["--env-id", "Breakout", "--num-envs", "8", "--num-steps", "128", "--num-minibatches", "4",
+           "--update-epochs", "4", "--total-timesteps", str(s), "--seed", "1"]
+    rows = [Run("atari-ppo", n, True, a, "tb") for n, a in
+            ours("sppo_atari", "ours: sppo_atari.py (SPPO)", geo)
+            + ours("sppo_atari", "ours: sppo_atari.py --alpha 1 --beta 0 (PPO)", geo + ["--alpha", "1", "--beta", "0"])]
+    rows.append(Run("atari-ppo", "CleanRL ppo_atari.py", False,
+                    [crl_py, launcher, crl("ppo_atari.py"), "--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "8",
+                     "--num-steps", "128", "--num-minibatches", "4", "--update-epochs", "4", "--total-timesteps", str(s),
+                     "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
+    rows.append(Run("atari-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("atari-ppo", dict(
+        algo="PPO", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=8, log_interval=1, linear_schedules=True,
+        kwargs=dict(n_steps=128, n_epochs=4, batch_size=256, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01,
+                    vf_coef=0.5))), "sb3", venv="sb3"))
+    per_setting["atari-ppo"] = rows
+
+    s = steps["atari-a2c"]
+    geo = ["--env-id", "Breakout", "--num-envs", "16", "--num-steps", "5", "--total-timesteps", str(s),
+           "--log-every", "20", "--seed", "1"]
+    rows = [Run("atari-a2c", n, True, a, "tb") for n, a in
+            ours("sa2c_atari", "ours: sa2c_atari.py (SA2C)", geo)
+            + ours("sa2c_atari", "ours: sa2c_atari.py --alpha 1 --beta 0 (A2C)", geo + ["--alpha", "1", "--beta", "0"])]
+    rows.append(Run("atari-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("atari-a2c", dict(
+        algo="A2C", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=16, log_interval=20, rmsprop_tf=True,
+        kwargs=dict(n_steps=5, ent_coef=0.01, vf_coef=0.25))), "sb3", venv="sb3"))
+    per_setting["atari-a2c"] = rows
+
+    s = steps["hopper-ppo"]
+    geo = ["--env-id", "Hopper", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
+           "--update-epochs", "10", "--total-timesteps", str(s), "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
+    rows = [Run("hopper-ppo", n, True, a, "tb") for n, a in
+            ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py (DSPPO)", geo)
+            + ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (PPO)",
+                   geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
+    rows.append(Run("hopper-ppo", "CleanRL ppo_continuous_action.py", False,
+                    [crl_py, launcher, crl("ppo_continuous_action.py"), "--env-id", "Hopper-v4", "--num-envs", "1",
+                     "--num-steps", "2048", "--num-minibatches", "32", "--update-epochs", "10",
+                     "--total-timesteps", str(s), "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
+    rows.append(Run("hopper-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("hopper-ppo", dict(
+        algo="PPO", atari=False, env_id="Hopper-v4", n_envs=1, log_interval=1,
+        kwargs=dict(n_steps=2048, batch_size=64, n_epochs=10))), "sb3", venv="sb3"))
+    per_setting["hopper-ppo"] = rows
+
+    s = steps["halfcheetah-a2c"]
+    geo = ["--env-id", "HalfCheetah", "--num-envs", "4", "--num-steps", "8", "--total-timesteps", str(s),
+           "--log-every", "100", "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
+    rows = [Run("halfcheetah-a2c", n, True, a, "tb") for n, a in
+            ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py (DSA2C)", geo)
+            + ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (A2C)",
+                   geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
+    rows.append(Run("halfcheetah-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("halfcheetah-a2c", dict(
+        algo="A2C", atari=False, env_id="HalfCheetah-v4", n_envs=4, log_interval=100, rmsprop_tf=True,
+        kwargs=dict(n_steps=8))), "sb3", venv="sb3"))
+    per_setting["halfcheetah-a2c"] = rows
+
+    rows = []
+    all_threads = os.cpu_count() or 1
+    for threads in sorted({1, all_threads}):
+        common = {"env_id": "BreakoutNoFrameskip-v4", "num_envs": [8, 32], "steps": steps["atari-env-ceiling"],
+                  "threads": threads}
+        ours_stacks = backends("sppo_atari")
+        for backend in ours_stacks:
+            label = "ours: sppo_atari " + ("make_vector_env" if backend else "make_env + SyncVectorEnv (SAME_STEP)")
+            label += f" [{backend}]" if backend else ""
+            rows.append(Run("atari-env-ceiling", label, True, [py, paths["ceiling_driver"], dict(
+                common, stack="ours", root=ROOT, backend=backend or "gymnasium")], "ceiling", extra={"threads": threads}))
+        rows.append(Run("atari-env-ceiling", "CleanRL ppo_atari.make_env + SyncVectorEnv", False,
+                        [crl_py, paths["ceiling_driver"], dict(common, stack="cleanrl", cleanrl_root=paths["cleanrl_root"],
+                                                               script=crl("ppo_atari.py"))],
+                        "ceiling", venv="cleanrl", extra={"threads": threads}))
+    per_setting["atari-env-ceiling"] = rows
+
+    runs = []
+    for r in range(args.rounds):
+        for name in args.only:
+            runs += [(r, run) for run in per_setting[name]]
+    return runs
+
+
+def run_env(threads, cuda, venv):
+    """The environment of every measured process: same threads; the CPU unless --cuda; nothing from this env's
+    PYTHONPATH leaking into a side venv."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    if not cuda:
+        env["CUDA_VISIBLE_DEVICES"] = ""
+    if venv is not None:
+        env.pop("PYTHONPATH", None)
+        env["PYTHONNOUSERSITE"] = "1"
+    return env
+
+
+def shown(argv):
+    return " ".join(shlex.quote(a if isinstance(a, str) else json.dumps(a)) for a in argv)
+
+
+# ------------------------------------------------------------------------------------------------
+# The side venvs and CleanRL's files
+# ------------------------------------------------------------------------------------------------
+def venv_dir(cache, name):
+    digest = hashlib.sha1("\n".join(VENVS[name]).encode()).hexdigest()[:10]  # new pins -> a new venv
+    return os.path.join(cache, f"venv-{name}-{digest}")
+
+
+def venv_python(cache, name):
+    return os.path.join(venv_dir(cache, name), "bin", "python")
+
+
+def build_venv(cache, name):
+    """Build the side venv once; a venv without its `.complete` marker (an interrupted build) is rebuilt."""
+    path = venv_dir(cache, name)
+    if os.path.exists(os.path.join(path, ".complete")):
+        return
+    for stale in glob.glob(os.path.join(cache, f"venv-{name}-*")):  # older pins' venvs: about 1 GB each
+        shutil.rmtree(stale, ignore_errors=True) if os.path.isdir(stale) else os.remove(stale)
+    os.makedirs(cache, exist_ok=True)
+    log = path + ".build.log"
+    print(f"building the {name} venv at {path} ({' '.join(VENVS[name])}); log: {log}", flush=True)
+    with open(log, "w") as f:
+        # the venv's own python, not this environment's: nothing installed here is seen there
+        for cmd in ([sys.executable, "-m", "venv", path],
+                    [os.path.join(path, "bin", "python"), "-m", "pip", "install", "--no-input", *VENVS[name]]):
+            if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=run_env(1, True, name)).returncode != 0:
+                raise BenchError(f"building the {name} venv failed ({shown(cmd[:4])} ...); see {log}")
+    with open(os.path.join(path, ".complete"), "w") as f:
+        f.write("\n".join(VENVS[name]) + "\n")
+
+
+def venv_version(cache, name, package):
+    p = subprocess.run([venv_python(cache, name), "-c", f"import importlib.metadata as m; print(m.version({package!r}))"],
+                       capture_output=True, text=True, env=run_env(1, False, name))
+    return p.stdout.strip() or "?"
+
+
+def cleanrl_root(cache, commit):
+    return os.path.join(cache, f"cleanrl-{commit[:12]}")
+
+
+def fetch_cleanrl(cache, source, commit):
+    """Copy the pinned commit's files into the cache from a checkout or a bare git dir. Returns how the commit was
+    established. Without --cleanrl-dir, a previous copy in the cache is used."""
+    dest = cleanrl_root(cache, commit)
+    if source is None:
+        if all(os.path.isfile(os.path.join(dest, f)) for f in CLEANRL_FILES):
+            with open(os.path.join(dest, "COMMIT")) as f:
+                return f.read().strip()
+        raise BenchError(f"CleanRL's scripts are not in the cache yet: pass --cleanrl-dir PATH (a checkout of "
+                         f"{CLEANRL_REPO} or its bare git dir holding commit {commit[:7]})")
+    if not os.path.isdir(source):
+        raise BenchError(f"--cleanrl-dir {source!r} is not a directory")
+    git_dir = source if os.path.isfile(os.path.join(source, "HEAD")) else os.path.join(source, ".git")
+    files = {}
+    if os.path.exists(git_dir):
+        for f in CLEANRL_FILES:
+            p = subprocess.run(["git", "--git-dir", git_dir, "show", f"{commit}:{f}"], capture_output=True)
+            if p.returncode != 0:
+                raise BenchError(f"--cleanrl-dir {source!r}: no {f} at commit {commit[:7]} "
+                                 f"({p.stderr.decode(errors='replace').strip().splitlines()[-1:] or 'git failed'})")
+            files[f] = p.stdout
+        how = commit
+    else:  # a plain copy of the files: the commit cannot be checked
+        for f in CLEANRL_FILES:
+            if not os.path.isfile(os.path.join(source, f)):
+                raise BenchError(f"--cleanrl-dir {source!r} has no {f} (and is not a git repository)")
+            with open(os.path.join(source, f), "rb") as fh:
+                files[f] = fh.read()
+        how = f"unverified (files copied from {source}, not a git repository)"
+    for f, data in files.items():
+        os.makedirs(os.path.dirname(os.path.join(dest, f)), exist_ok=True)
+        with open(os.path.join(dest, f), "wb") as fh:
+            fh.write(data)
+    with open(os.path.join(dest, "COMMIT"), "w") as fh:
+        fh.write(how + "\n")
+    return how
+
+
+def paths_for(cache, commit):
+    root = cleanrl_root(cache, commit)
+    return {"cleanrl_root": root, "launcher": os.path.join(root, "launch.py"),
+            "cleanrl_python": venv_python(cache, "cleanrl"), "sb3_python": venv_python(cache, "sb3"),
+            "sb3_driver": os.path.join(cache, "sb3_driver.py"), "ceiling_driver": os.path.join(cache, "ceiling_driver.py")}
+
+
+def write_helpers(paths):
+    for path, text in ((paths["launcher"], CLEANRL_LAUNCHER), (paths["sb3_driver"], SB3_DRIVER),
+                       (paths["ceiling_driver"], CEILING_DRIVER)):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(text)
+
+
+# ------------------------------------------------------------------------------------------------
+# Measuring one run
+# ------------------------------------------------------------------------------------------------
+def sps_between(points):
+    """(steps, wall time) points -> steps/s between the first and the last one."""
+    if len(points) < 2:
+        raise BenchError(f"only {len(points)} update(s) logged: raise --steps so that a run logs at least 2")
+    (s0, t0), (s1, t1) = points[0], points[-1]
+    if t1 <= t0 or s1 <= s0:
+        raise BenchError("logged updates without progress in steps or time")
+    return (s1 - s0) / (t1 - t0)
+
+
+def tb_points(run_dir):
+    """(step, wall time) of every charts/SPS event under run_dir."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    files = glob.glob(os.path.join(run_dir, "**", "events.out.tfevents.*"), recursive=True)
+    if len(files) != 1:
+        raise BenchError(f"expected one tensorboard events file under {run_dir}, found {len(files)}")
+    acc = EventAccumulator(files[0], size_guidance={"scalars": 0})
+    acc.Reload()
+    if "charts/SPS" not in acc.Tags()["scalars"]:
+        raise BenchError(f"no charts/SPS in {files[0]}")
+    return [(e.step, e.wall_time) for e in acc.Scalars("charts/SPS")]
+
+
+def sb3_points(raw):
+    """SB3's stamps -> (steps, time), from the first dump after a training phase: with log_interval 1 the first dump
+    comes after the first rollout, before any training, so it is dropped (its warm-up is not counted)."""
+    return [(s, t) for s, it, t in raw["points"] if it > 1]
+
+
+def measure(run, run_dir, log, args):
+    """Run one process; its SPS (a dict {num_envs: steps/s} for the ceiling)."""
+    os.makedirs(run_dir, exist_ok=True)
+    argv = list(run.argv)
+    out = os.path.join(run_dir, "result.json")
+    if run.metric in ("sb3", "ceiling"):
+        argv[-1] = json.dumps({**argv[-1], "out": out})
+    if run.metric == "tb" and not run.cwd_is_run_dir:
+        argv += ["--run-dir", os.path.join(run_dir, "runs")]
+    threads = run.extra.get("threads", args.threads)
+    with open(log, "w") as f:
+        p = subprocess.run(argv, cwd=run_dir, stdout=f, stderr=subprocess.STDOUT,
+                           env=run_env(threads, args.cuda, run.venv))
+    if p.returncode != 0:
+        raise BenchError(f"exit code {p.returncode}; see {log}")
+    if run.metric == "tb":
+        return sps_between(tb_points(run_dir))
+    with open(out) as f:
+        raw = json.load(f)
+    if run.metric == "sb3":
+        return sps_between(sb3_points(raw))
+    return {int(k): v for k, v in raw.items()}
+
+
+# ------------------------------------------------------------------------------------------------
+# The table
+# ------------------------------------------------------------------------------------------------
+def ratio_stats(ours, theirs):
+    """Per-round ratios ours/theirs (rounds where both ran) -> (median, min, max), or None."""
+    ratios = [o / t for o, t in zip(ours, theirs) if o is not None and t is not None and t > 0]
+    if not ratios:
+        return None
+    return statistics.median(ratios), min(ratios), max(ratios)
+
+
+def fmt_sps(values):
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return "failed"
+    failed = f", {len(values) - len(vals)} failed" if len(vals) < len(values) else ""
+    return f"{statistics.median(vals):,.0f} ({min(vals):,.0f}–{max(vals):,.0f}{failed})"
+
+
+def fmt_ratio(stats):
+    return "–" if stats is None else f"{stats[0]:.2f} ({stats[1]:.2f}–{stats[2]:.2f})"
+
+
+def table(setting, rows, results):
+    """Markdown for one setting (one condition). rows: [(impl, ours)], results: {impl: [sps per round]}."""
+    theirs = [impl for impl, is_ours in rows if not is_ours]
+    head = "| implementation | SPS, median (min–max) | " + " | ".join(f"ours / {t}" for t in theirs) + " |"
+    lines = [head, "|" + "---|" * (2 + len(theirs))]
+    for impl, is_ours in rows:
+        cells = [fmt_ratio(ratio_stats(results[impl], results[t])) if is_ours else "" for t in theirs]
+        lines.append(f"| {impl} | {fmt_sps(results[impl])} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def report(args, results, rows, meta):
+    """The whole markdown: header (machine, versions, method), then a table per setting (and per condition)."""
+    out = ["## Paired throughput: ours vs CleanRL and SB3", ""]
+    out += [f"- {k}: {v}" for k, v in meta.items()]
+    out.append("")
+    for setting in args.only:
+        out += [f"### {setting}: {TITLES[setting]}", ""]
+        if setting == "atari-env-ceiling":
+            out.append(f"{args.steps[setting]:,} env steps per measurement after 20 warm-up steps, {args.rounds} rounds; "
+                       "each process measures 8 then 32 envs.")
+            out.append("")
+            for cond in sorted(results[setting]):
+                n, threads = cond
+                out += [f"{n} envs, {threads} thread{'s' if threads > 1 else ''}:", "",
+                        table(setting, rows[setting], results[setting][cond]), ""]
+        else:
+            out += [f"{args.steps[setting]:,} steps per run, {args.rounds} rounds.", "",
+                    table(setting, rows[setting], results[setting][None]), ""]
+    return "\n".join(out)
+
+
+def git(*a):
+    p = subprocess.run(["git", "-C", ROOT, *a], capture_output=True, text=True)
+    return p.stdout.rstrip("\n") if p.returncode == 0 else ""
+
+
+def machine_meta(args, cleanrl_how, versions):
+    cpu = ""
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    dirty = [line[3:] for line in git("status", "--porcelain").splitlines() if line[3:].endswith(".py")]
+    commit = git("rev-parse", "HEAD").strip() or "unknown"
+    ours = commit + (f" + uncommitted changes to {', '.join(dirty)}" if dirty else "")
+    load = " / ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?"
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": f"{os.cpu_count()} CPUs ({cpu or platform.processor() or '?'}), {platform.system()} {platform.release()}; "
+                   f"load average 1/5/15 min at the end: {load}",
+        "threads": f"{args.threads} per process (OMP_NUM_THREADS, MKL_NUM_THREADS, torch threads, our --env-threads); "
+                   f"device: {'CUDA' if args.cuda else 'CPU'}",
+        "ours": f"commit {ours}; Python {platform.python_version()}, {versions['ours']}",
+        "CleanRL": f"{CLEANRL_REPO} at {cleanrl_how}; venv: {' '.join(VENVS['cleanrl'])}",
+        "SB3": f"stable-baselines3 {versions.get('sb3', SB3_VERSION)}; venv: {' '.join(VENVS['sb3'])}",
+        "SPS": "steps between a run's first and last logged update / wall time between them (start-up and the first "
+               "update excluded): tensorboard event times of charts/SPS for ours and CleanRL; for SB3 a KVWriter on "
+               "its logger stamping each dump (no callback), from the first dump after a training phase",
+    }
+
+
+def our_versions():
+    out = []
+    for pkg in ("torch", "gymnasium", "ale-py", "mujoco", "numpy"):
+        with contextlib.suppress(Exception):
+            out.append(f"{pkg} {importlib.metadata.version(pkg)}")
+    return ", ".join(out)
+
+
+def run_benchmark(args):
+    cache = os.path.expanduser(args.cache_dir)
+    paths = paths_for(cache, args.cleanrl_commit)
+    runs = plan(args, paths)
+    if args.dry_run:
+        for r, run in runs:
+            env = f"OMP_NUM_THREADS={run.extra.get('threads', args.threads)} MKL_NUM_THREADS={run.extra.get('threads', args.threads)}"
+            env += "" if args.cuda else " CUDA_VISIBLE_DEVICES="
+            print(f"[round {r + 1}] {run.setting} | {run.impl} | {env} {shown(run.argv)}")
+        return 0
+
+    needs = {run.venv for _, run in runs if run.venv}
+    cleanrl_how = fetch_cleanrl(cache, args.cleanrl_dir, args.cleanrl_commit) if "cleanrl" in needs else "(not run)"
+    write_helpers(paths)
+    for name in sorted(needs):
+        build_venv(cache, name)
+    versions = {"ours": our_versions()}
+    if "sb3" in needs:
+        versions["sb3"] = venv_version(cache, "sb3", "stable-baselines3")
+
+    work = os.path.join(cache, "last-run")  # logs and run dirs of this invocation only
+    shutil.rmtree(work, ignore_errors=True)
+    results = defaultdict(lambda: defaultdict(lambda: defaultdict(lambda: [None] * args.rounds)))
+    rows = defaultdict(list)
+    for _, run in runs:
+        if (run.impl, run.ours) not in rows[run.setting]:
+            rows[run.setting].append((run.impl, run.ours))
+    failures = 0
+    print(f"{len(runs)} runs, {args.rounds} rounds; logs under {work}", flush=True)
+    for i, (r, run) in enumerate(runs):
+        tag = f"r{r + 1}_{i:03d}_{run.setting}"
+        start = time.time()
+        try:
+            value = measure(run, os.path.join(work, tag), os.path.join(work, tag + ".log"), args)
+        except BenchError as e:
+            failures += 1
+            print(f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: FAILED: {e}", flush=True)
+            continue
+        if run.metric == "ceiling":
+            for n, v in value.items():
+                results[run.setting][(n, run.extra["threads"])][run.impl][r] = v
+            shown_value = ", ".join(f"{n} envs {v:,.0f}" for n, v in value.items()) + f" env steps/s at {run.extra['threads']} thr"
+        else:
+            results[run.setting][None][run.impl][r] = value
+            shown_value = f"{value:,.0f} SPS"
+        print(f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: {shown_value} ({time.time() - start:.0f} s)", flush=True)
+
+    text = report(args, results, rows, machine_meta(args, cleanrl_how, versions))
+    print("\n" + text)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+        print(f"\nwritten to {args.out}")
+    return 1 if failures else 0
+
+
+# ------------------------------------------------------------------------------------------------
+# --profile: where one update's time goes, in-process, the script unmodified
+# ------------------------------------------------------------------------------------------------
+CATEGORIES = ("env step", "rollout forward (no grad)", "training forward (network + loss)", "training backward",
+              "optimizer (zero_grad, grad clip, step)", "logging (SummaryWriter)", "checkpoint (state copies, torch.save)",
+              "evaluation", "rest (Python: storage, GAE, bookkeeping)")
+
+
+class Profiler:
+    """Wraps functions with timers. Time goes to the OUTERMOST timed call only (a forward inside the evaluation is
+    evaluation; deepcopy inside an env step is env step), so categories never overlap and sum to at most the wall.
+    Only calls after the training env's first reset count (before it: setup, reported apart)."""
+
+    def __init__(self):
+        self.totals = defaultdict(float)
+        self.setup_totals = defaultdict(float)
+        self.depth = 0
+        self.window_start = None
+        self.patches = []
+
+    def timed(self, fn, category, on_return=None):
+        prof = self
+
+        @functools.wraps(fn)
+        def wrapper(*a, **k):
+            if prof.depth:
+                return fn(*a, **k)
+            cat = category() if callable(category) else category
+            prof.depth += 1
+            start = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                prof.depth -= 1
+                (prof.totals if prof.window_start is not None else prof.setup_totals)[cat] += time.perf_counter() - start
+                if on_return is not None:
+                    on_return()
+        return wrapper
+
+    def patch(self, owner, name, category, on_return=None):
+        original = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+        if isinstance(original, (staticmethod, classmethod)):
+            return
+        self.patches.append((owner, name, original))
+        setattr(owner, name, self.timed(original, category, on_return))
+
+    def start_window(self):
+        if self.window_start is None:
+            self.window_start = time.perf_counter()
+
+    def restore(self):
+        for owner, name, original in reversed(self.patches):
+            setattr(owner, name, original)
+        self.patches.clear()
+
+
+def forward_category():
+    import torch
+    return "training forward (network + loss)" if torch.is_grad_enabled() else "rollout forward (no grad)"
+
+
+def instrument(prof, module):
+    """Wrap the script's and the libraries' functions: nothing in the script is edited."""
+    import copy
+
+    import gymnasium as gym
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+
+    def patch_env_class(cls):
+        if "step" in cls.__dict__ and not getattr(cls.__dict__["step"], "_paired_sps", False):
+            prof.patch(cls, "step", "env step")
+            cls.step._paired_sps = True
+        if "reset" in cls.__dict__ and not getattr(cls.__dict__["reset"], "_paired_sps", False):
+            prof.patch(cls, "reset", "setup: env reset", on_return=prof.start_window)
+            cls.reset._paired_sps = True
+
+    patch_env_class(gym.vector.SyncVectorEnv)
+    if hasattr(module, "make_vector_env"):  # the training env may be another class (the C++ backend's wrapper)
+        make = module.make_vector_env
+
+        def make_vector_env(*a, **k):
+            envs = make(*a, **k)
+            patch_env_class(type(envs))
+            return envs
+        prof.patches.append((module, "make_vector_env", make))
+        module.make_vector_env = make_vector_env
+
+    for name in ("forward", "hidden", "get_value", "get_logits_and_value", "dist", "act", "evaluate"):
+        if name in module.Agent.__dict__:
+            prof.patch(module.Agent, name, forward_category)
+    for name in ("sppo_loss", "sa2c_loss"):
+        if hasattr(module, name):
+            prof.patch(module, name, "training forward (network + loss)")
+    prof.patch(torch.Tensor, "backward", "training backward")
+    optimizers = {torch.optim.Adam, torch.optim.RMSprop}
+    optimizers |= {v for v in vars(module).values() if isinstance(v, type) and issubclass(v, torch.optim.Optimizer)}
+    for cls in optimizers:
+        if "step" in cls.__dict__:
+            prof.patch(cls, "step", "optimizer (zero_grad, grad clip, step)")
+    prof.patch(torch.optim.Optimizer, "zero_grad", "optimizer (zero_grad, grad clip, step)")
+    prof.patch(torch.nn.utils, "clip_grad_norm_", "optimizer (zero_grad, grad clip, step)")
+    for name in ("add_scalar", "add_scalars", "add_text", "add_histogram", "flush", "close"):
+        prof.patch(SummaryWriter, name, "logging (SummaryWriter)")
+    prof.patch(torch, "save", "checkpoint (state copies, torch.save)")
+    prof.patch(copy, "deepcopy", "checkpoint (state copies, torch.save)")
+    if hasattr(module, "get_env_state"):
+        prof.patch(module, "get_env_state", "checkpoint (state copies, torch.save)")
+    if callable(getattr(module, "evaluate", None)):
+        prof.patch(module, "evaluate", "evaluation")
+
+
+def profile(script, argv, threads, cuda=False):
+    """Run `script`'s main() in-process with every timer in place. Returns a dict: seconds per category inside the
+    window (first env reset -> main's return), the window, setup, main's whole wall time, updates."""
+    import torch
+    if script not in PROFILE_SCRIPTS:
+        raise BenchError(f"--profile {script!r}: choose from {', '.join(PROFILE_SCRIPTS)}")
+    sys.path.insert(0, ROOT)
+    module = importlib.import_module(script)
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    flags = [a.split("=")[0] for a in argv if a.startswith("--")]
+    defaults = PROFILE_SCRIPTS[script]
+    base = [x for i in range(0, len(defaults), 2) if defaults[i] not in flags for x in defaults[i:i + 2]]
+    prof = Profiler()
+    with tempfile.TemporaryDirectory() as tmp:
+        shown_argv = [*base, *argv] + ([] if "--cuda" in flags or "--no-cuda" in flags else
+                                       ["--cuda" if cuda else "--no-cuda"])
+        full = [*shown_argv, "--run-dir", tmp]
+        try:
+            parsed = module.parse_args(full)
+        except SystemExit as e:
+            raise BenchError(f"--profile-args rejected by {script}.py (exit {e.code}): see its message above")
+        args = parsed[0]
+        updates = args.total_timesteps // (args.num_envs * args.num_steps)
+        try:
+            instrument(prof, module)
+            start = time.perf_counter()
+            with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):  # the script's progress lines
+                module.main(*parsed)
+            end = time.perf_counter()
+        finally:
+            prof.restore()
+            torch.set_num_threads(old_threads)
+    if prof.window_start is None:
+        raise BenchError(f"{script}: the training env's reset was not seen; cannot time the updates")
+    window = end - prof.window_start
+    cats = {c: prof.totals.get(c, 0.0) for c in CATEGORIES if not c.startswith("rest")
+            and (c != "evaluation" or callable(getattr(module, "evaluate", None)))}
+    cats = {**cats, CATEGORIES[-1]: window - sum(cats.values())}
+    return {"script": script, "argv": shown_argv, "categories": cats, "window": window, "wall": end - start,
+            "setup": prof.window_start - start, "updates": updates, "steps": updates * args.num_envs * args.num_steps,
+            "threads": threads}
+
+
+def profile_table(res):
+    n, w = res["updates"], res["window"]
+    lines = [f"{res['script']}.py {shown(res['argv'])}",
+             f"{n} updates, {res['steps']:,} steps in {w:.2f} s ({res['steps'] / w:,.0f} SPS) at {res['threads']} "
+             f"thread(s); setup up to the end of the first env reset (excluded): {res['setup']:.2f} s",
+             "", "| where | s per update | % of wall |", "|---|---|---|"]
+    for c, v in res["categories"].items():
+        lines.append(f"| {c} | {v / n:.4f} | {100 * v / w:.1f} |")
+    lines.append(f"| total | {w / n:.4f} | 100.0 |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------
+# CLI
+# ------------------------------------------------------------------------------------------------
+def parse_steps(text):
+    """'5120' (every setting) or 'atari-ppo=5120,hopper-ppo=8192' -> {setting: steps}."""
+    steps = dict(DEFAULT_STEPS)
+    if text is None:
+        return steps
+    for part in text.split(","):
+        name, _, value = part.rpartition("=")
+        if name and name not in SETTINGS:
+            raise BenchError(f"--steps: unknown setting {name!r} (choose from {', '.join(SETTINGS)})")
+        try:
+            n = int(value)
+        except ValueError:
+            raise BenchError(f"--steps: {value!r} is not an integer")
+        if n < 1:
+            raise BenchError(f"--steps: must be >= 1 (got {n})")
+        for s in ([name] if name else SETTINGS):
+            steps[s] = n
+    return steps
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cleanrl-dir", help="a checkout of vwxyzjn/cleanrl, or its bare git dir, holding --cleanrl-commit "
+                                         "(needed once: the files are copied into the cache)")
+    p.add_argument("--cleanrl-commit", default=CLEANRL_COMMIT, help="CleanRL commit to run (default: %(default)s)")
+    p.add_argument("--cache-dir", default="~/.cache/symmetric_rl/paired_sps", help="side venvs, CleanRL's files, the "
+                   "last invocation's logs (default: %(default)s)")
+    p.add_argument("--only", default=",".join(SETTINGS), help=f"comma-separated settings, run in this order: "
+                   f"{', '.join(SETTINGS)} (default: all)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds, >= 3 (default: %(default)s)")
+    p.add_argument("--steps", help="steps per run: N for every setting, or SETTING=N,... (defaults: " +
+                   ", ".join(f"{k}={v}" for k, v in DEFAULT_STEPS.items()) + "; atari-env-ceiling: env steps per count)")
+    p.add_argument("--threads", type=int, default=2, help="threads of every process (default: %(default)s)")
+    p.add_argument("--cuda", action="store_true", help="use CUDA in every implementation (default: the CPU)")
+    p.add_argument("--out", help="also write the markdown table to this file (default: print only)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands in order, run nothing, build nothing")
+    p.add_argument("--profile", metavar="SCRIPT", help=f"instead: time one of our scripts' updates by category "
+                   f"({', '.join(PROFILE_SCRIPTS)})")
+    p.add_argument("--profile-args", default="", help="extra flags for the profiled script, one string "
+                   "(e.g. \"--num-envs 2 --total-timesteps 512\")")
+    args = p.parse_args(argv)
+    args.only = [s.strip() for s in args.only.split(",") if s.strip()]
+    for s in args.only:
+        if s not in SETTINGS:
+            raise BenchError(f"--only: unknown setting {s!r} (choose from {', '.join(SETTINGS)})")
+    if not args.only:
+        raise BenchError("--only: no setting given")
+    if args.rounds < 3:
+        raise BenchError(f"--rounds must be >= 3 (got {args.rounds}): a median and a range need at least 3")
+    if args.threads < 1:
+        raise BenchError(f"--threads must be >= 1 (got {args.threads})")
+    args.steps = parse_steps(args.steps)
+    for s in args.only:
+        if args.steps[s] < 3 * LOG_PERIOD[s]:
+            raise BenchError(f"--steps: {s} needs at least {3 * LOG_PERIOD[s]} (3 logged updates of {LOG_PERIOD[s]} steps), "
+                             f"got {args.steps[s]}")
+    return args
+
+
+def main(argv=None):
+    try:
+        args = parse_args(argv)
+        if args.profile:
+            print(profile_table(profile(args.profile, shlex.split(args.profile_args), args.threads, args.cuda)))
+            return 0
+        return run_benchmark(args)
+    except BenchError as e:
+        print(f"paired_sps.py: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
