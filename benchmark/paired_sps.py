@@ -1,6 +1,6 @@
 """Paired throughput: our scripts against the reference implementations a user would otherwise pick.
 
-    python benchmark/paired_sps.py --cleanrl-dir PATH --out paired_sps.md    # every setting, 3 rounds (~20-25 min on 2 idle cores)
+    python benchmark/paired_sps.py --cleanrl-dir PATH --out paired_sps.md    # every setting, 3 rounds
 
 PATH is a checkout of vwxyzjn/cleanrl or its bare git directory; the pinned commit's files are copied into the cache.
 
@@ -76,8 +76,8 @@ VENVS = {
 }
 
 SETTINGS = ("atari-ppo", "atari-a2c", "hopper-ppo", "halfcheetah-a2c", "atari-env-ceiling")
-# Defaults sized so that all settings, 3 rounds, take about 20-25 min on 2 idle cores, each run still logging
-# 4-5 updates (3-4 measured intervals): a run is ~10-40 s, start-up included.
+# Defaults sized so that every setting, 3 rounds, takes about 20-25 min on 2 idle cores (an estimate from the SPS
+# the README reports, not a measured run time), each run still logging 4-5 updates (3-4 measured intervals).
 DEFAULT_STEPS = {"atari-ppo": 5120, "atari-a2c": 6400, "hopper-ppo": 10240, "halfcheetah-a2c": 16000,
                  "atari-env-ceiling": 4096}
 # steps between two logged updates: a run needs 3 of them (SB3 drops its first dump when that precedes any training)
@@ -237,7 +237,7 @@ def backends(script):
 
 
 def plan(args, paths):
-    """The runs in the order they execute: round-major, A B C ... A B C ..., settings in SETTINGS order."""
+    """The runs in the order they execute: round-major, A B C ... A B C ..., settings in --only's order."""
     steps, t, cuda = args.steps, args.threads, args.cuda
     py = sys.executable
     dev = ["--cuda"] if cuda else ["--no-cuda"]
@@ -262,77 +262,82 @@ def plan(args, paths):
         return [sb3_py, paths["sb3_driver"], cfg]
 
     per_setting = {}
-    s = steps["atari-ppo"]
-    geo = ["--env-id", "Breakout", "--num-envs", "8", "--num-steps", "128", "--num-minibatches", "4",
-           "--update-epochs", "4", "--total-timesteps", str(s), "--seed", "1"]
-    rows = [Run("atari-ppo", n, True, a, "tb") for n, a in
-            ours("sppo_atari", "ours: sppo_atari.py (SPPO)", geo)
-            + ours("sppo_atari", "ours: sppo_atari.py --alpha 1 --beta 0 (PPO)", geo + ["--alpha", "1", "--beta", "0"])]
-    rows.append(Run("atari-ppo", "CleanRL ppo_atari.py", False,
-                    [crl_py, launcher, crl("ppo_atari.py"), "--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "8",
-                     "--num-steps", "128", "--num-minibatches", "4", "--update-epochs", "4", "--total-timesteps", str(s),
-                     "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
-    rows.append(Run("atari-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("atari-ppo", dict(
-        algo="PPO", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=8, log_interval=1, linear_schedules=True,
-        kwargs=dict(n_steps=128, n_epochs=4, batch_size=256, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01,
-                    vf_coef=0.5))), "sb3", venv="sb3"))
-    per_setting["atari-ppo"] = rows
+    if "atari-ppo" in args.only:
+        s = steps["atari-ppo"]
+        geo = ["--env-id", "Breakout", "--num-envs", "8", "--num-steps", "128", "--num-minibatches", "4",
+               "--update-epochs", "4", "--total-timesteps", str(s), "--seed", "1"]
+        rows = [Run("atari-ppo", n, True, a, "tb") for n, a in
+                ours("sppo_atari", "ours: sppo_atari.py (SPPO)", geo)
+                + ours("sppo_atari", "ours: sppo_atari.py --alpha 1 --beta 0 (PPO)", geo + ["--alpha", "1", "--beta", "0"])]
+        rows.append(Run("atari-ppo", "CleanRL ppo_atari.py", False,
+                        [crl_py, launcher, crl("ppo_atari.py"), "--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "8",
+                         "--num-steps", "128", "--num-minibatches", "4", "--update-epochs", "4", "--total-timesteps", str(s),
+                         "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
+        rows.append(Run("atari-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("atari-ppo", dict(
+            algo="PPO", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=8, log_interval=1, linear_schedules=True,
+            kwargs=dict(n_steps=128, n_epochs=4, batch_size=256, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01,
+                        vf_coef=0.5))), "sb3", venv="sb3"))
+        per_setting["atari-ppo"] = rows
 
-    s = steps["atari-a2c"]
-    geo = ["--env-id", "Breakout", "--num-envs", "16", "--num-steps", "5", "--total-timesteps", str(s),
-           "--log-every", "20", "--seed", "1"]
-    rows = [Run("atari-a2c", n, True, a, "tb") for n, a in
-            ours("sa2c_atari", "ours: sa2c_atari.py (SA2C)", geo)
-            + ours("sa2c_atari", "ours: sa2c_atari.py --alpha 1 --beta 0 (A2C)", geo + ["--alpha", "1", "--beta", "0"])]
-    rows.append(Run("atari-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("atari-a2c", dict(
-        algo="A2C", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=16, log_interval=20, rmsprop_tf=True,
-        kwargs=dict(n_steps=5, ent_coef=0.01, vf_coef=0.25))), "sb3", venv="sb3"))
-    per_setting["atari-a2c"] = rows
+    if "atari-a2c" in args.only:
+        s = steps["atari-a2c"]
+        geo = ["--env-id", "Breakout", "--num-envs", "16", "--num-steps", "5", "--total-timesteps", str(s),
+               "--log-every", "20", "--seed", "1"]
+        rows = [Run("atari-a2c", n, True, a, "tb") for n, a in
+                ours("sa2c_atari", "ours: sa2c_atari.py (SA2C)", geo)
+                + ours("sa2c_atari", "ours: sa2c_atari.py --alpha 1 --beta 0 (A2C)", geo + ["--alpha", "1", "--beta", "0"])]
+        rows.append(Run("atari-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("atari-a2c", dict(
+            algo="A2C", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=16, log_interval=20, rmsprop_tf=True,
+            kwargs=dict(n_steps=5, ent_coef=0.01, vf_coef=0.25))), "sb3", venv="sb3"))
+        per_setting["atari-a2c"] = rows
 
-    s = steps["hopper-ppo"]
-    geo = ["--env-id", "Hopper", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
-           "--update-epochs", "10", "--total-timesteps", str(s), "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
-    rows = [Run("hopper-ppo", n, True, a, "tb") for n, a in
-            ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py (DSPPO)", geo)
-            + ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (PPO)",
-                   geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
-    rows.append(Run("hopper-ppo", "CleanRL ppo_continuous_action.py", False,
-                    [crl_py, launcher, crl("ppo_continuous_action.py"), "--env-id", "Hopper-v4", "--num-envs", "1",
-                     "--num-steps", "2048", "--num-minibatches", "32", "--update-epochs", "10",
-                     "--total-timesteps", str(s), "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
-    rows.append(Run("hopper-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("hopper-ppo", dict(
-        algo="PPO", atari=False, env_id="Hopper-v4", n_envs=1, log_interval=1,
-        kwargs=dict(n_steps=2048, batch_size=64, n_epochs=10))), "sb3", venv="sb3"))
-    per_setting["hopper-ppo"] = rows
+    if "hopper-ppo" in args.only:
+        s = steps["hopper-ppo"]
+        geo = ["--env-id", "Hopper", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
+               "--update-epochs", "10", "--total-timesteps", str(s), "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
+        rows = [Run("hopper-ppo", n, True, a, "tb") for n, a in
+                ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py (DSPPO)", geo)
+                + ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (PPO)",
+                       geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
+        rows.append(Run("hopper-ppo", "CleanRL ppo_continuous_action.py", False,
+                        [crl_py, launcher, crl("ppo_continuous_action.py"), "--env-id", "Hopper-v4", "--num-envs", "1",
+                         "--num-steps", "2048", "--num-minibatches", "32", "--update-epochs", "10",
+                         "--total-timesteps", str(s), "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
+        rows.append(Run("hopper-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("hopper-ppo", dict(
+            algo="PPO", atari=False, env_id="Hopper-v4", n_envs=1, log_interval=1,
+            kwargs=dict(n_steps=2048, batch_size=64, n_epochs=10))), "sb3", venv="sb3"))
+        per_setting["hopper-ppo"] = rows
 
-    s = steps["halfcheetah-a2c"]
-    geo = ["--env-id", "HalfCheetah", "--num-envs", "4", "--num-steps", "8", "--total-timesteps", str(s),
-           "--log-every", "100", "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
-    rows = [Run("halfcheetah-a2c", n, True, a, "tb") for n, a in
-            ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py (DSA2C)", geo)
-            + ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (A2C)",
-                   geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
-    rows.append(Run("halfcheetah-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("halfcheetah-a2c", dict(
-        algo="A2C", atari=False, env_id="HalfCheetah-v4", n_envs=4, log_interval=100, rmsprop_tf=True,
-        kwargs=dict(n_steps=8))), "sb3", venv="sb3"))
-    per_setting["halfcheetah-a2c"] = rows
+    if "halfcheetah-a2c" in args.only:
+        s = steps["halfcheetah-a2c"]
+        geo = ["--env-id", "HalfCheetah", "--num-envs", "4", "--num-steps", "8", "--total-timesteps", str(s),
+               "--log-every", "100", "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
+        rows = [Run("halfcheetah-a2c", n, True, a, "tb") for n, a in
+                ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py (DSA2C)", geo)
+                + ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (A2C)",
+                       geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
+        rows.append(Run("halfcheetah-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("halfcheetah-a2c", dict(
+            algo="A2C", atari=False, env_id="HalfCheetah-v4", n_envs=4, log_interval=100, rmsprop_tf=True,
+            kwargs=dict(n_steps=8))), "sb3", venv="sb3"))
+        per_setting["halfcheetah-a2c"] = rows
 
-    rows = []
-    all_threads = os.cpu_count() or 1
-    for threads in sorted({1, all_threads}):
-        common = {"env_id": "BreakoutNoFrameskip-v4", "num_envs": [8, 32], "steps": steps["atari-env-ceiling"],
-                  "threads": threads}
-        ours_stacks = backends("sppo_atari")
-        for backend in ours_stacks:
-            label = "ours: sppo_atari " + ("make_vector_env" if backend else "make_env + SyncVectorEnv (SAME_STEP)")
-            label += f" [{backend}]" if backend else ""
-            rows.append(Run("atari-env-ceiling", label, True, [py, paths["ceiling_driver"], dict(
-                common, stack="ours", root=ROOT, backend=backend or "gymnasium")], "ceiling", extra={"threads": threads}))
-        rows.append(Run("atari-env-ceiling", "CleanRL ppo_atari.make_env + SyncVectorEnv", False,
-                        [crl_py, paths["ceiling_driver"], dict(common, stack="cleanrl", cleanrl_root=paths["cleanrl_root"],
-                                                               script=crl("ppo_atari.py"))],
-                        "ceiling", venv="cleanrl", extra={"threads": threads}))
-    per_setting["atari-env-ceiling"] = rows
+    if "atari-env-ceiling" in args.only:
+        rows = []
+        all_threads = os.cpu_count() or 1
+        for threads in sorted({1, all_threads}):
+            common = {"env_id": "BreakoutNoFrameskip-v4", "num_envs": [8, 32], "steps": steps["atari-env-ceiling"],
+                      "threads": threads}
+            ours_stacks = backends("sppo_atari")
+            for backend in ours_stacks:
+                label = "ours: sppo_atari " + ("make_vector_env" if backend else "make_env + SyncVectorEnv (SAME_STEP)")
+                label += f" [{backend}]" if backend else ""
+                rows.append(Run("atari-env-ceiling", label, True, [py, paths["ceiling_driver"], dict(
+                    common, stack="ours", root=ROOT, backend=backend or "gymnasium")], "ceiling", extra={"threads": threads}))
+            rows.append(Run("atari-env-ceiling", "CleanRL ppo_atari.make_env + SyncVectorEnv", False,
+                            [crl_py, paths["ceiling_driver"], dict(common, stack="cleanrl", cleanrl_root=paths["cleanrl_root"],
+                                                                   script=crl("ppo_atari.py"))],
+                            "ceiling", venv="cleanrl", extra={"threads": threads}))
+        per_setting["atari-env-ceiling"] = rows
 
     runs = []
     for r in range(args.rounds):
@@ -568,18 +573,18 @@ def git(*a):
     return p.stdout.rstrip("\n") if p.returncode == 0 else ""
 
 
-def machine_meta(args, cleanrl_how, versions):
+def machine_meta(args, cleanrl_how, versions, load_start=float("nan")):
     cpu = ""
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
         cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
     dirty = [line[3:] for line in git("status", "--porcelain").splitlines() if line[3:].endswith(".py")]
     commit = git("rev-parse", "HEAD").strip() or "unknown"
     ours = commit + (f" + uncommitted changes to {', '.join(dirty)}" if dirty else "")
-    load = " / ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?"
+    load = f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "?"
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": f"{os.cpu_count()} CPUs ({cpu or platform.processor() or '?'}), {platform.system()} {platform.release()}; "
-                   f"load average 1/5/15 min at the end: {load}",
+                   f"1-min load average {load_start:.2f} at the start, {load} at the end",
         "threads": f"{args.threads} per process (OMP_NUM_THREADS, MKL_NUM_THREADS, torch threads, our --env-threads); "
                    f"device: {'CUDA' if args.cuda else 'CPU'}",
         "ours": f"commit {ours}; Python {platform.python_version()}, {versions['ours']}",
@@ -627,6 +632,7 @@ def run_benchmark(args):
         if (run.impl, run.ours) not in rows[run.setting]:
             rows[run.setting].append((run.impl, run.ours))
     failures = 0
+    load_start = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{len(runs)} runs, {args.rounds} rounds; logs under {work}", flush=True)
     for i, (r, run) in enumerate(runs):
         tag = f"r{r + 1}_{i:03d}_{run.setting}"
@@ -646,7 +652,7 @@ def run_benchmark(args):
             shown_value = f"{value:,.0f} SPS"
         print(f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: {shown_value} ({time.time() - start:.0f} s)", flush=True)
 
-    text = report(args, results, rows, machine_meta(args, cleanrl_how, versions))
+    text = report(args, results, rows, machine_meta(args, cleanrl_how, versions, load_start))
     print("\n" + text)
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -771,9 +777,9 @@ def instrument(prof, module):
 def profile(script, argv, threads, cuda=False):
     """Run `script`'s main() in-process with every timer in place. Returns a dict: seconds per category inside the
     window (first env reset -> main's return), the window, setup, main's whole wall time, updates."""
-    import torch
     if script not in PROFILE_SCRIPTS:
         raise BenchError(f"--profile {script!r}: choose from {', '.join(PROFILE_SCRIPTS)}")
+    import torch
     sys.path.insert(0, ROOT)
     module = importlib.import_module(script)
     old_threads = torch.get_num_threads()
@@ -847,8 +853,13 @@ def parse_steps(text):
     return steps
 
 
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not argparse's usage block
+        raise BenchError(message)
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cleanrl-dir", help="a checkout of vwxyzjn/cleanrl, or its bare git dir, holding --cleanrl-commit "
                                          "(needed once: the files are copied into the cache)")
     p.add_argument("--cleanrl-commit", default=CLEANRL_COMMIT, help="CleanRL commit to run (default: %(default)s)")
@@ -876,6 +887,8 @@ def parse_args(argv=None):
         raise BenchError("--only: no setting given")
     if args.rounds < 3:
         raise BenchError(f"--rounds must be >= 3 (got {args.rounds}): a median and a range need at least 3")
+    if args.profile is not None and args.profile not in PROFILE_SCRIPTS:
+        raise BenchError(f"--profile {args.profile!r}: choose from {', '.join(PROFILE_SCRIPTS)}")
     if args.threads < 1:
         raise BenchError(f"--threads must be >= 1 (got {args.threads})")
     args.steps = parse_steps(args.steps)

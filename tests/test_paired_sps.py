@@ -45,7 +45,9 @@ def test_sps_between_first_and_last_logged_update():
     assert paired_sps.sb3_points(raw) == [(1600, 5.0), (3200, 9.0)]
 
 
-def test_dry_run_interleaves_rounds_a_b_c_a_b_c(tmp_path, capsys):
+def test_dry_run_interleaves_rounds_a_b_c_a_b_c(tmp_path, capsys, monkeypatch):
+    # a script's --help decides its flags; a stand-in help text keeps this test free of subprocesses
+    monkeypatch.setitem(paired_sps._HELP, "sppo_atari", "--env-backend {ale-vector,gymnasium}  --env-threads INT")
     assert paired_sps.main(["--dry-run", "--only", "atari-ppo,hopper-ppo", "--rounds", "3", "--cache-dir", str(tmp_path)]) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[round")]
     order = [tuple(part.strip() for part in line.split("|")[:2]) for line in lines]
@@ -62,6 +64,16 @@ def test_dry_run_interleaves_rounds_a_b_c_a_b_c(tmp_path, capsys):
     text = "\n".join(lines)
     assert "OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 CUDA_VISIBLE_DEVICES=" in text and "--no-cuda" in text
     assert "--total-timesteps 5120" in text and "--num-minibatches 32" in text
+    backend_rows = [line for line in lines[:per_round] if "sppo_atari.py" in line.split("|")[1]]
+    assert [line.split("|")[1].strip()[-12:] for line in backend_rows] == ["[ale-vector]", " [gymnasium]"] * 2
+    assert ["--env-threads 2" in line for line in backend_rows] == [True, False, True, False]  # the pool's size
+
+
+def test_no_env_backend_flag_where_the_script_has_none(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(paired_sps._HELP, "sppo_atari", "--num-envs INT")
+    assert paired_sps.main(["--dry-run", "--only", "atari-ppo", "--cache-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "--env-backend" not in out and "--env-threads" not in out and "[round 3]" in out
     assert not os.listdir(tmp_path)  # a dry run builds nothing
 
 
@@ -71,6 +83,7 @@ def test_dry_run_interleaves_rounds_a_b_c_a_b_c(tmp_path, capsys):
     (["--steps", "atari-ppo=1000"], "--steps: atari-ppo needs at least 3072"),
     (["--steps", "many"], "--steps: 'many' is not an integer"),
     (["--profile", "ppo_atari"], "--profile 'ppo_atari': choose from"),
+    (["--bogus"], "unrecognized arguments: --bogus"),
 ])
 def test_bad_input_is_one_line(argv, message, capsys):
     assert paired_sps.main([*argv, "--dry-run"]) == 2
