@@ -153,6 +153,64 @@ def test_same_seed_same_losses(script, tmp_path):
         assert a[tag] == b[tag], tag
 
 
+# Each arm's first updates, as the code before the speed-ups (commit 985792d) logged them on an x86-64 (AVX-512) CPU with
+# one torch thread: the optimisations changed no bit of what the scripts learn there. Another thread count or CPU
+# may round differently in the last bits (about 1e-5 of the reverse loss over an update for 2 threads vs 1).
+FIRST_UPDATES = {
+    "dsppo": {
+        "policy_loss": [-0.00642954092, -0.00236782199],
+        "reverse_loss": [1.0529716, -2.2955296],
+        "value_loss": [3.27304506, 0.830397189],
+        "entropy": [7.19355106, 7.19322205],
+        "actor_loss": [21.0562172, -45.9117775],
+        "approx_kl": [0.000179572031, 5.32909762e-05],
+        "explained_variance": [-0.0758271217, 0.0994423628],
+    },
+    "gaussian_ppo": {
+        "policy_loss": [-0.00140671129, -0.00154020672],
+        "value_loss": [4.38724518, 0.310539931],
+        "entropy": [4.25602913, 4.25455666],
+        "actor_loss": [-0.00140671129, -0.00154020672],
+        "approx_kl": [0.000146828825, 8.61109002e-05],
+        "explained_variance": [-0.113181949, -2.93665791],
+    },
+    "dsa2c": {
+        "policy_loss": [30.953764, 8.06482029, 6.18410969],
+        "reverse_loss": [4.2993927, 1.12027562, 0.85874784],
+        "value_loss": [43.4417496, 2.60413623, 0.923412383],
+        "entropy": [7.19365501, 7.19364452, 7.19365454],
+        "actor_loss": [16.3367615, 4.25646544, 3.26380444],
+        "explained_variance": [-0.0742017552, -0.22985746, 0.217923105],
+    },
+    "gaussian_a2c": {
+        "policy_loss": [18.7207527, 2.58375549, 6.02568436],
+        "value_loss": [46.2622261, 0.63767302, 2.28942323],
+        "entropy": [4.25681543, 4.25676775, 4.25692558],
+        "actor_loss": [18.7207527, 2.58375549, 6.02568436],
+        "explained_variance": [-0.0851826519, -0.991023302, 0.192783341],
+    },
+}
+ARMS = {"dsppo": ("sppo_continuous_discrete", []), "dsa2c": ("sa2c_continuous_discrete", []),
+        "gaussian_ppo": ("sppo_continuous_discrete", ["--actions", "gaussian", "--alpha", "1", "--beta", "0"]),
+        "gaussian_a2c": ("sa2c_continuous_discrete", ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])}
+
+
+@pytest.mark.parametrize("arm", FIRST_UPDATES)
+def test_first_updates_match_the_values_recorded_before_the_speedups(arm, tmp_path):
+    script, flags = ARMS[arm]
+    geometry = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2", "--total-timesteps", "512"] \
+        if script.startswith("sppo") else ["--num-envs", "2", "--num-steps", "8", "--log-every", "1", "--total-timesteps", "48"]
+    args, _ = MODULES[script].parse_args(["--env-id", "Hopper", *geometry, *flags, "--eval-episodes", "1", "--run-dir", str(tmp_path)])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        logged = scalars(MODULES[script].main(args))
+    finally:
+        torch.set_num_threads(threads)
+    for name, expected in FIRST_UPDATES[arm].items():
+        assert [v for _, v in logged[f"losses/{name}"]] == pytest.approx(expected, rel=1e-5, abs=1e-9), name
+
+
 @pytest.mark.parametrize("script", MODULES)
 def test_non_finite_loss_saves_a_checkpoint_and_stops(script, tmp_path, monkeypatch, capsys):
     module = MODULES[script]
