@@ -9,9 +9,9 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> n
   python sppo_continuous_discrete.py --env-id Hopper --alpha 1 --beta 0 --actions gaussian   # Gaussian PPO
 """
 import contextlib
-import copy
 import difflib
 import io
+import math
 import os
 import random
 import re
@@ -28,8 +28,6 @@ import numpy as np
 import torch
 import torch.nn as nn
 import tyro
-from torch.distributions.categorical import Categorical
-from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
 SCRIPT = "sppo_continuous_discrete"
@@ -158,6 +156,15 @@ def resolve_env_id(name: str) -> str:
     return env_id
 
 
+def cloned(state):
+    """A copy of a state dict whose tensors and arrays are cloned: what copy.deepcopy gives, at a fraction of its cost."""
+    if isinstance(state, dict):
+        return {k: cloned(v) for k, v in state.items()}
+    if isinstance(state, list):
+        return [cloned(v) for v in state]
+    return state.clone() if torch.is_tensor(state) else state.copy() if isinstance(state, np.ndarray) else state
+
+
 def find_checkpoint(path: str) -> str:
     return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
 
@@ -254,12 +261,21 @@ def parse_args(argv=None):
 # RecordEpisodeStatistics sees the raw reward. Action discretisation, normalisation and reward noise
 # happen in main(), where they are visible, so the logged return stays the raw, noise-free one.
 # ------------------------------------------------------------------------------------------------
+class DropInfo(gym.Wrapper):
+    """Steps without the env's info dict (MuJoCo's positions and reward terms): nothing here reads it, and the
+    vector env would stack every key of it into arrays at every step."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        return obs, reward, terminated, truncated, {}
+
+
 def make_env(env_id):
     def thunk():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the paper's -v4 MuJoCo ids are deprecated in gymnasium 1.x
             env = gym.make(env_id)
-        return gym.wrappers.RecordEpisodeStatistics(env)
+        return gym.wrappers.RecordEpisodeStatistics(DropInfo(env))
 
     return thunk
 
@@ -276,7 +292,12 @@ class RunningMeanStd:
         self.mean, self.var, self.count = np.zeros(shape, np.float64), np.ones(shape, np.float64), 1e-4
 
     def update(self, x):
-        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        # x.mean(0) and x.var(0) as numpy computes them (the same bits), sharing the sum: numpy's own mean and var
+        # cost more than the arithmetic on a few envs' observations. New arrays, never in place: a snapshot shares them.
+        n = x.shape[0]
+        batch_mean = x.sum(axis=0) / n
+        centred = x - batch_mean
+        batch_var = (centred * centred).sum(axis=0) / n
         delta, total = batch_mean - self.mean, self.count + n
         m2 = self.var * self.count + batch_var * n + delta ** 2 * self.count * n / total
         self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
@@ -298,7 +319,7 @@ class Normalizer:
             return obs.astype(np.float32)
         if update:
             self.obs_rms.update(obs)
-        return np.clip((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8), -self.clip_obs, self.clip_obs).astype(np.float32)
+        return ((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)).clip(-self.clip_obs, self.clip_obs).astype(np.float32)
 
     def reward(self, reward, dones):
         """Update the return statistics with this step's clean rewards, then scale them."""
@@ -307,7 +328,7 @@ class Normalizer:
         self.returns[dones] = 0.0
         if not self.norm_reward:
             return reward
-        return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -self.clip_reward, self.clip_reward)
+        return (reward / np.sqrt(self.ret_rms.var + 1e-8)).clip(-self.clip_reward, self.clip_reward)
 
     def state_dict(self):
         return {"obs_rms": vars(self.obs_rms).copy(), "ret_rms": vars(self.ret_rms).copy(), "returns": self.returns.copy()}
@@ -346,26 +367,44 @@ class Agent(nn.Module):
     def get_value(self, x):
         return self.critic(x).squeeze(-1)
 
-    def dist(self, x):
-        """Per-dimension distributions, batch shape (N, d): Categorical over the bins, or Normal."""
+    # torch.distributions' Categorical and Normal written out, formula for formula and in their order (the same bits,
+    # random draws and gradients, tested): their bookkeeping costs as much as the forward pass of a 64x64 MLP.
+    def logits(self, x):
+        """Categorical's normalised logits, (N, d, bins): the log-probability of each bin of each dimension."""
         out = self.actor(x)
-        if self.bins:
-            return Categorical(logits=out.view(*out.shape[:-1], self.action_dim, self.bins))
-        return Normal(out, self.log_std.exp().expand_as(out))
+        logits = out.view(*out.shape[:-1], self.action_dim, self.bins)
+        return logits - logits.logsumexp(-1, keepdim=True)
 
     def act(self, x, deterministic=False):
         """(action, joint log-prob): bin indices (N, d) or real actions; argmax per dimension / the mean if deterministic."""
-        dist = self.dist(x)
-        if deterministic:
-            action = dist.probs.argmax(-1) if self.bins else dist.mean
-        else:
-            action = dist.sample()
-        return action, dist.log_prob(action).sum(-1)
+        if self.bins:
+            logits = self.logits(x)
+            probs = logits.softmax(-1)
+            # torch.multinomial's draw of one sample, without its argument checks: argmax p / E with E ~ Exp(1)
+            action = probs.argmax(-1) if deterministic else (probs / torch.empty_like(probs).exponential_()).argmax(-1)
+            return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1).sum(-1)
+        mean = self.actor(x)
+        std = self.log_std.exp().expand_as(mean)
+        action = mean if deterministic else torch.normal(mean, std)
+        return action, normal_log_prob(action, mean, std).sum(-1)
 
     def evaluate(self, x, action):
         """Joint log-prob and entropy (sums over the independent dimensions), and the value."""
-        dist = self.dist(x)
-        return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.get_value(x)
+        if self.bins:
+            logits = self.logits(x)
+            log_prob = logits.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+            entropy = -(logits.clamp(min=torch.finfo(logits.dtype).min) * logits.softmax(-1)).sum(-1)
+        else:
+            mean = self.actor(x)
+            std = self.log_std.exp().expand_as(mean)
+            log_prob = normal_log_prob(action, mean, std)
+            entropy = 0.5 + 0.5 * math.log(2 * math.pi) + torch.log(std)
+        return log_prob.sum(-1), entropy.sum(-1), self.get_value(x)
+
+
+def normal_log_prob(value, mean, std):
+    var, log_std = std ** 2, std.log()
+    return -((value - mean) ** 2) / (2 * var) - log_std - math.log(math.sqrt(2 * math.pi))
 
 
 class Policy:
@@ -373,12 +412,14 @@ class Policy:
 
     def __init__(self, agent, normalizer, space, bins, device):
         self.agent, self.normalizer, self.space, self.device = agent, normalizer, space, device
-        self.table = torch.as_tensor(bin_values(space.low, space.high, bins)) if bins else None
+        self.table = bin_values(space.low, space.high, bins) if bins else None
+        self.dims = np.arange(len(space.low))
 
     def to_env(self, action):
+        action = action.cpu().numpy()
         if self.table is not None:
-            return self.table[torch.arange(self.table.shape[0]), action.cpu()].numpy()
-        return np.clip(action.cpu().numpy(), self.space.low, self.space.high)  # SB3 clips, and stores the unclipped one
+            return self.table[self.dims, action]
+        return np.clip(action, self.space.low, self.space.high)  # SB3 clips, and stores the unclipped one
 
 
 @torch.no_grad()
@@ -472,16 +513,22 @@ def sppo_loss(logprobs, entropy, old_logprobs, advantages, values, returns, old_
 
 
 def gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
-    """GAE(lambda). dones[t] = 1 if obs[t] starts a new episode (the step before it ended one)."""
-    advantages = torch.zeros_like(rewards)
+    """GAE(lambda). dones[t] = 1 if obs[t] starts a new episode (the step before it ended one).
+
+    Tensors in and out; the recursion runs in numpy, whose float32 arithmetic is torch's (the same bits) at a
+    tenth of the cost per step on a few envs.
+    """
+    rewards_, values_, dones_ = rewards.numpy(), values.numpy(), dones.numpy()
+    advantages = np.zeros_like(rewards_)
     lastgaelam = 0
-    for t in reversed(range(rewards.shape[0])):
-        if t == rewards.shape[0] - 1:
-            nextnonterminal, nextvalues = 1.0 - next_done, next_value
+    for t in reversed(range(rewards_.shape[0])):
+        if t == rewards_.shape[0] - 1:
+            nextnonterminal, nextvalues = 1.0 - next_done.numpy(), next_value.numpy()
         else:
-            nextnonterminal, nextvalues = 1.0 - dones[t + 1], values[t + 1]
-        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+            nextnonterminal, nextvalues = 1.0 - dones_[t + 1], values_[t + 1]
+        delta = rewards_[t] + gamma * nextvalues * nextnonterminal - values_[t]
         advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    advantages = torch.from_numpy(advantages)
     return advantages, advantages + values
 
 
@@ -519,13 +566,14 @@ def main(args: Args, checkpoint: Optional[dict] = None):
 
     # SAME_STEP autoreset: the step that ends an episode returns the reset observation and puts the last
     # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
+    # copy=False: the returned observations are normalised into a new array at once, so no copy of them is needed.
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, copy=False
     )
     space = envs.single_action_space
     obs_dim, action_dim = envs.single_observation_space.shape[0], space.shape[0]
     agent = Agent(obs_dim, action_dim, bins).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)  # same bits, fewer ops
     normalizer = Normalizer(envs.single_observation_space.shape, args.num_envs, args)
     policy = Policy(agent, normalizer, space, bins, device)
     noise_rng = np.random.default_rng(args.seed)
@@ -579,13 +627,15 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         print(f"eval at step {global_step}: mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
               f"over {len(returns)} episodes", flush=True)
 
+    args_dict = asdict(args)
+
     def snapshot(iteration):
         """The full learning state at an update boundary: what a resume continues from."""
         return {
-            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args),
+            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": args_dict,
             "iteration": iteration, "global_step": global_step, "next_eval": next_eval,
-            "model": copy.deepcopy(agent.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
-            "normalizer": copy.deepcopy(normalizer.state_dict()),
+            "model": cloned(agent.state_dict()), "optimizer": cloned(optimizer.state_dict()),
+            "normalizer": cloned(normalizer.state_dict()),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                     "noise": noise_rng.bit_generator.state},
             "recent_returns": list(recent_returns),
@@ -595,12 +645,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         torch.save(state, ckpt_path + ".tmp")
         os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
 
-    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
-    actions = torch.zeros((args.num_steps, args.num_envs, action_dim), dtype=torch.long if bins else torch.float32)
-    logprobs = torch.zeros((args.num_steps, args.num_envs))
-    rewards = torch.zeros((args.num_steps, args.num_envs))
-    dones = torch.zeros((args.num_steps, args.num_envs))
-    values = torch.zeros((args.num_steps, args.num_envs))
+    # rollout storage in numpy (a numpy row write costs a fraction of a torch one), seen as tensors without a copy
+    obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)
+    actions = np.zeros((args.num_steps, args.num_envs, action_dim), np.int64 if bins else np.float32)
+    logprobs, rewards, dones, values = (np.zeros((args.num_steps, args.num_envs), np.float32) for _ in range(4))
 
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt -> checkpoint
     start_time, start_step = time.time(), global_step
@@ -612,41 +660,38 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
             optimizer.param_groups[0]["lr"] = lr
 
-            for step in range(args.num_steps):
-                global_step += args.num_envs
-                obs[step] = torch.as_tensor(next_obs)
-                dones[step] = torch.as_tensor(next_done, dtype=torch.float32)
-                with torch.no_grad():
-                    x = torch.as_tensor(next_obs, device=device)
+            with torch.inference_mode():  # the rollout's forward passes are data, not graph: no autograd bookkeeping
+                for step in range(args.num_steps):
+                    global_step += args.num_envs
+                    obs[step], dones[step] = next_obs, next_done
+                    x = torch.from_numpy(next_obs).to(device)
                     action, logprob = agent.act(x)
-                    value = agent.get_value(x)
-                values[step], actions[step], logprobs[step] = value.cpu(), action.cpu(), logprob.cpu()
+                    values[step] = agent.get_value(x).cpu().numpy()
+                    actions[step], logprobs[step] = action.cpu().numpy(), logprob.cpu().numpy()
 
-                raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
-                next_done = np.logical_or(terminations, truncations)
-                # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
-                # noise on top of the normalised reward (the paper's placement)
-                reward = normalizer.reward(raw_reward, next_done)
-                if args.reward_noise_std > 0:
-                    reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
-                next_obs = normalizer.obs(raw_obs, update=True)
-                if "final_info" in infos:
-                    reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
-                    episode = infos["final_info"].get("episode")
-                    for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
-                        recent_returns.append(float(episode["r"][i]))
-                        writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
-                        writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
-                rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+                    raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
+                    next_done = np.logical_or(terminations, truncations)
+                    # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
+                    # noise on top of the normalised reward (the paper's placement)
+                    reward = normalizer.reward(raw_reward, next_done)
+                    if args.reward_noise_std > 0:
+                        reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
+                    next_obs = normalizer.obs(raw_obs, update=True)
+                    if "final_info" in infos:
+                        reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                        episode = infos["final_info"].get("episode")
+                        for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                            recent_returns.append(float(episode["r"][i]))
+                            writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                            writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                    rewards[step] = reward
+                next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
+            advantages, returns = gae(torch.from_numpy(rewards), torch.from_numpy(values), torch.from_numpy(dones), next_value,
+                                      torch.from_numpy(next_done.astype(np.float32)), args.gamma, args.gae_lambda)
 
-            with torch.no_grad():
-                next_value = agent.get_value(torch.as_tensor(next_obs, device=device)).cpu()
-            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32),
-                                      args.gamma, args.gae_lambda)
-
-            b_obs, b_actions = obs.reshape(-1, obs_dim), actions.reshape(-1, action_dim)
-            b_logprobs, b_advantages = logprobs.reshape(-1), advantages.reshape(-1)
-            b_returns, b_values = returns.reshape(-1), values.reshape(-1)
+            b_obs, b_actions = torch.from_numpy(obs).reshape(-1, obs_dim), torch.from_numpy(actions).reshape(-1, action_dim)
+            b_logprobs, b_advantages = torch.from_numpy(logprobs).reshape(-1), advantages.reshape(-1)
+            b_returns, b_values = returns.reshape(-1), torch.from_numpy(values).reshape(-1)
 
             sums, n_minibatches = {}, 0
             b_inds = np.arange(batch_size)

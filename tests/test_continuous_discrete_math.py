@@ -1,6 +1,7 @@
 """The mathematics of sppo_continuous_discrete.py and sa2c_continuous_discrete.py: the action bins, the
 factorised categorical's joint log-prob and entropy, the symmetric losses on the joint probability, and the
 VecNormalize-style normaliser."""
+import copy
 import itertools
 from types import SimpleNamespace
 
@@ -155,3 +156,119 @@ def test_normalizer_matches_vecnormalize_semantics(module):
     clone.load_state_dict(frozen)
     x = rng.normal(size=(1, 2))
     np.testing.assert_array_equal(clone.obs(x), norm.obs(x))
+
+
+# The scripts' fast paths against the straightforward computations they replace: the same bits and random draws.
+def reference_dist(agent, x):
+    """torch.distributions' per-dimension distributions of the agent's actor: what act() and evaluate() write out."""
+    out = agent.actor(x)
+    if agent.bins:
+        return torch.distributions.Categorical(logits=out.view(*out.shape[:-1], agent.action_dim, agent.bins))
+    return torch.distributions.Normal(out, agent.log_std.exp().expand_as(out))
+
+
+def agents(module, bins, dtype):
+    """Agents with (obs_dim, d, n) shapes, and observations that go from near-uniform to sharp distributions."""
+    torch.manual_seed(0)
+    for obs_dim, d, n in [(11, 3, 1), (17, 6, 4), (5, 1, 64)]:
+        agent = module.Agent(obs_dim, d, bins).to(dtype)
+        if bins is None:
+            agent.log_std.data.uniform_(-1.0, 1.0)
+        for seed in range(30):
+            with torch.no_grad():
+                agent.actor[4].weight.mul_(1.1)
+            yield agent, 3 * torch.randn(n, obs_dim, dtype=dtype), seed
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+@pytest.mark.parametrize("bins", [11, None], ids=["discrete", "gaussian"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_act_draws_what_torch_distributions_draw(module, bins, dtype):
+    for agent, x, seed in agents(module, bins, dtype):
+        with torch.no_grad():
+            torch.manual_seed(seed)
+            dist = reference_dist(agent, x)
+            expected = dist.sample()
+            expected_logprob, expected_rng = dist.log_prob(expected).sum(-1), torch.get_rng_state()
+            torch.manual_seed(seed)
+            action, logprob = agent.act(x)
+            greedy, _ = agent.act(x, deterministic=True)
+        assert torch.equal(action, expected) and torch.equal(logprob, expected_logprob)
+        assert torch.equal(torch.get_rng_state(), expected_rng)  # the same amount of randomness used
+        assert torch.equal(greedy, dist.probs.argmax(-1) if bins else dist.mean)
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+@pytest.mark.parametrize("bins", [11, None], ids=["discrete", "gaussian"])
+def test_evaluate_gives_torch_distributions_values_and_gradients(module, bins):
+    for agent, x, seed in agents(module, bins, torch.float32):
+        if seed % 10:
+            continue
+        with torch.no_grad():
+            action = reference_dist(agent, x).sample()
+        weights = torch.Generator().manual_seed(seed)
+        w1, w2, w3 = (torch.randn(len(x), generator=weights) for _ in range(3))
+        results = []
+        for reference in (True, False):
+            agent.zero_grad()
+            if reference:
+                dist = reference_dist(agent, x)
+                logprob, entropy, value = dist.log_prob(action).sum(-1), dist.entropy().sum(-1), agent.get_value(x)
+            else:
+                logprob, entropy, value = agent.evaluate(x, action)
+            ((w1 * logprob).sum() + (w2 * entropy).sum() + (w3 * value).sum()).backward()
+            results.append([logprob, entropy, value] + [p.grad.clone() for p in agent.parameters()])
+        for expected, got in zip(*results):
+            assert torch.equal(got, expected)
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+def test_gae_equals_the_torch_recursion(module):
+    g = torch.Generator().manual_seed(0)
+    T, n, gamma, lam = 37, 3, 0.99, 0.95
+    rewards, values = torch.randn(T, n, generator=g, dtype=torch.float32), torch.randn(T, n, generator=g, dtype=torch.float32)
+    dones = (torch.rand(T, n, generator=g) < 0.1).float()
+    next_value, next_done = torch.randn(n, generator=g, dtype=torch.float32), torch.tensor([0.0, 1.0, 0.0])
+    expected = torch.zeros_like(rewards)  # the recursion in torch, as CleanRL writes it
+    last = 0
+    for t in reversed(range(T)):
+        nonterminal, nextvalues = (1.0 - next_done, next_value) if t == T - 1 else (1.0 - dones[t + 1], values[t + 1])
+        delta = rewards[t] + gamma * nextvalues * nonterminal - values[t]
+        expected[t] = last = delta + gamma * lam * nonterminal * last
+    advantages, returns = module.gae(rewards, values, dones, next_value, next_done, gamma, lam)
+    assert advantages.dtype == torch.float32
+    assert torch.equal(advantages, expected) and torch.equal(returns, expected + values)
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+def test_running_statistics_use_numpys_mean_and_var(module):
+    rng = np.random.default_rng(0)
+    for shape in [(1,), (4,), (1, 11), (4, 17), (8, 376)]:
+        rms, x = module.RunningMeanStd(shape[1:]), rng.normal(3.0, 2.0, size=shape) * 10.0 ** rng.integers(-3, 4)
+        rms.mean, rms.var, rms.count = rng.normal(size=shape[1:]), rng.random(shape[1:]), 7.0
+        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta, total = batch_mean - rms.mean, rms.count + n
+        m2 = rms.var * rms.count + batch_var * n + delta ** 2 * rms.count * n / total
+        expected = (rms.mean + delta * n / total, m2 / total, total)
+        rms.update(x)
+        for got, want in zip((rms.mean, rms.var, rms.count), expected):
+            np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("module", [sppo, sa2c])
+def test_cloned_state_is_a_deep_copy(module):
+    agent = module.Agent(4, 2, 11)
+    optimizer = torch.optim.Adam(agent.parameters(), foreach=True)
+    agent.critic(torch.randn(3, 4)).sum().backward()
+    optimizer.step()
+    state = {"model": agent.state_dict(), "optimizer": optimizer.state_dict(), "ev": np.zeros(3), "n": [1, {"a": 2.0}]}
+    copied = module.cloned(state)
+    before = copy.deepcopy(state)
+    optimizer.step()                                                         # in place: parameters and moments
+    state["ev"] += 1.0
+    state["n"][1]["a"] = 5.0
+    for k, v in before["model"].items():
+        assert torch.equal(copied["model"][k], v)
+    assert torch.equal(copied["optimizer"]["state"][0]["exp_avg"], before["optimizer"]["state"][0]["exp_avg"])
+    assert copied["optimizer"]["param_groups"] == before["optimizer"]["param_groups"]
+    assert (copied["ev"] == 0).all() and copied["n"] == [1, {"a": 2.0}]
