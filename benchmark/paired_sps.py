@@ -539,7 +539,8 @@ def fmt_ratio(stats):
 def table(setting, rows, results):
     """Markdown for one setting (one condition). rows: [(impl, ours)], results: {impl: [sps per round]}."""
     theirs = [impl for impl, is_ours in rows if not is_ours]
-    head = "| implementation | SPS, median (min–max) | " + " | ".join(f"ours / {t}" for t in theirs) + " |"
+    unit = "env steps/s" if setting == "atari-env-ceiling" else "SPS"
+    head = f"| implementation | {unit}, median (min–max) | " + " | ".join(f"ours / {t}" for t in theirs) + " |"
     lines = [head, "|" + "---|" * (2 + len(theirs))]
     for impl, is_ours in rows:
         cells = [fmt_ratio(ratio_stats(results[impl], results[t])) if is_ours else "" for t in theirs]
@@ -556,7 +557,7 @@ def report(args, results, rows, meta):
         out += [f"### {setting}: {TITLES[setting]}", ""]
         if setting == "atari-env-ceiling":
             out.append(f"{args.steps[setting]:,} env steps per measurement after 20 warm-up steps, {args.rounds} rounds; "
-                       "each process measures 8 then 32 envs.")
+                       "each process measures 8 then 32 envs, at the thread count named (not --threads).")
             out.append("")
             for cond in sorted(results[setting]):
                 n, threads = cond
