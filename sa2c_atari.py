@@ -553,15 +553,18 @@ class RMSpropTF(torch.optim.Optimizer):
     @torch.no_grad()
     def step(self):
         for group in self.param_groups:
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state[p]
-                if not state:
-                    state["square_avg"] = torch.ones_like(p)
-                square_avg = state["square_avg"]
-                square_avg.mul_(group["rho"]).addcmul_(p.grad, p.grad, value=1 - group["rho"])
-                p.addcdiv_(p.grad, square_avg.add(group["eps"]).sqrt_(), value=-group["lr"])
+            params = [p for p in group["params"] if p.grad is not None]
+            grads = [p.grad for p in params]
+            for p in params:
+                if not self.state[p]:
+                    self.state[p]["square_avg"] = torch.ones_like(p)
+            square_avgs = [self.state[p]["square_avg"] for p in params]
+            # multi-tensor ops: per parameter the same arithmetic (the same bits) as a loop, in five calls
+            torch._foreach_mul_(square_avgs, group["rho"])
+            torch._foreach_addcmul_(square_avgs, grads, grads, value=1 - group["rho"])
+            denominators = torch._foreach_add(square_avgs, group["eps"])
+            torch._foreach_sqrt_(denominators)
+            torch._foreach_addcdiv_(params, grads, denominators, value=-group["lr"])
 
 
 # ------------------------------------------------------------------------------------------------

@@ -107,3 +107,4 @@ def test_v5_ids_keep_sticky_actions_and_the_frame_limit():
                                   "AleVectorEnv", "make_vector_env", "layer_init", "Agent", "bootstrap_truncated", "bsc"])
 def test_the_atari_scripts_share_the_environment_and_network(name):
     assert inspect.getsource(getattr(sppo_atari, name)) == inspect.getsource(getattr(sa2c_atari, name))
+

@@ -205,3 +205,11 @@ def test_n_step_returns_with_a_termination_and_a_truncation():
     expected = torch.tensor([env0, env1]).T
     torch.testing.assert_close(ret, expected, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(adv, expected - values, rtol=1e-12, atol=1e-12)
+
+
+def test_the_a2c_scripts_share_the_optimizer():
+    import inspect
+
+    import sa2c_atari
+    import sa2c_continuous_discrete
+    assert inspect.getsource(sa2c_atari.RMSpropTF) == inspect.getsource(sa2c_continuous_discrete.RMSpropTF)
