@@ -507,12 +507,15 @@ def sa2c_loss(logprobs, entropy, advantages, values, returns, *, alpha, beta, z,
     sign_changes = (nonzero & (torch.sign(raw) != torch.sign(advantages))).sum()
 
     pg_loss = -(advantages * logprobs).mean()
-    other_prob = 1.0 - logprobs.exp()
-    reverse_loss = (-advantages * z * other_prob).mean()
+    with torch.no_grad() if beta == 0 else contextlib.nullcontext():  # beta = 0: only logged, so no graph
+        other_prob = 1.0 - logprobs.exp()
+        reverse_loss = (-advantages * z * other_prob).mean()
     v_loss = ((values - returns) ** 2).mean()  # SB3's F.mse_loss
 
     actor_loss = alpha * pg_loss + (beta * reverse_loss if beta != 0 else 0.0)  # beta = 0: plain A2C's graph
-    loss = actor_loss + vf_coef * v_loss - ent_coef * entropy
+    loss = actor_loss + vf_coef * v_loss
+    if ent_coef != 0:  # 0 (the default): the entropy's graph is left out of the backward pass too
+        loss = loss - ent_coef * entropy
 
     stats = {
         "policy_loss": pg_loss,

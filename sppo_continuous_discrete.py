@@ -485,8 +485,9 @@ def sppo_loss(logprobs, entropy, old_logprobs, advantages, values, returns, old_
 
     with torch.no_grad():
         mask = ((ratio >= 1 - clip_coef) & (ratio <= 1 + clip_coef)) | (surrogate >= surrogate_clipped)
-    other_prob = 1.0 - logprobs.exp()
-    reverse_loss = (mask * (-advantages * z * other_prob) / old_logprobs.exp()).mean()
+    with torch.no_grad() if beta == 0 else contextlib.nullcontext():  # beta = 0: only logged, so no graph
+        other_prob = 1.0 - logprobs.exp()
+        reverse_loss = (mask * (-advantages * z * other_prob) / old_logprobs.exp()).mean()
 
     if clip_vloss:
         v_clipped = old_values + torch.clamp(values - old_values, -clip_coef, clip_coef)
@@ -495,20 +496,23 @@ def sppo_loss(logprobs, entropy, old_logprobs, advantages, values, returns, old_
         v_loss = ((values - returns) ** 2).mean()  # SB3's F.mse_loss (CleanRL halves it)
 
     actor_loss = alpha * pg_loss + (beta * reverse_loss if beta != 0 else 0.0)  # beta = 0: plain PPO's graph
-    loss = actor_loss + vf_coef * v_loss - ent_coef * entropy
+    loss = actor_loss + vf_coef * v_loss
+    if ent_coef != 0:  # 0 (the default): the entropy's graph is left out of the backward pass too
+        loss = loss - ent_coef * entropy
 
-    stats = {
-        "policy_loss": pg_loss,
-        "reverse_loss": reverse_loss,
-        "actor_loss": actor_loss,
-        "value_loss": v_loss,
-        "entropy": entropy,
-        "old_approx_kl": (-logratio).mean(),
-        "approx_kl": ((ratio - 1) - logratio).mean(),
-        "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean(),
-        "sign_changes": sign_changes,
-        "nonzero_advantages": nonzero.sum(),
-    }
+    with torch.no_grad():
+        stats = {
+            "policy_loss": pg_loss,
+            "reverse_loss": reverse_loss,
+            "actor_loss": actor_loss,
+            "value_loss": v_loss,
+            "entropy": entropy,
+            "old_approx_kl": (-logratio).mean(),
+            "approx_kl": ((ratio - 1) - logratio).mean(),
+            "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean(),
+            "sign_changes": sign_changes,
+            "nonzero_advantages": nonzero.sum(),
+        }
     return loss, {k: v.detach() for k, v in stats.items()}
 
 
