@@ -375,18 +375,19 @@ class Agent(nn.Module):
         logits = out.view(*out.shape[:-1], self.action_dim, self.bins)
         return logits - logits.logsumexp(-1, keepdim=True)
 
-    def act(self, x, deterministic=False):
-        """(action, joint log-prob): bin indices (N, d) or real actions; argmax per dimension / the mean if deterministic."""
+    def act(self, x, deterministic=False, log_prob=True):
+        """(action, joint log-prob or None): bin indices (N, d) or real actions; argmax per dimension / the mean if
+        deterministic. `log_prob=False` skips the log-prob (A2C's rollout and the evaluation do not use it)."""
         if self.bins:
             logits = self.logits(x)
             probs = logits.softmax(-1)
             # torch.multinomial's draw of one sample, without its argument checks: argmax p / E with E ~ Exp(1)
             action = probs.argmax(-1) if deterministic else (probs / torch.empty_like(probs).exponential_()).argmax(-1)
-            return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1).sum(-1)
+            return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1).sum(-1) if log_prob else None
         mean = self.actor(x)
         std = self.log_std.exp().expand_as(mean)
         action = mean if deterministic else torch.normal(mean, std)
-        return action, normal_log_prob(action, mean, std).sum(-1)
+        return action, normal_log_prob(action, mean, std).sum(-1) if log_prob else None
 
     def evaluate(self, x, action):
         """Joint log-prob and entropy (sums over the independent dimensions), and the value."""
@@ -433,7 +434,7 @@ def evaluate(policy, env_id, episodes, seed):
         done, total = False, 0.0
         while not done:
             x = torch.as_tensor(policy.normalizer.obs(obs[None]), device=policy.device)
-            action, _ = policy.agent.act(x, deterministic=True)
+            action, _ = policy.agent.act(x, deterministic=True, log_prob=False)
             obs, reward, terminated, truncated, _ = env.step(policy.to_env(action)[0])
             total += float(reward)
             done = terminated or truncated
@@ -699,7 +700,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                     global_step += args.num_envs
                     obs[step], dones[step] = next_obs, next_done
                     x = torch.from_numpy(next_obs).to(device)
-                    action, _ = agent.act(x)
+                    action, _ = agent.act(x, log_prob=False)
                     values[step] = agent.get_value(x).cpu().numpy()
                     actions[step] = action.cpu().numpy()
 
