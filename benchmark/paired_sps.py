@@ -625,8 +625,9 @@ def run_benchmark(args):
     if "sb3" in needs:
         versions["sb3"] = venv_version(cache, "sb3", "stable-baselines3")
 
-    work = os.path.join(cache, "last-run")  # logs and run dirs of this invocation only
-    shutil.rmtree(work, ignore_errors=True)
+    # logs and run dirs of this invocation only: its own folder, so that two invocations never share one
+    os.makedirs(os.path.join(cache, "runs"), exist_ok=True)
+    work = tempfile.mkdtemp(prefix=time.strftime("%Y%m%d-%H%M%S-"), dir=os.path.join(cache, "runs"))
     results = defaultdict(lambda: defaultdict(lambda: defaultdict(lambda: [None] * args.rounds)))
     rows = defaultdict(list)
     for _, run in runs:
