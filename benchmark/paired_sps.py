@@ -405,34 +405,41 @@ def cleanrl_root(cache, commit):
 
 
 def fetch_cleanrl(cache, source, commit):
-    """Copy the pinned commit's files into the cache from a checkout or a bare git dir. Returns how the commit was
-    established. Without --cleanrl-dir, a previous copy in the cache is used."""
+    """Copy the pinned commit's files into the cache from a checkout or a bare git dir (or, without --cleanrl-dir
+    and with no copy cached yet, download them by the commit's hash where the network allows). Returns how the
+    commit was established."""
     dest = cleanrl_root(cache, commit)
+    files, how = {}, commit
     if source is None:
         if all(os.path.isfile(os.path.join(dest, f)) for f in CLEANRL_FILES):
             with open(os.path.join(dest, "COMMIT")) as f:
                 return f.read().strip()
-        raise BenchError(f"CleanRL's scripts are not in the cache yet: pass --cleanrl-dir PATH (a checkout of "
-                         f"{CLEANRL_REPO} or its bare git dir holding commit {commit[:7]})")
-    if not os.path.isdir(source):
+        try:
+            import urllib.request
+            for f in CLEANRL_FILES:
+                with urllib.request.urlopen(f"https://raw.githubusercontent.com/{CLEANRL_REPO}/{commit}/{f}", timeout=30) as reply:
+                    files[f] = reply.read()
+        except OSError as e:
+            raise BenchError(f"CleanRL's scripts are not in the cache and could not be downloaded ({type(e).__name__}): "
+                             f"pass --cleanrl-dir PATH (a checkout of {CLEANRL_REPO} or its bare git dir holding "
+                             f"commit {commit[:7]})") from None
+    elif not os.path.isdir(source):
         raise BenchError(f"--cleanrl-dir {source!r} is not a directory")
-    git_dir = source if os.path.isfile(os.path.join(source, "HEAD")) else os.path.join(source, ".git")
-    files = {}
-    if os.path.exists(git_dir):
+    else:
+        git_dir = source if os.path.isfile(os.path.join(source, "HEAD")) else os.path.join(source, ".git")
         for f in CLEANRL_FILES:
-            p = subprocess.run(["git", "--git-dir", git_dir, "show", f"{commit}:{f}"], capture_output=True)
-            if p.returncode != 0:
-                raise BenchError(f"--cleanrl-dir {source!r}: no {f} at commit {commit[:7]} "
-                                 f"({p.stderr.decode(errors='replace').strip().splitlines()[-1:] or 'git failed'})")
-            files[f] = p.stdout
-        how = commit
-    else:  # a plain copy of the files: the commit cannot be checked
-        for f in CLEANRL_FILES:
-            if not os.path.isfile(os.path.join(source, f)):
-                raise BenchError(f"--cleanrl-dir {source!r} has no {f} (and is not a git repository)")
-            with open(os.path.join(source, f), "rb") as fh:
-                files[f] = fh.read()
-        how = f"unverified (files copied from {source}, not a git repository)"
+            if os.path.exists(git_dir):
+                p = subprocess.run(["git", "--git-dir", git_dir, "show", f"{commit}:{f}"], capture_output=True)
+                if p.returncode != 0:
+                    raise BenchError(f"--cleanrl-dir {source!r}: no {f} at commit {commit[:7]} "
+                                     f"({p.stderr.decode(errors='replace').strip().splitlines()[-1:] or 'git failed'})")
+                files[f] = p.stdout
+            else:  # a plain copy of the files: the commit cannot be checked
+                if not os.path.isfile(os.path.join(source, f)):
+                    raise BenchError(f"--cleanrl-dir {source!r} has no {f} (and is not a git repository)")
+                with open(os.path.join(source, f), "rb") as fh:
+                    files[f] = fh.read()
+                how = f"unverified (files copied from {source}, not a git repository)"
     for f, data in files.items():
         os.makedirs(os.path.dirname(os.path.join(dest, f)), exist_ok=True)
         with open(os.path.join(dest, f), "wb") as fh:
