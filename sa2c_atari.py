@@ -9,12 +9,17 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env wrappers -> network
 import contextlib
 import copy
 import difflib
+import fcntl
+import hashlib
 import io
+import math
 import os
 import random
 import re
 import signal
+import socket
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, fields
@@ -49,6 +54,8 @@ class Args:
     """if toggled, use CUDA when it is available (the CPU otherwise)"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
+    run_name: str = ""
+    """this run's directory under `--run-dir` (default: CleanRL's `{env}__{exp_name}__{seed}__{unix time}`); a fixed name lets a rerun find its run"""
     checkpoint_every: int = 1000
     """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
     resume: Optional[str] = None
@@ -112,7 +119,7 @@ class Args:
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
 # another device continues from the same state with that device's random streams, so not bit for bit.)
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "log_every", "env_threads"}
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "log_every", "env_threads"}
 
 
 def fail(flag: str, message: str):
@@ -169,19 +176,22 @@ def parse_args(argv=None):
             path = find_checkpoint(path)
             if not os.path.isfile(path):
                 fail("--resume", f"no checkpoint at {path!r}")
-            try:  # our own file: it holds numpy/ALE state objects, hence weights_only=False
-                checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            try:
+                checkpoint = load_checkpoint(path)
             except Exception as e:
-                fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+                fail("--resume", f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}")
             if not isinstance(checkpoint, dict) or "args" not in checkpoint:
                 fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+            if checkpoint.pop("unchecked", False):
+                print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
             checkpoint["path"] = path
             # checkpoints from before the ale-vector backend were made with the Python wrappers
-            checkpoint["args"] = {"env_backend": "gymnasium", "env_threads": 0, "bf16": False, **checkpoint["args"]}
+            checkpoint["args"] = args_from_checkpoint({"env_backend": "gymnasium", **checkpoint["args"]}, path)
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
+    check_flags(args)
     try:
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
@@ -202,7 +212,7 @@ def parse_args(argv=None):
     for name in ("num_envs", "num_steps", "total_timesteps", "log_every"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (("learning_rate", args.learning_rate > 0, "> 0"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+    for name, ok, rule in (("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
                            ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("ent_coef", args.ent_coef >= 0, ">= 0"),
                            ("vf_coef", args.vf_coef >= 0, ">= 0"), ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
                            ("rmsprop_decay", 0 <= args.rmsprop_decay < 1, "in [0, 1)"),
@@ -219,6 +229,182 @@ def parse_args(argv=None):
     if args.stop_after_updates is not None and args.stop_after_updates < 1:
         fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
     return args, checkpoint
+
+
+# ------------------------------------------------------------------------------------------------
+# Run directory and checkpoints: one writer per run directory, checkpoints that carry their own checksum, a
+# failed write as one line (never a traceback, never a damaged checkpoint), SIGINT/SIGTERM as a request to stop
+# at the next update boundary. The same text in all six scripts; tests/test_faults.py holds the copies equal.
+# ------------------------------------------------------------------------------------------------
+CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
+EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
+
+
+class WriteError(Exception):
+    """A write into the run directory failed; the message is the one line the user sees."""
+
+
+def check_flags(args):
+    """Before any work: every float flag is a finite number, every name that becomes a path is a plain name."""
+    for f in fields(args):
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
+    for name in ("exp_name", "run_name"):
+        value = getattr(args, name)
+        if (value or name == "exp_name") and (not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value):
+            fail(f"--{name.replace('_', '-')}", f"{value!r} must be a plain name (no path separator, no '..'): it names a folder")
+
+
+def args_from_checkpoint(saved: dict, path: str) -> dict:
+    """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
+    (named); a field this revision added since takes its default, with a one-line note."""
+    known = {f.name for f in fields(Args)}
+    unknown = sorted(set(saved) - known)
+    if unknown:
+        fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
+                         f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
+    added = [f for f in fields(Args) if f.name not in saved]
+    if added and int(os.environ.get("RANK", "0")) == 0:
+        print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
+              + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)
+    defaults = Args()
+    return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
+
+
+def lock_run_dir(path: str, flag: str):
+    """Create the run directory if needed and take its writer lock: an OS lock (flock) on `path/.lock`, which the
+    OS drops when the holder dies, however it dies, so a stale lock never blocks a resume. Returns the lock's fd."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd = os.open(os.path.join(path, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        fail(flag, f"cannot use {path!r} as a run directory: {e.strerror}")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        fail(flag, f"{path!r} is in use by {holder}: one writer per run directory")
+    except OSError as e:  # a filesystem without locks (some network mounts): go on, unprotected, and say so
+        print(f"warning: cannot lock {path!r} ({e.strerror}): nothing stops a second writer", file=sys.stderr)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    for name in os.listdir(path):  # a writer killed mid-checkpoint left its temporary file; nobody else can be writing
+        if name.startswith("checkpoint.pt.tmp"):
+            os.remove(os.path.join(path, name))
+    return fd
+
+
+def start_fresh(path: str):
+    """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
+    killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
+    if os.path.exists(os.path.join(path, "checkpoint.pt")):
+        fail("--run-name", f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name")
+    stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
+    for name in stale:
+        os.remove(os.path.join(path, name))
+    if stale:
+        print(f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
+              file=sys.stderr)
+
+
+def save_checkpoint(state: dict, path: str):
+    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
+    file removed, the previous checkpoint untouched) when the disk says no."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    payload = buffer.getbuffer()
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(CHECKPOINT_HEADER + hashlib.sha256(payload).hexdigest().encode() + b"\n")
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before it replaces the last good one
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise WriteError(f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged") from None
+    with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
+        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def load_checkpoint(path: str) -> dict:
+    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
+    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if data.startswith(b"PK\x03\x04"):
+        payload, unchecked = data, True
+    else:
+        header, _, payload = data.partition(b"\n")
+        if not header.startswith(CHECKPOINT_HEADER):
+            raise ValueError("not a checkpoint of these scripts, or its header is damaged")
+        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER):]:
+            raise ValueError("its bytes are damaged: the checksum does not match")
+        unchecked = False
+    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
+    if isinstance(checkpoint, dict) and unchecked:
+        checkpoint["unchecked"] = True
+    return checkpoint
+
+
+class StopRequest:
+    """SIGINT/SIGTERM (Ctrl-C, a cluster's preemption or time limit) as a request: the training loop looks at it at
+    each update boundary, writes a checkpoint and exits 130. The handler only records the signal, so no signal can
+    interrupt a checkpoint write; a second one says what is happening (SIGKILL still abandons the run, and then the
+    last checkpoint on disk is intact)."""
+
+    def __init__(self):
+        self.signals = []
+
+    def __enter__(self):
+        self.handlers = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.handlers.items():
+            signal.signal(sig, handler)
+
+    def __bool__(self):
+        return bool(self.signals)
+
+    def handle(self, signum, frame):
+        what = ("stopping at the end of this update, with a checkpoint" if not self.signals else
+                "already stopping: the checkpoint is written at the end of this update")
+        os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
+        self.signals.append(signum)
+
+
+def quiet_writer_thread():
+    """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
+    prints it as a traceback of its own: keep that one off the terminal."""
+    default = threading.excepthook
+
+    def hook(hook_args):
+        if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
+            default(hook_args)
+
+    threading.excepthook = hook
+
+
+def first_non_finite(module, optimizer):
+    """The first trainable weight or optimizer-state tensor holding inf or nan (None if there is none). The fast path
+    is one sum per tensor and one host sync; only a non-finite sum (or an overflowing one) is looked at closely."""
+    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
+    names = {id(p): name for name, p in named}
+    named = [(f"weight {name}", p) for name, p in named] + [
+        (f"optimizer state {key} of {names.get(id(p), '?')}", v) for p, state in optimizer.state.items()
+        for key, v in state.items() if torch.is_tensor(v) and v.is_floating_point()]
+    with torch.no_grad():
+        if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
+            return None
+        return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -677,12 +863,14 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     num_iterations = args.total_timesteps // batch_size
 
     if checkpoint is None:
-        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_name = args.run_name or f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_path = os.path.join(args.run_dir, run_name)
     else:
         run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    os.makedirs(run_path, exist_ok=True)
+    lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")  # before any work; held until we exit
     ckpt_path = os.path.join(run_path, "checkpoint.pt")
+    if checkpoint is None:
+        start_fresh(run_path)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -758,8 +946,14 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         }
 
     def save(state):
-        torch.save(state, ckpt_path + ".tmp")
-        os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
+        save_checkpoint(state, ckpt_path)
+        saved.append(state["iteration"])
+
+    saved = [checkpoint["iteration"]] if checkpoint is not None else []  # the updates on disk, the last one last
+
+    def diverged(what, kept):
+        print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; {kept}; stopping", file=sys.stderr)
+        sys.exit(EXIT_NON_FINITE)
 
     # the rollout lives on the device: one host->device copy of the observations per step
     obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8, device=device)
@@ -770,125 +964,127 @@ def main(args: Args, checkpoint: Optional[dict] = None):
 
     # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130. A flag, not
     # an exception: the state to save is then the live one at an update boundary, with nothing copied per update.
-    stop = []
-
-    def request_stop(signum, frame):
-        if not stop:
-            print(f"\n{signal.Signals(signum).name}: stopping after this update, with a checkpoint", file=sys.stderr, flush=True)
-        stop.append(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     start_time, start_step = time.time(), global_step
     iteration = start_iteration - 1
+    quiet_writer_thread()
     try:
-        for iteration in range(start_iteration, num_iterations + 1):
-            # what the NaN guard saves: the update's one optimizer step comes after the guard, so the live weights
-            # are still the ones from before it (no copy per update)
-            before = snapshot(iteration - 1)
-            frac = 1.0 - (iteration - 1.0) / num_iterations
-            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
-            optimizer.param_groups[0]["lr"] = lr
+        with StopRequest() as stop:
+            for iteration in range(start_iteration, num_iterations + 1):
+                # what the NaN guard saves: the update's one optimizer step comes after the guard, so the live weights
+                # are still the ones from before it (no copy per update)
+                before = snapshot(iteration - 1)
+                frac = 1.0 - (iteration - 1.0) / num_iterations
+                lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+                optimizer.param_groups[0]["lr"] = lr
 
-            for step in range(args.num_steps):
-                global_step += args.num_envs
-                obs[step] = torch.as_tensor(next_obs)
-                dones[step] = torch.as_tensor(next_done)
-                with torch.inference_mode(), autocast():
-                    logits, value = agent.get_logits_and_value(obs[step])
-                    action = Categorical(logits=logits.float()).sample()
-                    values[step], actions[step] = value.float(), action
+                for step in range(args.num_steps):
+                    global_step += args.num_envs
+                    obs[step] = torch.as_tensor(next_obs)
+                    dones[step] = torch.as_tensor(next_done)
+                    with torch.inference_mode(), autocast():
+                        logits, value = agent.get_logits_and_value(obs[step])
+                        action = Categorical(logits=logits.float()).sample()
+                        values[step], actions[step] = value.float(), action
 
-                next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
-                reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
-                window["flips"] += int(flipped.sum())
-                next_done = np.logical_or(terminations, truncations)
-                if "final_info" in infos:
-                    reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
-                    episode = infos["final_info"].get("episode")
-                    for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
-                        recent_returns.append(float(episode["r"][i]))
-                        writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
-                        writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
-                rewards[step] = torch.as_tensor(reward)
+                    next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
+                    reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
+                    window["flips"] += int(flipped.sum())
+                    next_done = np.logical_or(terminations, truncations)
+                    if "final_info" in infos:
+                        reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                        episode = infos["final_info"].get("episode")
+                        for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                            recent_returns.append(float(episode["r"][i]))
+                            writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                            writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                    rewards[step] = torch.as_tensor(reward)
 
-            next_value = torch.as_tensor(value_fn(next_obs), device=device)
-            advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32, device=device),
-                                      args.gamma, args.gae_lambda)
+                next_value = torch.as_tensor(value_fn(next_obs), device=device)
+                advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32, device=device),
+                                          args.gamma, args.gae_lambda)
 
-            b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
-            b_actions, b_advantages, b_returns, b_values = actions.reshape(-1), advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+                b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
+                b_actions, b_advantages, b_returns, b_values = actions.reshape(-1), advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
 
-            # one gradient step on the whole rollout
-            with autocast():
-                logits, newvalue = agent.get_logits_and_value(b_obs)
-            loss, stats = sa2c_loss(
-                logits.float(), b_actions, b_advantages, newvalue.float(), b_returns,
-                alpha=args.alpha, beta=args.beta, z=args.z, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
-                norm_adv=args.norm_adv,
-            )
-            optimizer.zero_grad()
-            what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
-            if what is None:
-                loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
-            if what is not None:  # checked before the step: the weights are still finite
-                save(before)
-                print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; "
-                      f"saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
-                sys.exit(3)
-            optimizer.step()
+                # one gradient step on the whole rollout
+                with autocast():
+                    logits, newvalue = agent.get_logits_and_value(b_obs)
+                loss, stats = sa2c_loss(
+                    logits.float(), b_actions, b_advantages, newvalue.float(), b_returns,
+                    alpha=args.alpha, beta=args.beta, z=args.z, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                    norm_adv=args.norm_adv,
+                )
+                optimizer.zero_grad()
+                what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
+                if what is None:
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+                if what is not None:  # checked before the step: the weights are still finite
+                    save(before)
+                    diverged(what, f"saved the state before this update to {ckpt_path}")
+                optimizer.step()
+                # a finite loss and gradient can still step to inf (a huge learning rate). The state before the step
+                # was not copied (that would cost every update), so the last checkpoint on disk stays the resume point.
+                if (bad := first_non_finite(agent, optimizer)) is not None:
+                    diverged(f"{bad} after the step", f"kept the last checkpoint, of update {saved[-1]}, in {ckpt_path}"
+                             if saved else "no checkpoint was written before it")
 
-            for k, v in stats.items():  # summed on the device: no host sync per update
-                window["sums"][k] = window["sums"].get(k, 0.0) + v
-            window["updates"] += 1
-            y_pred, y_true = b_values.cpu().numpy().astype(np.float64), b_returns.cpu().numpy().astype(np.float64)
-            window["ev"] += [len(y_true), y_true.sum(), (y_true ** 2).sum(), (y_true - y_pred).sum(), ((y_true - y_pred) ** 2).sum()]
+                for k, v in stats.items():  # summed on the device: no host sync per update
+                    window["sums"][k] = window["sums"].get(k, 0.0) + v
+                window["updates"] += 1
+                y_pred, y_true = b_values.cpu().numpy().astype(np.float64), b_returns.cpu().numpy().astype(np.float64)
+                window["ev"] += [len(y_true), y_true.sum(), (y_true ** 2).sum(), (y_true - y_pred).sum(), ((y_true - y_pred) ** 2).sum()]
 
-            if iteration % args.log_every == 0 or iteration == num_iterations:
-                sums, n = {k: float(v) for k, v in window["sums"].items()}, window["updates"]
-                count, y_sum, y_sq, e_sum, e_sq = window["ev"]
-                var_y, var_e = y_sq / count - (y_sum / count) ** 2, e_sq / count - (e_sum / count) ** 2
-                explained_var = np.nan if var_y <= 0 else 1 - var_e / var_y
-                sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
-                sps = int((global_step - start_step) / (time.time() - start_time))
+                if iteration % args.log_every == 0 or iteration == num_iterations:
+                    sums, n = {k: float(v) for k, v in window["sums"].items()}, window["updates"]
+                    count, y_sum, y_sq, e_sum, e_sq = window["ev"]
+                    var_y, var_e = y_sq / count - (y_sum / count) ** 2, e_sq / count - (e_sum / count) ** 2
+                    explained_var = np.nan if var_y <= 0 else 1 - var_e / var_y
+                    sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+                    sps = int((global_step - start_step) / (time.time() - start_time))
 
-                writer.add_scalar("charts/learning_rate", lr, global_step)
-                for k, v in sums.items():
-                    writer.add_scalar(f"losses/{k}", v / n, global_step)
-                writer.add_scalar("losses/explained_variance", explained_var, global_step)
-                writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
-                writer.add_scalar("charts/bsc_flip_rate", window["flips"] / (n * batch_size), global_step)
-                writer.add_scalar("charts/SPS", sps, global_step)
-                writer.flush()
-                mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                      f"actor {sums['actor_loss'] / n:.4f}  reverse {sums['reverse_loss'] / n:.4f}  "
-                      f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%", flush=True)
-                window = new_window()
+                    writer.add_scalar("charts/learning_rate", lr, global_step)
+                    for k, v in sums.items():
+                        writer.add_scalar(f"losses/{k}", v / n, global_step)
+                    writer.add_scalar("losses/explained_variance", explained_var, global_step)
+                    writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+                    writer.add_scalar("charts/bsc_flip_rate", window["flips"] / (n * batch_size), global_step)
+                    writer.add_scalar("charts/SPS", sps, global_step)
+                    writer.flush()
+                    mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                    print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                          f"actor {sums['actor_loss'] / n:.4f}  reverse {sums['reverse_loss'] / n:.4f}  "
+                          f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%", flush=True)
+                    window = new_window()
 
-            if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                    save(snapshot(iteration))
+                if stop:
+                    if saved[-1:] != [iteration]:
+                        save(snapshot(iteration))
+                    print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
+                    sys.exit(EXIT_INTERRUPTED)
+                if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                    save(snapshot(iteration))
+                    print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                    break
+            if iteration == num_iterations:
                 save(snapshot(iteration))
-            if stop:
-                save(snapshot(iteration))
-                print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
-                sys.exit(130)
-            if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
-                save(snapshot(iteration))
-                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
-                break
+                if args.save_model:
+                    model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
+                    torch.save(agent.state_dict(), model_path)
+                    print(f"model saved to {model_path}")
+            writer.close()
+    except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
+        print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
     finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
         envs.close()
-        writer.close()
-
-    if iteration == num_iterations:
-        save(snapshot(iteration))
-        if args.save_model:
-            model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
-            torch.save(agent.state_dict(), model_path)
-            print(f"model saved to {model_path}")
+        with contextlib.suppress(OSError):
+            writer.close()
+        os.close(lock)
     return run_path
 
 

@@ -10,13 +10,17 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> n
 """
 import contextlib
 import difflib
+import fcntl
+import hashlib
 import io
 import math
 import os
 import random
 import re
 import signal
+import socket
 import sys
+import threading
 import time
 import warnings
 from collections import deque
@@ -52,6 +56,8 @@ class Args:
     """if toggled, use CUDA when it is available (a 64x64 MLP is faster on the CPU)"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
+    run_name: str = ""
+    """this run's directory under `--run-dir` (default: `{task}__{exp_name}__{seed}__{unix time}`, as CleanRL names runs); a fixed name lets a rerun find its run"""
     checkpoint_every: int = 10
     """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
     resume: Optional[str] = None
@@ -125,7 +131,7 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "eval_only",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "eval_only",
                      "eval_episodes"}
 
 
@@ -199,17 +205,21 @@ def parse_args(argv=None):
             path = find_checkpoint(path)
             if not os.path.isfile(path):
                 fail("--resume", f"no checkpoint at {path!r}")
-            try:  # our own file: it holds numpy RNG states, hence weights_only=False
-                checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            try:
+                checkpoint = load_checkpoint(path)
             except Exception as e:
-                fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+                fail("--resume", f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}")
             if not isinstance(checkpoint, dict) or "args" not in checkpoint:
                 fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+            if checkpoint.pop("unchecked", False):
+                print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
             checkpoint["path"] = path
+            checkpoint["args"] = args_from_checkpoint(checkpoint["args"], path)
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
+    check_flags(args)
     try:  # makes the environment once, to check that it exists and has a bounded Box action space
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
@@ -237,7 +247,7 @@ def parse_args(argv=None):
     for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps", "eval_episodes"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (("learning_rate", args.learning_rate > 0, "> 0"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+    for name, ok, rule in (("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
                            ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("clip_coef", args.clip_coef > 0, "> 0"),
                            ("ent_coef", args.ent_coef >= 0, ">= 0"), ("vf_coef", args.vf_coef >= 0, ">= 0"),
                            ("max_grad_norm", args.max_grad_norm > 0, "> 0"), ("clip_obs", args.clip_obs > 0, "> 0"),
@@ -254,6 +264,182 @@ def parse_args(argv=None):
     if args.stop_after_updates is not None and args.stop_after_updates < 1:
         fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
     return args, checkpoint
+
+
+# ------------------------------------------------------------------------------------------------
+# Run directory and checkpoints: one writer per run directory, checkpoints that carry their own checksum, a
+# failed write as one line (never a traceback, never a damaged checkpoint), SIGINT/SIGTERM as a request to stop
+# at the next update boundary. The same text in all six scripts; tests/test_faults.py holds the copies equal.
+# ------------------------------------------------------------------------------------------------
+CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
+EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
+
+
+class WriteError(Exception):
+    """A write into the run directory failed; the message is the one line the user sees."""
+
+
+def check_flags(args):
+    """Before any work: every float flag is a finite number, every name that becomes a path is a plain name."""
+    for f in fields(args):
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
+    for name in ("exp_name", "run_name"):
+        value = getattr(args, name)
+        if (value or name == "exp_name") and (not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value):
+            fail(f"--{name.replace('_', '-')}", f"{value!r} must be a plain name (no path separator, no '..'): it names a folder")
+
+
+def args_from_checkpoint(saved: dict, path: str) -> dict:
+    """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
+    (named); a field this revision added since takes its default, with a one-line note."""
+    known = {f.name for f in fields(Args)}
+    unknown = sorted(set(saved) - known)
+    if unknown:
+        fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
+                         f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
+    added = [f for f in fields(Args) if f.name not in saved]
+    if added and int(os.environ.get("RANK", "0")) == 0:
+        print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
+              + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)
+    defaults = Args()
+    return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
+
+
+def lock_run_dir(path: str, flag: str):
+    """Create the run directory if needed and take its writer lock: an OS lock (flock) on `path/.lock`, which the
+    OS drops when the holder dies, however it dies, so a stale lock never blocks a resume. Returns the lock's fd."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd = os.open(os.path.join(path, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        fail(flag, f"cannot use {path!r} as a run directory: {e.strerror}")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        fail(flag, f"{path!r} is in use by {holder}: one writer per run directory")
+    except OSError as e:  # a filesystem without locks (some network mounts): go on, unprotected, and say so
+        print(f"warning: cannot lock {path!r} ({e.strerror}): nothing stops a second writer", file=sys.stderr)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    for name in os.listdir(path):  # a writer killed mid-checkpoint left its temporary file; nobody else can be writing
+        if name.startswith("checkpoint.pt.tmp"):
+            os.remove(os.path.join(path, name))
+    return fd
+
+
+def start_fresh(path: str):
+    """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
+    killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
+    if os.path.exists(os.path.join(path, "checkpoint.pt")):
+        fail("--run-name", f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name")
+    stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
+    for name in stale:
+        os.remove(os.path.join(path, name))
+    if stale:
+        print(f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
+              file=sys.stderr)
+
+
+def save_checkpoint(state: dict, path: str):
+    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
+    file removed, the previous checkpoint untouched) when the disk says no."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    payload = buffer.getbuffer()
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(CHECKPOINT_HEADER + hashlib.sha256(payload).hexdigest().encode() + b"\n")
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before it replaces the last good one
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise WriteError(f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged") from None
+    with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
+        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def load_checkpoint(path: str) -> dict:
+    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
+    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if data.startswith(b"PK\x03\x04"):
+        payload, unchecked = data, True
+    else:
+        header, _, payload = data.partition(b"\n")
+        if not header.startswith(CHECKPOINT_HEADER):
+            raise ValueError("not a checkpoint of these scripts, or its header is damaged")
+        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER):]:
+            raise ValueError("its bytes are damaged: the checksum does not match")
+        unchecked = False
+    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
+    if isinstance(checkpoint, dict) and unchecked:
+        checkpoint["unchecked"] = True
+    return checkpoint
+
+
+class StopRequest:
+    """SIGINT/SIGTERM (Ctrl-C, a cluster's preemption or time limit) as a request: the training loop looks at it at
+    each update boundary, writes a checkpoint and exits 130. The handler only records the signal, so no signal can
+    interrupt a checkpoint write; a second one says what is happening (SIGKILL still abandons the run, and then the
+    last checkpoint on disk is intact)."""
+
+    def __init__(self):
+        self.signals = []
+
+    def __enter__(self):
+        self.handlers = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.handlers.items():
+            signal.signal(sig, handler)
+
+    def __bool__(self):
+        return bool(self.signals)
+
+    def handle(self, signum, frame):
+        what = ("stopping at the end of this update, with a checkpoint" if not self.signals else
+                "already stopping: the checkpoint is written at the end of this update")
+        os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
+        self.signals.append(signum)
+
+
+def quiet_writer_thread():
+    """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
+    prints it as a traceback of its own: keep that one off the terminal."""
+    default = threading.excepthook
+
+    def hook(hook_args):
+        if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
+            default(hook_args)
+
+    threading.excepthook = hook
+
+
+def first_non_finite(module, optimizer):
+    """The first trainable weight or optimizer-state tensor holding inf or nan (None if there is none). The fast path
+    is one sum per tensor and one host sync; only a non-finite sum (or an overflowing one) is looked at closely."""
+    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
+    names = {id(p): name for name, p in named}
+    named = [(f"weight {name}", p) for name, p in named] + [
+        (f"optimizer state {key} of {names.get(id(p), '?')}", v) for p, state in optimizer.state.items()
+        for key, v in state.items() if torch.is_tensor(v) and v.is_floating_point()]
+    with torch.no_grad():
+        if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
+            return None
+        return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -556,12 +742,15 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     bins = args.bins if args.actions == "discrete" else None
 
     if checkpoint is None:
-        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_name = args.run_name or f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_path = os.path.join(args.run_dir, run_name)
     else:
         run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    os.makedirs(run_path, exist_ok=True)
+    # before any work, held until we exit (an evaluation only reads, so it takes no lock)
+    lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir") if not args.eval_only else None
     ckpt_path = os.path.join(run_path, "checkpoint.pt")
+    if checkpoint is None:
+        start_fresh(run_path)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -647,133 +836,151 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         }
 
     def save(state):
-        torch.save(state, ckpt_path + ".tmp")
-        os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
+        save_checkpoint(state, ckpt_path)
+        saved.append(state["iteration"])
+
+    saved = [checkpoint["iteration"]] if checkpoint is not None else []  # the updates on disk, the last one last
+
+    def diverged(what):
+        """Non-finite numbers: stop, with the state before this update (finite weights) as the checkpoint."""
+        save(state)
+        print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; saved the state before this "
+              f"update to {ckpt_path}; stopping", file=sys.stderr)
+        sys.exit(EXIT_NON_FINITE)
 
     # rollout storage in numpy (a numpy row write costs a fraction of a torch one), seen as tensors without a copy
     obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)
     actions = np.zeros((args.num_steps, args.num_envs, action_dim), np.int64 if bins else np.float32)
     logprobs, rewards, dones, values = (np.zeros((args.num_steps, args.num_envs), np.float32) for _ in range(4))
 
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt -> checkpoint
+    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
     start_time, start_step = time.time(), global_step
     state = snapshot(start_iteration - 1)
     iteration = start_iteration - 1
+    quiet_writer_thread()
     try:
-        for iteration in range(start_iteration, num_iterations + 1):
-            frac = 1.0 - (iteration - 1.0) / num_iterations
-            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
-            optimizer.param_groups[0]["lr"] = lr
+        with StopRequest() as stop:
+            for iteration in range(start_iteration, num_iterations + 1):
+                frac = 1.0 - (iteration - 1.0) / num_iterations
+                lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+                optimizer.param_groups[0]["lr"] = lr
 
-            with torch.inference_mode():  # the rollout's forward passes are data, not graph: no autograd bookkeeping
-                for step in range(args.num_steps):
-                    global_step += args.num_envs
-                    obs[step], dones[step] = next_obs, next_done
-                    x = torch.from_numpy(next_obs).to(device)
-                    action, logprob = agent.act(x)
-                    values[step] = agent.get_value(x).cpu().numpy()
-                    actions[step], logprobs[step] = action.cpu().numpy(), logprob.cpu().numpy()
+                with torch.inference_mode():  # the rollout's forward passes are data, not graph: no autograd bookkeeping
+                    for step in range(args.num_steps):
+                        global_step += args.num_envs
+                        obs[step], dones[step] = next_obs, next_done
+                        x = torch.from_numpy(next_obs).to(device)
+                        action, logprob = agent.act(x)
+                        values[step] = agent.get_value(x).cpu().numpy()
+                        actions[step], logprobs[step] = action.cpu().numpy(), logprob.cpu().numpy()
 
-                    raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
-                    next_done = np.logical_or(terminations, truncations)
-                    # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
-                    # noise on top of the normalised reward (the paper's placement)
-                    reward = normalizer.reward(raw_reward, next_done)
-                    if args.reward_noise_std > 0:
-                        reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
-                    next_obs = normalizer.obs(raw_obs, update=True)
-                    if "final_info" in infos:
-                        reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
-                        episode = infos["final_info"].get("episode")
-                        for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
-                            recent_returns.append(float(episode["r"][i]))
-                            writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
-                            writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
-                    rewards[step] = reward
-                next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
-            advantages, returns = gae(torch.from_numpy(rewards), torch.from_numpy(values), torch.from_numpy(dones), next_value,
-                                      torch.from_numpy(next_done.astype(np.float32)), args.gamma, args.gae_lambda)
+                        raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
+                        next_done = np.logical_or(terminations, truncations)
+                        # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
+                        # noise on top of the normalised reward (the paper's placement)
+                        reward = normalizer.reward(raw_reward, next_done)
+                        if args.reward_noise_std > 0:
+                            reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
+                        next_obs = normalizer.obs(raw_obs, update=True)
+                        if "final_info" in infos:
+                            reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                            episode = infos["final_info"].get("episode")
+                            for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                                recent_returns.append(float(episode["r"][i]))
+                                writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                                writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                        rewards[step] = reward
+                    next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
+                advantages, returns = gae(torch.from_numpy(rewards), torch.from_numpy(values), torch.from_numpy(dones), next_value,
+                                          torch.from_numpy(next_done.astype(np.float32)), args.gamma, args.gae_lambda)
 
-            b_obs, b_actions = torch.from_numpy(obs).reshape(-1, obs_dim), torch.from_numpy(actions).reshape(-1, action_dim)
-            b_logprobs, b_advantages = torch.from_numpy(logprobs).reshape(-1), advantages.reshape(-1)
-            b_returns, b_values = returns.reshape(-1), torch.from_numpy(values).reshape(-1)
+                b_obs, b_actions = torch.from_numpy(obs).reshape(-1, obs_dim), torch.from_numpy(actions).reshape(-1, action_dim)
+                b_logprobs, b_advantages = torch.from_numpy(logprobs).reshape(-1), advantages.reshape(-1)
+                b_returns, b_values = returns.reshape(-1), torch.from_numpy(values).reshape(-1)
 
-            sums, n_minibatches = {}, 0
-            b_inds = np.arange(batch_size)
-            for epoch in range(args.update_epochs):
-                np.random.shuffle(b_inds)
-                for start in range(0, batch_size, minibatch_size):
-                    mb = torch.as_tensor(b_inds[start:start + minibatch_size])
-                    newlogprob, entropy, newvalue = agent.evaluate(b_obs[mb].to(device), b_actions[mb].to(device))
-                    loss, stats = sppo_loss(
-                        newlogprob, entropy, b_logprobs[mb].to(device), b_advantages[mb].to(device),
-                        newvalue, b_returns[mb].to(device), b_values[mb].to(device),
-                        alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=args.clip_coef, ent_coef=args.ent_coef,
-                        vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
-                    )
-                    optimizer.zero_grad()
-                    what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
-                    if what is None:
-                        loss.backward()
-                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                        what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
-                    if what is not None:  # checked before the step: the weights are still finite
+                sums, n_minibatches = {}, 0
+                b_inds = np.arange(batch_size)
+                for epoch in range(args.update_epochs):
+                    np.random.shuffle(b_inds)
+                    for start in range(0, batch_size, minibatch_size):
+                        mb = torch.as_tensor(b_inds[start:start + minibatch_size])
+                        newlogprob, entropy, newvalue = agent.evaluate(b_obs[mb].to(device), b_actions[mb].to(device))
+                        loss, stats = sppo_loss(
+                            newlogprob, entropy, b_logprobs[mb].to(device), b_advantages[mb].to(device),
+                            newvalue, b_returns[mb].to(device), b_values[mb].to(device),
+                            alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=args.clip_coef, ent_coef=args.ent_coef,
+                            vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
+                        )
+                        optimizer.zero_grad()
+                        what = None if torch.isfinite(loss) else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                        if what is None:
+                            loss.backward()
+                            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                            what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+                        if what is not None:  # checked before the step: the weights are still finite
+                            diverged(f"{what} in epoch {epoch + 1}")
+                        optimizer.step()
+                        for k, v in stats.items():  # summed on the device: no host sync per minibatch
+                            sums[k] = sums.get(k, 0.0) + v
+                        n_minibatches += 1
+                # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
+                if (bad := first_non_finite(agent, optimizer)) is not None:
+                    diverged(f"{bad} after the update's last step")
+                sums = {k: float(v) for k, v in sums.items()}
+                if not bins:
+                    sums.pop("reverse_loss")  # a Gaussian has densities, not probabilities: no reverse loss
+
+                y_pred, y_true = b_values.numpy(), b_returns.numpy()
+                var_y = np.var(y_true)
+                explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+                sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+                sps = int((global_step - start_step) / (time.time() - start_time))
+
+                writer.add_scalar("charts/learning_rate", lr, global_step)
+                for k, v in sums.items():
+                    writer.add_scalar(f"losses/{k}", v / n_minibatches, global_step)
+                writer.add_scalar("losses/explained_variance", explained_var, global_step)
+                writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+                writer.add_scalar("charts/SPS", sps, global_step)
+                if not bins:
+                    writer.add_scalar("charts/action_std", agent.log_std.exp().mean().item(), global_step)
+                mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                      f"actor {sums['actor_loss'] / n_minibatches:.4f}  value {sums['value_loss'] / n_minibatches:.4f}  "
+                      f"sign-change {sign_change_rate:.1f}%", flush=True)
+                if iteration == num_iterations or (next_eval is not None and global_step >= next_eval):
+                    run_evaluation()
+                    next_eval = next_eval and (global_step // args.eval_every + 1) * args.eval_every
+                writer.flush()
+
+                state = snapshot(iteration)
+                if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                    save(state)
+                if stop:
+                    if saved[-1:] != [iteration]:
                         save(state)
-                        print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, epoch {epoch + 1}, step "
-                              f"{global_step}; saved the state before this update to {ckpt_path}; stopping", file=sys.stderr)
-                        sys.exit(3)
-                    optimizer.step()
-                    for k, v in stats.items():  # summed on the device: no host sync per minibatch
-                        sums[k] = sums.get(k, 0.0) + v
-                    n_minibatches += 1
-            sums = {k: float(v) for k, v in sums.items()}
-            if not bins:
-                sums.pop("reverse_loss")  # a Gaussian has densities, not probabilities: no reverse loss
-
-            y_pred, y_true = b_values.numpy(), b_returns.numpy()
-            var_y = np.var(y_true)
-            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-            sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
-            sps = int((global_step - start_step) / (time.time() - start_time))
-
-            writer.add_scalar("charts/learning_rate", lr, global_step)
-            for k, v in sums.items():
-                writer.add_scalar(f"losses/{k}", v / n_minibatches, global_step)
-            writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
-            if not bins:
-                writer.add_scalar("charts/action_std", agent.log_std.exp().mean().item(), global_step)
-            mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-            print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                  f"actor {sums['actor_loss'] / n_minibatches:.4f}  value {sums['value_loss'] / n_minibatches:.4f}  "
-                  f"sign-change {sign_change_rate:.1f}%", flush=True)
-            if iteration == num_iterations or (next_eval is not None and global_step >= next_eval):
-                run_evaluation()
-                next_eval = next_eval and (global_step // args.eval_every + 1) * args.eval_every
-            writer.flush()
-
-            state = snapshot(iteration)
-            if args.checkpoint_every and iteration % args.checkpoint_every == 0:
+                    print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
+                    sys.exit(EXIT_INTERRUPTED)
+                if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                    save(state)
+                    print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                    break
+            if iteration == num_iterations:
                 save(state)
-            if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
-                save(state)
-                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
-                break
-    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (a cluster's time limit or preemption): keep the last update
-        save(state)
-        print(f"\ninterrupted; saved the state after update {state['iteration']} to {ckpt_path}", file=sys.stderr)
-        sys.exit(130)
+                if args.save_model:
+                    model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
+                    torch.save({"model": agent.state_dict(), "normalizer": normalizer.state_dict(), "args": asdict(args)}, model_path)
+                    print(f"model saved to {model_path}")
+            writer.close()
+    except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
+        print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
     finally:
         envs.close()
-        writer.close()
-
-    if iteration == num_iterations:
-        save(state)
-        if args.save_model:
-            model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
-            torch.save({"model": agent.state_dict(), "normalizer": normalizer.state_dict(), "args": asdict(args)}, model_path)
-            print(f"model saved to {model_path}")
+        with contextlib.suppress(OSError):
+            writer.close()
+        os.close(lock)
     return run_path
 
 

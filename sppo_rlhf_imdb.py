@@ -19,6 +19,7 @@ reverse RL loss are per token, with padding masked out everywhere.
 import contextlib
 import copy
 import csv
+import fcntl
 import hashlib
 import importlib.metadata
 import io
@@ -28,7 +29,9 @@ import os
 import random
 import re
 import signal
+import socket
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from typing import Optional
@@ -56,6 +59,8 @@ class Args:
     """if toggled, run on CUDA (bf16 autocast where the GPU supports it); the CPU otherwise"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, summary.json)"""
+    run_name: str = ""
+    """this run's directory under `--run-dir` (default: `{task}__{exp_name}__{seed}__{unix time}`, as CleanRL names runs); a fixed name lets a rerun find its run"""
     cache_dir: str = "~/.cache/symmetric_rl"
     """where the converted offline policy and the offline reward model are built once and kept"""
     checkpoint_every: int = 1
@@ -159,7 +164,7 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "cache_dir",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "cache_dir",
                      "prepare_only", "micro_batch_size"}
 # (--micro-batch-size changes only the order of float sums: the same step up to rounding. --eval-batch-size is not
 # here: it also batches the rollout's sampling, and another batching draws other tokens.)
@@ -211,15 +216,19 @@ def parse_args(argv=None):
             path = find_checkpoint(path)
             if not os.path.isfile(path):
                 fail("--resume", f"no checkpoint at {path!r}")
-            try:  # our own file: it holds numpy/python RNG states, hence weights_only=False
-                checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            try:
+                checkpoint = load_checkpoint(path)
             except Exception as e:
-                fail("--resume", f"cannot read checkpoint {path!r} ({type(e).__name__})")
+                fail("--resume", f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}")
             if not isinstance(checkpoint, dict) or checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is not a {SCRIPT} v{CHECKPOINT_VERSION} checkpoint")
+            if checkpoint.pop("unchecked", False):
+                print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
             checkpoint["path"] = path
+            checkpoint["args"] = args_from_checkpoint(checkpoint["args"], path)
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
+    check_flags(args)
     if checkpoint is not None:
         for f in fields(Args):
             new, old = getattr(args, f.name), checkpoint["args"][f.name]
@@ -243,7 +252,7 @@ def parse_args(argv=None):
                  "rm_eval_size", "rm_max_len"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (("learning_rate", args.learning_rate > 0, "> 0"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+    for name, ok, rule in (("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
                            ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("clip_coef", args.clip_coef > 0, "> 0"),
                            ("clip_range_vf", args.clip_range_vf >= 0, ">= 0"), ("kl_coef", args.kl_coef >= 0, ">= 0"),
                            ("ent_coef", args.ent_coef >= 0, ">= 0"), ("vf_coef", args.vf_coef >= 0, ">= 0"),
@@ -265,6 +274,182 @@ def parse_args(argv=None):
     if args.cuda and not torch.cuda.is_available():
         fail("--cuda", "no CUDA device is available")
     return args, checkpoint
+
+
+# ------------------------------------------------------------------------------------------------
+# Run directory and checkpoints: one writer per run directory, checkpoints that carry their own checksum, a
+# failed write as one line (never a traceback, never a damaged checkpoint), SIGINT/SIGTERM as a request to stop
+# at the next update boundary. The same text in all six scripts; tests/test_faults.py holds the copies equal.
+# ------------------------------------------------------------------------------------------------
+CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
+EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
+
+
+class WriteError(Exception):
+    """A write into the run directory failed; the message is the one line the user sees."""
+
+
+def check_flags(args):
+    """Before any work: every float flag is a finite number, every name that becomes a path is a plain name."""
+    for f in fields(args):
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
+    for name in ("exp_name", "run_name"):
+        value = getattr(args, name)
+        if (value or name == "exp_name") and (not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value):
+            fail(f"--{name.replace('_', '-')}", f"{value!r} must be a plain name (no path separator, no '..'): it names a folder")
+
+
+def args_from_checkpoint(saved: dict, path: str) -> dict:
+    """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
+    (named); a field this revision added since takes its default, with a one-line note."""
+    known = {f.name for f in fields(Args)}
+    unknown = sorted(set(saved) - known)
+    if unknown:
+        fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
+                         f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
+    added = [f for f in fields(Args) if f.name not in saved]
+    if added and int(os.environ.get("RANK", "0")) == 0:
+        print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
+              + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)
+    defaults = Args()
+    return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
+
+
+def lock_run_dir(path: str, flag: str):
+    """Create the run directory if needed and take its writer lock: an OS lock (flock) on `path/.lock`, which the
+    OS drops when the holder dies, however it dies, so a stale lock never blocks a resume. Returns the lock's fd."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd = os.open(os.path.join(path, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        fail(flag, f"cannot use {path!r} as a run directory: {e.strerror}")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        fail(flag, f"{path!r} is in use by {holder}: one writer per run directory")
+    except OSError as e:  # a filesystem without locks (some network mounts): go on, unprotected, and say so
+        print(f"warning: cannot lock {path!r} ({e.strerror}): nothing stops a second writer", file=sys.stderr)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    for name in os.listdir(path):  # a writer killed mid-checkpoint left its temporary file; nobody else can be writing
+        if name.startswith("checkpoint.pt.tmp"):
+            os.remove(os.path.join(path, name))
+    return fd
+
+
+def start_fresh(path: str):
+    """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
+    killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
+    if os.path.exists(os.path.join(path, "checkpoint.pt")):
+        fail("--run-name", f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name")
+    stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
+    for name in stale:
+        os.remove(os.path.join(path, name))
+    if stale:
+        print(f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
+              file=sys.stderr)
+
+
+def save_checkpoint(state: dict, path: str):
+    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
+    file removed, the previous checkpoint untouched) when the disk says no."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    payload = buffer.getbuffer()
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(CHECKPOINT_HEADER + hashlib.sha256(payload).hexdigest().encode() + b"\n")
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before it replaces the last good one
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise WriteError(f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged") from None
+    with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
+        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def load_checkpoint(path: str) -> dict:
+    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
+    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if data.startswith(b"PK\x03\x04"):
+        payload, unchecked = data, True
+    else:
+        header, _, payload = data.partition(b"\n")
+        if not header.startswith(CHECKPOINT_HEADER):
+            raise ValueError("not a checkpoint of these scripts, or its header is damaged")
+        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER):]:
+            raise ValueError("its bytes are damaged: the checksum does not match")
+        unchecked = False
+    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
+    if isinstance(checkpoint, dict) and unchecked:
+        checkpoint["unchecked"] = True
+    return checkpoint
+
+
+class StopRequest:
+    """SIGINT/SIGTERM (Ctrl-C, a cluster's preemption or time limit) as a request: the training loop looks at it at
+    each update boundary, writes a checkpoint and exits 130. The handler only records the signal, so no signal can
+    interrupt a checkpoint write; a second one says what is happening (SIGKILL still abandons the run, and then the
+    last checkpoint on disk is intact)."""
+
+    def __init__(self):
+        self.signals = []
+
+    def __enter__(self):
+        self.handlers = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.handlers.items():
+            signal.signal(sig, handler)
+
+    def __bool__(self):
+        return bool(self.signals)
+
+    def handle(self, signum, frame):
+        what = ("stopping at the end of this update, with a checkpoint" if not self.signals else
+                "already stopping: the checkpoint is written at the end of this update")
+        os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
+        self.signals.append(signum)
+
+
+def quiet_writer_thread():
+    """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
+    prints it as a traceback of its own: keep that one off the terminal."""
+    default = threading.excepthook
+
+    def hook(hook_args):
+        if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
+            default(hook_args)
+
+    threading.excepthook = hook
+
+
+def first_non_finite(module, optimizer):
+    """The first trainable weight or optimizer-state tensor holding inf or nan (None if there is none). The fast path
+    is one sum per tensor and one host sync; only a non-finite sum (or an overflowing one) is looked at closely."""
+    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
+    names = {id(p): name for name, p in named}
+    named = [(f"weight {name}", p) for name, p in named] + [
+        (f"optimizer state {key} of {names.get(id(p), '?')}", v) for p, state in optimizer.state.items()
+        for key, v in state.items() if torch.is_tensor(v) and v.is_floating_point()]
+    with torch.no_grad():
+        if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
+            return None
+        return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -678,9 +863,16 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     device, rank, world = accelerator.device, accelerator.process_index, accelerator.num_processes
     is_main = accelerator.is_main_process
 
+    made = []  # folders this run created before its inputs were checked: a refused run leaves nothing behind
+
     def die(flag, message):  # fail() from the main process only: one line, however many processes
         if is_main:
             print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
+            with contextlib.suppress(OSError):
+                if made:
+                    os.remove(os.path.join(made[0], ".lock"))
+                for folder in made:  # the run directory, then the parents it needed, while they stay empty
+                    os.rmdir(folder)
         sys.exit(2)
 
     def first_line(e):
@@ -701,6 +893,33 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             t = t.to(device)
             torch.distributed.all_reduce(t)
         return t
+
+    def anywhere(flag: bool) -> bool:  # true on every process if it is true on one
+        return bool(all_reduce(torch.tensor([float(flag)], dtype=torch.float64)).item())
+
+    # --- run directory: named and locked by the main process before any work; its name and verdict go to all ---
+    if checkpoint is None:
+        run_path = os.path.join(args.run_dir, args.run_name or f"imdb__{args.exp_name}__{args.seed}__{int(time.time())}")
+    else:
+        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+    ckpt_path = os.path.join(run_path, "checkpoint.pt")
+    lock, verdict = None, [run_path, 0]
+    if is_main and not args.prepare_only:
+        folder = os.path.abspath(run_path)
+        while not os.path.exists(folder):
+            made.append(folder)
+            folder = os.path.dirname(folder)
+        try:
+            lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")
+            if checkpoint is None:
+                start_fresh(run_path)
+        except SystemExit as e:  # its one line is printed: every process leaves with its code
+            verdict[1] = e.code
+    if world > 1:
+        torch.distributed.broadcast_object_list(verdict, src=0)
+    run_path, ckpt_path = verdict[0], os.path.join(verdict[0], "checkpoint.pt")
+    if verdict[1]:
+        sys.exit(verdict[1])
 
     # --- data and models: the main process builds the offline caches (once) and tells the others how it went ---
     cache_dir = os.path.expanduser(args.cache_dir)
@@ -768,18 +987,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.learning_rate, eps=1e-5, weight_decay=args.weight_decay)
 
-    # --- run directory, resume ---
-    if checkpoint is None:
-        run_name = f"imdb__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_path = os.path.join(args.run_dir, run_name)
-        if world > 1:  # one name for all processes: the main process's
-            names = [run_path]
-            torch.distributed.broadcast_object_list(names, src=0)
-            run_path = names[0]
-    else:
-        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    os.makedirs(run_path, exist_ok=True)
-    ckpt_path = os.path.join(run_path, "checkpoint.pt")
+    # --- resume ---
     trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
     start_update, history = 1, []
     if checkpoint is not None:
@@ -814,16 +1022,27 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         """Trainable weights (all, or the LoRA adapter) + value head, optimiser, every process's RNGs."""
         rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None}
-        rngs = [rng] * world
+        rngs, error = [rng] * world, None
         if world > 1:
             torch.distributed.all_gather_object(rngs, rng)
         if is_main:
             state = {"script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args), "update": update, "rng": rngs,
                      "processes": world, "history": history, "optimizer": optimizer.state_dict(),
                      "model": {k: v for k, v in policy.state_dict().items() if k in trainable}}
-            torch.save(state, ckpt_path + ".tmp")
-            os.replace(ckpt_path + ".tmp", ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
-        accelerator.wait_for_everyone()
+            try:
+                save_checkpoint(state, ckpt_path)
+            except WriteError as e:
+                error = e
+        if anywhere(error is not None):  # the main process's write failed: every process stops, the last checkpoint stands
+            if is_main:
+                print(f"{SCRIPT}.py: error: {error}", file=sys.stderr)
+            sys.exit(EXIT_IO_ERROR)
+        saved.append(update)
+
+    saved = [checkpoint["update"]] if checkpoint is not None else []  # the updates on disk, the last one last
+
+    def kept():
+        return f"kept the last checkpoint, of update {saved[-1]}, in {ckpt_path}" if saved else "no checkpoint was written"
 
     @torch.no_grad()
     def sample(prompts):
@@ -874,98 +1093,117 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                   f"{result['gen_perplexity_ref']:.2f}  of validation reviews {result['review_perplexity']:.2f}", flush=True)
         return result
 
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM -> KeyboardInterrupt: keep the last checkpoint
+    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
     train_prompts = splits["train"]
     update = start_update - 1
     start_time = time.time()
+    quiet_writer_thread()
     try:
-        if checkpoint is None:
-            history.append(evaluate(0))
-            save(0)
-        for update in range(start_update, args.num_updates + 1):
-            t0 = time.time()
-            # --- rollout: this update's prompts are a seeded draw (the same on every process and after a resume) ---
-            chosen = np.random.default_rng([args.seed, update]).choice(train_prompts, args.trajectories_per_update, replace=False)
-            prompts = [make_prompt(texts[i], args.prompt_fraction) for i in chosen[rank::world]]
-            chunks = []
-            for i in range(0, local_batch, args.eval_batch_size):
-                with torch.no_grad(), accelerator.autocast():
-                    c, _ = sample(prompts[i:i + args.eval_batch_size])
-                    logits, values = policy(c["input_ids"], c["attention_mask"], args.gen_len)
-                    c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
-                    del logits
-                chunks.append(c)
-            b = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
-            rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
-            b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
-            rollout_time = time.time() - t0
+        with StopRequest() as stop:
+            if checkpoint is None:
+                history.append(evaluate(0))
+                save(0)
+            for update in range(start_update, args.num_updates + 1):
+                t0 = time.time()
+                # --- rollout: this update's prompts are a seeded draw (the same on every process and after a resume) ---
+                chosen = np.random.default_rng([args.seed, update]).choice(train_prompts, args.trajectories_per_update, replace=False)
+                prompts = [make_prompt(texts[i], args.prompt_fraction) for i in chosen[rank::world]]
+                chunks = []
+                for i in range(0, local_batch, args.eval_batch_size):
+                    with torch.no_grad(), accelerator.autocast():
+                        c, _ = sample(prompts[i:i + args.eval_batch_size])
+                        logits, values = policy(c["input_ids"], c["attention_mask"], args.gen_len)
+                        c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
+                        del logits
+                    chunks.append(c)
+                b = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
+                rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
+                b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
+                rollout_time = time.time() - t0
 
-            # --- update: K epochs of minibatches; one optimiser step per minibatch, micro-batches accumulate ---
-            t1 = time.time()
-            try:
-                sums, sign_changes, nonzero = ppo_update(ddp_policy, optimizer, params, b, args, accelerator, all_reduce, micro)
-            except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
-                if is_main:
-                    print(f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; the last "
-                          f"checkpoint ({ckpt_path}) holds the state before it; stopping", file=sys.stderr)
-                sys.exit(3)
-            update_time = time.time() - t1
+                # --- update: K epochs of minibatches; one optimiser step per minibatch, micro-batches accumulate ---
+                t1 = time.time()
+                try:
+                    sums, sign_changes, nonzero = ppo_update(ddp_policy, optimizer, params, b, args, accelerator, all_reduce, micro)
+                except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
+                    if is_main:
+                        print(f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; {kept()}; "
+                              "stopping", file=sys.stderr)
+                    sys.exit(EXIT_NON_FINITE)
+                # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
+                bad = first_non_finite(policy, optimizer)
+                if anywhere(bad is not None):
+                    if is_main:
+                        print(f"{SCRIPT}.py: non-finite {bad or 'weights (on another process)'} after update {update}; "
+                              f"{kept()}; stopping", file=sys.stderr)
+                    sys.exit(EXIT_NON_FINITE)
+                update_time = time.time() - t1
 
-            # --- logging (sums over all processes; means per valid token) ---
-            sums = all_reduce(sums).cpu()
-            stat = dict(zip(("policy_loss", "reverse_loss", "actor_loss", "approx_kl", "clipfrac", "value_loss",
-                             "value_clipfrac", "entropy"), (sums[:8] / sums[8]).tolist()))
-            flips = all_reduce(torch.tensor([sign_changes, nonzero], dtype=torch.float64)).cpu()
-            sign_change_rate = 100.0 * float(flips[0] / flips[1].clamp(min=1))
-            roll = all_reduce(torch.stack([b["scores"].sum(), kl.sum(), b["mask"].sum(),
-                                           torch.tensor(float(len(b["scores"])), device=kl.device)]).double()).cpu()
-            ret, val_ = b["returns"][b["mask"] > 0], b["values"][b["mask"] > 0]
-            explained_var = float(1 - torch.var(ret - val_) / torch.var(ret)) if torch.var(ret) > 0 else float("nan")
-            trained_tokens = float(roll[2]) * args.update_epochs
-            if is_main:
-                scalars = {"charts/reward": float(roll[0] / roll[3]), "charts/kl": float(roll[1] / roll[3]),
-                           "charts/adv_sign_change_rate": sign_change_rate, "charts/learning_rate": args.learning_rate,
-                           "charts/generated_tokens_per_s": float(roll[2]) / rollout_time,
-                           "charts/update_tokens_per_s": trained_tokens / update_time,
-                           "charts/response_length": float(roll[2] / roll[3]), "losses/explained_variance": explained_var,
-                           **{f"losses/{k}": v for k, v in stat.items()}}
-                for k, v in scalars.items():
-                    writer.add_scalar(k, v, update)
-                writer.flush()
-                print(f"update {update}/{args.num_updates}  reward {scalars['charts/reward']:.4f}  kl {scalars['charts/kl']:.4f}  "
-                      f"actor {stat['actor_loss']:.4f}  reverse {stat['reverse_loss']:.4f}  value {stat['value_loss']:.4f}  "
-                      f"sign-change {sign_change_rate:.1f}%  rollout {rollout_time:.0f}s  update {update_time:.0f}s "
-                      f"({scalars['charts/update_tokens_per_s']:.0f} tok/s)", flush=True)
-            if (args.eval_every and update % args.eval_every == 0) or update == args.num_updates:
-                history.append(evaluate(update))
-            stop = bool(args.stop_after_updates) and update - start_update + 1 >= args.stop_after_updates and update < args.num_updates
-            if update == args.num_updates or stop or (args.checkpoint_every and update % args.checkpoint_every == 0):
-                save(update)
-            if stop:
+                # --- logging (sums over all processes; means per valid token) ---
+                sums = all_reduce(sums).cpu()
+                stat = dict(zip(("policy_loss", "reverse_loss", "actor_loss", "approx_kl", "clipfrac", "value_loss",
+                                 "value_clipfrac", "entropy"), (sums[:8] / sums[8]).tolist()))
+                flips = all_reduce(torch.tensor([sign_changes, nonzero], dtype=torch.float64)).cpu()
+                sign_change_rate = 100.0 * float(flips[0] / flips[1].clamp(min=1))
+                roll = all_reduce(torch.stack([b["scores"].sum(), kl.sum(), b["mask"].sum(),
+                                               torch.tensor(float(len(b["scores"])), device=kl.device)]).double()).cpu()
+                ret, val_ = b["returns"][b["mask"] > 0], b["values"][b["mask"] > 0]
+                explained_var = float(1 - torch.var(ret - val_) / torch.var(ret)) if torch.var(ret) > 0 else float("nan")
+                trained_tokens = float(roll[2]) * args.update_epochs
                 if is_main:
-                    print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
-                break
-    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (a cluster's time limit): the last checkpoint is the resume point
-        if is_main:
-            print(f"\ninterrupted in update {update + 1}; resume from the last checkpoint with --resume {ckpt_path}", file=sys.stderr)
-        sys.exit(130)
-    finally:
+                    scalars = {"charts/reward": float(roll[0] / roll[3]), "charts/kl": float(roll[1] / roll[3]),
+                               "charts/adv_sign_change_rate": sign_change_rate, "charts/learning_rate": args.learning_rate,
+                               "charts/generated_tokens_per_s": float(roll[2]) / rollout_time,
+                               "charts/update_tokens_per_s": trained_tokens / update_time,
+                               "charts/response_length": float(roll[2] / roll[3]), "losses/explained_variance": explained_var,
+                               **{f"losses/{k}": v for k, v in stat.items()}}
+                    for k, v in scalars.items():
+                        writer.add_scalar(k, v, update)
+                    writer.flush()
+                    print(f"update {update}/{args.num_updates}  reward {scalars['charts/reward']:.4f}  kl {scalars['charts/kl']:.4f}  "
+                          f"actor {stat['actor_loss']:.4f}  reverse {stat['reverse_loss']:.4f}  value {stat['value_loss']:.4f}  "
+                          f"sign-change {sign_change_rate:.1f}%  rollout {rollout_time:.0f}s  update {update_time:.0f}s "
+                          f"({scalars['charts/update_tokens_per_s']:.0f} tok/s)", flush=True)
+                if (args.eval_every and update % args.eval_every == 0) or update == args.num_updates:
+                    history.append(evaluate(update))
+                pause = bool(args.stop_after_updates) and update - start_update + 1 >= args.stop_after_updates and update < args.num_updates
+                if update == args.num_updates or pause or (args.checkpoint_every and update % args.checkpoint_every == 0):
+                    save(update)
+                if anywhere(bool(stop)):
+                    if saved[-1:] != [update]:
+                        save(update)
+                    if is_main:
+                        print(f"\ninterrupted; saved the state after update {update} to {ckpt_path}", file=sys.stderr)
+                    sys.exit(EXIT_INTERRUPTED)
+                if pause:
+                    if is_main:
+                        print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                    break
+        if update == args.num_updates and is_main:
+            summary = {"script": SCRIPT, "args": asdict(args), "processes": world, "policy_path": policy_path,
+                       "reward_model_path": rm_path, "reward_model_accuracy": rm_accuracy, "initial": history[0],
+                       "final": history[-1], "evaluations": history, "minutes_this_process": (time.time() - start_time) / 60}
+            with open(os.path.join(run_path, "summary.json"), "w") as f:
+                json.dump(summary, f, indent=1)
+            print(f"reward {history[0]['reward']:.4f} -> {history[-1]['reward']:.4f}; summary in {run_path}/summary.json")
+            if args.save_model:
+                out = os.path.join(run_path, "model")
+                policy.lm.save_pretrained(out)
+                tokenizer.save_pretrained(out)
+                torch.save(policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
+                print(f"model saved to {out}")
         if writer is not None:
             writer.close()
-
-    if update == args.num_updates and is_main:
-        summary = {"script": SCRIPT, "args": asdict(args), "processes": world, "policy_path": policy_path,
-                   "reward_model_path": rm_path, "reward_model_accuracy": rm_accuracy, "initial": history[0],
-                   "final": history[-1], "evaluations": history, "minutes_this_process": (time.time() - start_time) / 60}
-        with open(os.path.join(run_path, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=1)
-        print(f"reward {history[0]['reward']:.4f} -> {history[-1]['reward']:.4f}; summary in {run_path}/summary.json")
-        if args.save_model:
-            out = os.path.join(run_path, "model")
-            policy.lm.save_pretrained(out)
-            tokenizer.save_pretrained(out)
-            torch.save(policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
-            print(f"model saved to {out}")
+    except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
+        print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
+    finally:
+        if writer is not None:
+            with contextlib.suppress(OSError):
+                writer.close()
+        if lock is not None:
+            os.close(lock)
     accelerator.wait_for_everyone()
     return run_path
 

@@ -18,7 +18,9 @@ says which. Writes, into `--out` (default `<sweep>/report`):
   sign_change_<env>_<noise>.png  charts/adv_sign_change_rate, mean +- s.e. (the paper's Fig. 2)
 
 Runs that cannot be read (no event file, no logged arguments, no finished episode, a corrupt file) are listed
-in report.md with the reason, and skipped.
+in report.md with the reason, and skipped. Each (env, method, noise, seed) counts once: where a folder holds
+several runs of one (a copied run, a rerun under another name), the newest is used and the others are named,
+in a warning and in report.md.
 """
 import argparse
 import csv
@@ -77,7 +79,19 @@ def read_run(path):
         "env": params.get("env_id", "?"), "method": params.get("exp_name", "?"), "noise": noise,
         "seed": params.get("seed", "?"), "final": final, "kind": kind, "curve": (steps, values),
         "sign_change": series("charts/adv_sign_change_rate"), "path": path,
+        "written": max(os.path.getmtime(f) for f in glob.glob(os.path.join(path, "events.out.tfevents.*"))),
     }
+
+
+def one_per_seed(runs):
+    """One run per (env, method, noise, seed): the most recently written. Returns (kept, [(dropped, kept), ...])."""
+    newest, dropped = {}, []
+    for r in sorted(runs, key=lambda r: r["written"]):
+        key = (r["env"], r["method"], r["noise"], r["seed"])
+        if key in newest:
+            dropped.append(newest[key])
+        newest[key] = r
+    return list(newest.values()), [(d, newest[(d["env"], d["method"], d["noise"], d["seed"])]) for d in dropped]
 
 
 def mean_se(values):
@@ -139,6 +153,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if not os.path.isdir(args.sweep):
         parser.error(f"{args.sweep!r} is not a directory")
+    if args.exclude_above is not None and not math.isfinite(args.exclude_above):
+        parser.error(f"--exclude-above must be a finite number (got {args.exclude_above})")
     out = args.out or os.path.join(args.sweep, "report")
     os.makedirs(out, exist_ok=True)
 
@@ -156,6 +172,11 @@ def main(argv=None):
                 and not any(os.path.abspath(p).startswith(os.path.abspath(job)) for p, _ in unreadable):
             unreadable.append((job, "no event file (the job did not start logging)"))
 
+    # a seed counts once, however many runs of it a folder holds (a copied run, a rerun under another name)
+    runs, duplicates = one_per_seed(runs)
+    for d, kept in duplicates:
+        print(f"report.py: warning: {d['path']} is another run of {d['env']} {d['method']} noise {d['noise']:g} seed "
+              f"{d['seed']}; using the newer {kept['path']}", file=sys.stderr)
     cells = defaultdict(list)  # (noise, env, method) -> runs
     for r in runs:
         cells[(r["noise"], r["env"], r["method"])].append(r)
@@ -216,6 +237,9 @@ def main(argv=None):
                 plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"))
                 signs = {m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
                 plot(signs, "advantage sign change (%)", f"{env}, noise {noise:g}", os.path.join(out, f"sign_change_{safe}.png"))
+    if duplicates:
+        lines += ["## Runs left out as duplicates", "", "Each (env, method, noise, seed) counts once, its newest run:", ""]
+        lines += [f"- `{d['path']}`: same as `{kept['path']}`" for d, kept in duplicates] + [""]
     if unreadable:
         lines += ["## Runs that could not be read", ""] + [f"- `{p}`: {why}" for p, why in unreadable] + [""]
 

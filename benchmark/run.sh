@@ -19,6 +19,7 @@ ROOT="$(dirname "$HERE")"
 PYTHON="${PYTHON:-python}"
 
 die() { echo "run.sh: error: $*" >&2; exit 2; }
+need() { [ $# -ge 2 ] || die "$1 needs a value (see --help)"; }
 
 # ---- one job: line $2 of $1/jobs.tsv (name, script, flags...) -------------------------------------------
 run_job() {
@@ -28,18 +29,24 @@ run_job() {
   IFS=$'\t' read -r -a fields <<<"$line"
   name="${fields[0]}"; script="${fields[1]}"
   local flags=("${fields[@]:2}")
+  # the job's run directory is a function of the job alone: a rerun (after a kill, a preemption) finds it
   local dir="$sweep/jobs/$name" log="$sweep/logs/$name.log" status="$sweep/status/$name"
   mkdir -p "$dir" "$sweep/logs" "$sweep/status"
   if [ -f "$dir/DONE" ]; then echo skipped >"$status"; return 0; fi
-  local ckpt resume=()
-  ckpt="$(ls -t "$dir"/*/checkpoint.pt 2>/dev/null | head -n 1 || true)"
+  if command -v flock >/dev/null; then  # a second task on the same job (a resubmitted sweep) leaves it to the first
+    exec {jobfd}>"$dir/.job.lock"
+    flock -n "$jobfd" || { echo "run.sh: job $name is running elsewhere; leaving it to that task" >&2; return 0; }
+  fi
+  local ckpt="" resume=()
+  [ -f "$dir/checkpoint.pt" ] && ckpt="$dir/checkpoint.pt"
+  [ -z "$ckpt" ] && ckpt="$(ls -t "$dir"/*/checkpoint.pt 2>/dev/null | head -n 1 || true)"  # sweeps from before --run-name
   [ -n "$ckpt" ] && resume=(--resume "$ckpt")
   echo running >"$status"
   {
     echo "# $(date -u +%FT%TZ) $(hostname) job $index: $script ${flags[*]} ${resume[*]}"
   } >>"$log"
-  if OMP_NUM_THREADS="${OMP_NUM_THREADS_JOB:-1}" "$PYTHON" "$ROOT/$script.py" "${flags[@]}" --run-dir "$dir" \
-      "${resume[@]}" >>"$log" 2>&1; then
+  if OMP_NUM_THREADS="${OMP_NUM_THREADS_JOB:-1}" "$PYTHON" "$ROOT/$script.py" "${flags[@]}" --run-dir "$sweep/jobs" \
+      --run-name "$name" "${resume[@]}" >>"$log" 2>&1; then
     if tail -n 3 "$log" | grep -q "^stopped after"; then  # --stop-after-updates: resumable, not finished
       echo "stopped (resumable)" >"$status"
     else
@@ -72,8 +79,32 @@ summary() {
   [ "$failed" -eq 0 ] && [ "$pending" -eq 0 ]
 }
 
+usage() {
+  cat <<'EOF'
+usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [options] [-- flags for every job]
+  --preset NAME        a job list from benchmark/presets/NAME.sh (e.g. cpu_smoke, atari_ppo, continuous_ppo)
+  --script SCRIPT      build the job list from one script (sppo_atari, sa2c_atari, sppo/sa2c_continuous_discrete)
+  --envs "E1 E2"       environments of a --script sweep (required with --script)
+  --seeds "1 2 3"      seeds of a --script sweep (default: 1)
+  --methods "N=A:B"    NAME=ALPHA:BETA entries of a --script sweep; NAME becomes --exp-name (default: a1_b0=1:0)
+  --noise "0 0.1"      noise levels of a --script sweep: BSC p (Atari) or reward-noise sigma (continuous) (default: 0)
+  --sweep-dir DIR      where the sweep lives (default: sweeps/PRESET or sweeps/SCRIPT)
+  --workers N          local jobs at a time (default: the number of cores)
+  --dry-run            print the job list and exit
+  --slurm              submit the jobs as one Slurm array instead of running them here
+  --max-parallel N     with --slurm: at most N array tasks at once (default: no limit)
+  --partition NAME     with --slurm: the partition to submit to
+  --time HH:MM:SS      with --slurm: each task's time limit
+  --cpus N             with --slurm: CPUs per task, also each job's OMP_NUM_THREADS (default: 1)
+  --summary DIR        done / failed / pending of the sweep in DIR, and exit
+  --run-job DIR I      (internal) run job I of the sweep in DIR: what the local pool and Slurm tasks call
+  -h, --help           this list
+EOF
+}
+
 # ---- internal entry points (used by the local pool and by Slurm array tasks) ---------------------------
 if [ "${1:-}" = "--run-job" ]; then run_job "$2" "$3"; exit 0; fi
+if [ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ]; then usage; exit 0; fi
 if [ "${1:-}" = "--summary" ]; then [ -f "${2:-}/jobs.tsv" ] || die "no sweep at ${2:-}"; summary "$2"; exit $?; fi
 
 # ---- the sweep's job list -------------------------------------------------------------------------------
@@ -96,26 +127,28 @@ PRESET="" SCRIPT="" ENVS="" SEEDS="1" METHODS="" NOISE="0" SWEEP="" WORKERS="$(n
 DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=()
 while [ $# -gt 0 ]; do
   case "$1" in
-    --preset) PRESET="$2"; shift 2 ;;
-    --script) SCRIPT="${2%.py}"; shift 2 ;;
-    --envs) ENVS="$2"; shift 2 ;;
-    --seeds) SEEDS="$2"; shift 2 ;;
-    --methods) METHODS="$2"; shift 2 ;;
-    --noise) NOISE="$2"; shift 2 ;;
-    --sweep-dir) SWEEP="$2"; shift 2 ;;
-    --workers) WORKERS="$2"; shift 2 ;;
+    --preset) need "$@"; PRESET="$2"; shift 2 ;;
+    --script) need "$@"; SCRIPT="${2%.py}"; shift 2 ;;
+    --envs) need "$@"; ENVS="$2"; shift 2 ;;
+    --seeds) need "$@"; SEEDS="$2"; shift 2 ;;
+    --methods) need "$@"; METHODS="$2"; shift 2 ;;
+    --noise) need "$@"; NOISE="$2"; shift 2 ;;
+    --sweep-dir) need "$@"; SWEEP="$2"; shift 2 ;;
+    --workers) need "$@"; WORKERS="$2"; shift 2 ;;
     --dry-run) DRY=1; shift ;;
     --slurm) SLURM=1; shift ;;
-    --max-parallel) MAXPAR="$2"; shift 2 ;;
-    --partition) PARTITION="$2"; shift 2 ;;
-    --time) TIME="$2"; shift 2 ;;
-    --cpus) CPUS="$2"; shift 2 ;;
+    --max-parallel) need "$@"; MAXPAR="$2"; shift 2 ;;
+    --partition) need "$@"; PARTITION="$2"; shift 2 ;;
+    --time) need "$@"; TIME="$2"; shift 2 ;;
+    --cpus) need "$@"; CPUS="$2"; shift 2 ;;
     --) shift; PASS=("$@"); break ;;
-    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) usage; exit 0 ;;
     *) die "unknown option $1 (see --help)" ;;
   esac
 done
 [[ "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer (got $WORKERS)"
+[[ "$MAXPAR" =~ ^[0-9]+$ ]] || die "--max-parallel must be a non-negative integer (got $MAXPAR)"
+[[ "$CPUS" =~ ^[1-9][0-9]*$ ]] || die "--cpus must be a positive integer (got $CPUS)"
 
 if [ -n "$PRESET" ]; then
   [ -f "$HERE/presets/$PRESET.sh" ] || die "no preset $PRESET (have: $(ls "$HERE/presets" | sed 's/\.sh$//' | tr '\n' ' '))"

@@ -96,7 +96,7 @@ def test_reward_noise_after_normalisation_statistics_and_logged_returns_clean(sc
         args, _ = module.parse_args(["--env-id", "InvertedDoublePendulum", *geometry, "--total-timesteps", "400",
                                      "--eval-episodes", "1", "--reward-noise-std", sigma, "--run-dir", str(tmp_path / sigma)])
         run_dir = module.main(args)
-        ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+        ckpt = sppo.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
         out[sigma] = (seen[0].squeeze(1).numpy().astype(np.float64), ckpt["normalizer"], scalars(run_dir))
     clean, noisy = out["0"][0], out["0.3"][0]
     noise = noisy - clean
@@ -230,7 +230,7 @@ def test_non_finite_loss_saves_a_checkpoint_and_stops(script, tmp_path, monkeypa
         module.main(args)
     assert exit_info.value.code == 3
     assert "non-finite loss" in capsys.readouterr().err
-    ckpt = torch.load(os.path.join(only_run(tmp_path), "checkpoint.pt"), weights_only=False)
+    ckpt = sppo.load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
     assert ckpt["iteration"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
 
 
@@ -248,7 +248,7 @@ def test_sigterm_saves_a_checkpoint(script, tmp_path):
             break
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "interrupted; saved the state after update" in err, err
-    assert torch.load(os.path.join(only_run(tmp_path), "checkpoint.pt"), weights_only=False)["iteration"] >= 1
+    assert sppo.load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))["iteration"] >= 1
 
 
 @pytest.fixture(scope="module")

@@ -116,7 +116,7 @@ def test_resume_continues_exactly(tiny, two_updates):
 def test_lora_trains_only_the_adapter_and_the_value_head(tiny):
     parent = os.path.join(tiny["root"], "lora")
     run(*tiny["flags"], "--num-updates", "1", "--lora-r", "4", "--run-dir", parent)
-    ckpt = torch.load(os.path.join(only_run(parent), "checkpoint.pt"), weights_only=False)
+    ckpt = sppo_rlhf_imdb.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
     keys = set(ckpt["model"])
     assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
     assert {"value_head.weight", "value_head.bias"} <= keys
@@ -156,11 +156,33 @@ def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
     assert e.value.code == 3
     err = capsys.readouterr().err
     assert "non-finite loss or gradient at update 1, epoch 1" in err
-    ckpt = torch.load(os.path.join(only_run(parent), "checkpoint.pt"), weights_only=False)
+    ckpt = sppo_rlhf_imdb.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
     assert ckpt["update"] == 0  # the state before the failing update
 
 
-def test_sigterm_keeps_the_last_checkpoint_and_resumes(tiny):
+def test_weights_that_become_non_finite_stop_with_the_last_checkpoint_kept(tiny, monkeypatch, capsys):
+    # an update whose loss and gradient were finite but left an infinite weight (what a huge learning rate does)
+    parent = os.path.join(tiny["root"], "inf_weight")
+    args, ckpt = sppo_rlhf_imdb.parse_args([*tiny["flags"], "--num-updates", "2", "--run-dir", parent])
+    real = sppo_rlhf_imdb.ppo_update
+
+    def poisoned(ddp_policy, optimizer, params, *a, **kw):
+        out = real(ddp_policy, optimizer, params, *a, **kw)
+        with torch.no_grad():
+            params[0][(0,) * params[0].dim()] = float("inf")
+        return out
+
+    monkeypatch.setattr(sppo_rlhf_imdb, "ppo_update", poisoned)
+    with pytest.raises(SystemExit) as e:
+        sppo_rlhf_imdb.main(args, ckpt)
+    assert e.value.code == 3
+    err = capsys.readouterr().err
+    assert "non-finite weight" in err and "after update 1" in err and "kept the last checkpoint, of update 0" in err, err
+    ckpt = sppo_rlhf_imdb.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
+    assert ckpt["update"] == 0 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+
+
+def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     parent = os.path.join(tiny["root"], "term")
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     proc = subprocess.Popen([sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
@@ -172,9 +194,9 @@ def test_sigterm_keeps_the_last_checkpoint_and_resumes(tiny):
             break
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "resume from the last checkpoint" in err
+    assert proc.returncode == 130 and "interrupted; saved the state after update" in err and "Traceback" not in err, err
     path = only_run(parent)
-    done = torch.load(os.path.join(path, "checkpoint.pt"), weights_only=False)["update"]
+    done = sppo_rlhf_imdb.load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
     assert done >= 1
     p = run("--resume", path, "--stop-after-updates", "1")
     assert f"resuming {path} at update {done + 1}" in p.stdout

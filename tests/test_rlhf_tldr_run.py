@@ -180,7 +180,7 @@ def test_resume_continues_exactly(tiny, two_updates, judge):
 
 def test_lora_trains_only_the_adapter_and_the_reference_is_the_sft_policy(tiny, two_updates):
     path = two_updates[0]
-    keys = set(torch.load(os.path.join(path, "checkpoint.pt"), weights_only=False)["model"])
+    keys = set(sppo_rlhf_tldr.load_checkpoint(os.path.join(path, "checkpoint.pt"))["model"])
     assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
     (_, kl1), (_, kl2) = scalars(path)["charts/kl"]
     assert kl1 == 0.0 and kl2 != 0.0  # the adapter starts as the identity; switched off it is the reference
@@ -243,10 +243,10 @@ def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
         sppo_rlhf_tldr.main(args, ckpt)
     assert e.value.code == 3
     assert "non-finite loss or gradient at update 1, epoch 1" in capsys.readouterr().err
-    assert torch.load(os.path.join(only_run(parent), "checkpoint.pt"), weights_only=False)["update"] == 0
+    assert sppo_rlhf_tldr.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))["update"] == 0
 
 
-def test_sigterm_keeps_the_last_checkpoint_and_resumes(tiny):
+def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     parent = os.path.join(tiny["root"], "term")
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     proc = subprocess.Popen([sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
@@ -258,9 +258,9 @@ def test_sigterm_keeps_the_last_checkpoint_and_resumes(tiny):
             break
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "resume from the last checkpoint" in err
+    assert proc.returncode == 130 and "interrupted; saved the state after update" in err and "Traceback" not in err, err
     path = only_run(parent)
-    done = torch.load(os.path.join(path, "checkpoint.pt"), weights_only=False)["update"]
+    done = sppo_rlhf_tldr.load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
     assert done >= 1
     p = run("--resume", path, "--stop-after-updates", "1")
     assert f"resuming {path} at update {done + 1}" in p.stdout

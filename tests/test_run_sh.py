@@ -1,5 +1,6 @@
 """benchmark/run.sh: preset job lists, a tiny real sweep into a report, a failing job, skip on rerun, resume after
 a kill, and the Slurm path against a real single-node Slurm (skipped, saying why, where there is none)."""
+import fcntl
 import glob
 import os
 import signal
@@ -78,11 +79,21 @@ def test_a_killed_job_resumes_from_its_checkpoint(tmp_path):
     proc = subprocess.Popen(["bash", RUN, *args], cwd=ROOT, env=dict(os.environ, PYTHON=sys.executable),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     deadline = time.time() + 120
-    while not glob.glob(os.path.join(sweep, "jobs", "*", "*", "checkpoint.pt")):
+    while not glob.glob(os.path.join(sweep, "jobs", "*", "checkpoint.pt")):
         assert time.time() < deadline and proc.poll() is None, "no checkpoint appeared"
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGTERM)                                        # preemption of the whole sweep
     proc.communicate(timeout=60)
+    (job,) = glob.glob(os.path.join(sweep, "jobs", "*"))
+    fd = os.open(os.path.join(job, ".job.lock"), os.O_RDWR)                    # run.sh's, held by the job too
+    while True:                                                                # the job finishes its update, saves
+        try:                                                                   # and exits, dropping its lock
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            assert time.time() < deadline
+            time.sleep(0.2)
+    os.close(fd)
     assert not glob.glob(os.path.join(sweep, "jobs", "*", "DONE"))
     p = sh(*args, check=0)
     assert "1 done (1 resumed)" in p.stdout
@@ -106,7 +117,7 @@ def test_slurm_array_runs_the_jobs(tmp_path):
         assert time.time() < deadline, sh("--summary", sweep).stdout + subprocess.run(["squeue"], capture_output=True, text=True).stdout
         time.sleep(2)
     assert "2 done" in sh("--summary", sweep).stdout
-    assert len(glob.glob(os.path.join(sweep, "jobs", "*", "*", "events.out.tfevents.*"))) == 2
+    assert len(glob.glob(os.path.join(sweep, "jobs", "*", "events.out.tfevents.*"))) == 2
     assert len(glob.glob(os.path.join(sweep, "logs", "slurm_*.out"))) == 2
     # resubmitting the same sweep: every task finds its job complete
     sh(*args, check=0)
