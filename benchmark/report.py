@@ -2,6 +2,7 @@
 
     python benchmark/report.py sweeps/cpu_smoke                     # -> sweeps/cpu_smoke/report/
     python benchmark/report.py sweeps/atari_ppo --baseline PPO --exclude-above 1000
+    python benchmark/report.py sweeps/attribution --attribution   # SPPO - PPO_authors in three steps
 
 Each run is identified from the arguments it logged (the `hyperparameters` text): the environment, the method
 (`--exp-name`, which benchmark/run.sh sets to the preset's method name), the noise (`--bsc` or
@@ -12,8 +13,14 @@ says which. Writes, into `--out` (default `<sweep>/report`):
   report.md      per noise level: env x method, mean +- standard error across seeds (n); wins of each symmetric
                  method over its baseline ("16 / 22"); % improvement over `--baseline` per method (the mean
                  over envs of (method - baseline) / |baseline|; `--exclude-above P` leaves out improvements
-                 above P %, as the paper does for PPO's failed runs; off by default)
+                 above P %, as the paper does for PPO's failed runs; off by default); the robust statistics
+                 below as a table; with --attribution, the gap SPPO - PPO_authors (DSPPO - DPPO) split into
+                 advantage normalisation, actor-loss scale and the rest, as differences of IQM with intervals
   scores.csv     one row per (env, noise, method): n, mean, se, which score
+  robust.csv     per noise level and family (Atari, continuous): IQM, mean, optimality gap with 95 % stratified-
+                 bootstrap intervals, and the probability of improvement over the baseline (benchmark/stats.py);
+                 Atari scores human-normalised, the others divided by |the baseline's mean| on each env
+  profile_<family>_<noise>.png   performance profiles (fraction of runs above each score), with bootstrap bands
   curves_<env>_<noise>.png       learning curves, mean +- s.e. across seeds
   sign_change_<env>_<noise>.png  charts/adv_sign_change_rate, mean +- s.e. (the paper's Fig. 2)
 
@@ -34,9 +41,16 @@ from collections import defaultdict
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import stats  # noqa: E402  (benchmark/stats.py: IQM, stratified bootstrap, probability of improvement)
+
 # baseline -> symmetric counterpart, by the preset's method names
 PAIRS = [("PPO", "SPPO"), ("A2C", "SA2C"), ("DPPO", "DSPPO"), ("DA2C", "DSA2C")]
 GRID = 100  # points of the common step grid for the curves
+# --attribution: the arms that split symmetric - authors' baseline into three steps (benchmark/presets/attribution.sh).
+# On the continuous tasks the authors' DPPO normalised its advantages as DSPPO does: that step is zero by construction.
+ATTRIBUTION = [("PPO_authors", "PPO", "PPO_scaled", "SPPO"), (None, "DPPO", "DPPO_scaled", "DSPPO")]
+STEPS = ["advantage normalisation", "actor-loss scale", "the rest (value/entropy balance, grad-norm clip)"]
 
 
 def find_runs(root):
@@ -92,6 +106,121 @@ def one_per_seed(runs):
             dropped.append(newest[key])
         newest[key] = r
     return list(newest.values()), [(d, newest[(d["env"], d["method"], d["noise"], d["seed"])]) for d in dropped]
+
+
+def score_matrices(cells, noise, methods, reference):
+    """-> (matrices {method: runs x tasks}, tasks, runs, how the scores were normalised) for the robust statistics.
+
+    Tasks: the environments where every method has runs; runs: the smallest seed count among them (the lowest
+    seeds). Atari scores are human-normalised; others are divided by |the reference method's mean| on the env."""
+    tasks = sorted({e for (n, e, m) in cells if n == noise} & set.intersection(
+        *({e for (n, e, m) in cells if n == noise and m == method} for method in methods)))
+    if not tasks:
+        return {}, [], 0, ""
+    runs = min(len(cells[(noise, e, m)]) for e in tasks for m in methods)
+    atari = all(stats.atari_game(e) for e in tasks)
+    matrices = {}
+    for m in methods:
+        columns = []
+        for e in tasks:
+            finals = [r["final"] for r in sorted(cells[(noise, e, m)], key=lambda r: str(r["seed"]))[:runs]]
+            if atari:
+                columns.append(stats.human_normalized(finals, stats.atari_game(e)))
+            else:
+                scale = abs(np.mean([r["final"] for r in cells.get((noise, e, reference), [])] or [np.nan]))
+                columns.append(np.asarray(finals) / scale)
+        matrices[m] = np.stack(columns, axis=1)
+    how = "human-normalised ((score − random) / (human − random))" if atari else f"divided by |mean of {reference}| per env"
+    return matrices, tasks, runs, how
+
+
+def ci(point, lo, hi):
+    return f"{point:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def robust_section(cells, noise, methods, baseline, reps, out, family):
+    """Markdown lines and CSV rows: IQM, mean, optimality gap with 95 % stratified-bootstrap intervals, and the
+    probability of improvement over `baseline`; a performance-profile PNG."""
+    matrices, tasks, runs, how = score_matrices(cells, noise, methods, baseline)
+    if not tasks or any(not np.isfinite(x).all() for x in matrices.values()):
+        return [f"Robust statistics: no environment where all of {', '.join(methods)} have runs with a usable "
+                f"reference ({baseline}).", ""], []
+    lines = [f"Robust statistics over {len(tasks)} environments × {runs} runs, scores {how}; 95 % percentile "
+             f"intervals from {reps} stratified bootstrap replicates (Agarwal et al., 2021):", "",
+             f"| method | IQM | mean | optimality gap | P(method > {baseline}) |", "|---|---|---|---|---|"]
+    rows = []
+    for i, m in enumerate(methods):
+        cols = {"IQM": stats.interval(stats.iqm, matrices[m], reps=reps, seed=i),
+                "mean": stats.interval(stats.mean, matrices[m], reps=reps, seed=i),
+                "optimality gap": stats.interval(stats.optimality_gap, matrices[m], reps=reps, seed=i)}
+        if m != baseline and baseline in matrices:
+            cols[f"P(> {baseline})"] = stats.interval(stats.probability_of_improvement, matrices[m], matrices[baseline],
+                                                     reps=reps, seed=i)
+        poi = cols.get(f"P(> {baseline})")
+        lines.append(f"| {m} | {ci(*cols['IQM'])} | {ci(*cols['mean'])} | {ci(*cols['optimality gap'])} | "
+                     f"{ci(*poi) if poi else '–'} |")
+        rows += [{"noise": noise, "method": m, "statistic": k, "point": v[0], "lo": v[1], "hi": v[2], "tasks": len(tasks),
+                  "runs": runs, "scores": how} for k, v in cols.items()]
+    lines.append("")
+    if family:  # the PNG's name part; None: no plots
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        top = max(float(np.max(x)) for x in matrices.values())
+        taus = np.linspace(min(0.0, min(float(np.min(x)) for x in matrices.values())), max(top, 1e-9), 101)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for m in methods:
+            profile, lo, hi = stats.performance_profile(matrices[m], taus, reps=reps)
+            ax.plot(taus, profile, label=m)
+            ax.fill_between(taus, lo, hi, alpha=0.2)
+        ax.set_xlabel(f"score τ ({how.split(' (')[0]})")
+        ax.set_ylabel("fraction of runs with score > τ")
+        ax.set_title(f"performance profile, {family}, noise {noise:g}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        name = f"profile_{family}_{noise:g}.png"
+        fig.savefig(os.path.join(out, name), dpi=100)
+        plt.close(fig)
+        lines += [f"Performance profile: `{name}`.", ""]
+    return lines, rows
+
+
+def attribution_section(cells, noise, methods, reps):
+    """The gap symmetric − authors' baseline as three steps of IQM, each with its interval, from one bootstrap."""
+    lines = []
+    for authors, normalised, scaled, symmetric in ATTRIBUTION:
+        arms = [a for a in (authors, normalised, scaled, symmetric) if a is not None]
+        if not any(a in methods for a in arms):
+            continue
+        missing = [a for a in arms if a not in methods]
+        if missing:
+            lines += [f"Attribution ({symmetric}): arms missing at this noise level: {', '.join(missing)}.", ""]
+            continue
+        matrices, tasks, runs, how = score_matrices(cells, noise, arms, normalised)
+        if not tasks:
+            lines += [f"Attribution ({symmetric}): no environment where all of {', '.join(arms)} have runs.", ""]
+            continue
+        first = authors or normalised
+        order = [first, normalised, scaled, symmetric]
+        idx = {a: arms.index(a) for a in arms}
+
+        def step(a, b):  # IQM(b) - IQM(a), over the same bootstrap replicate of every arm
+            return lambda *m: stats.iqm(m[idx[b]]) - stats.iqm(m[idx[a]])
+
+        mats = [matrices[a] for a in arms]
+        lines += [f"Attribution of {symmetric} − {first} over {len(tasks)} environments × {runs} runs (difference of "
+                  f"IQM, scores {how}; 95 % intervals, {reps} stratified bootstrap replicates):", "",
+                  "| step | arms | Δ IQM |", "|---|---|---|"]
+        for name, (a, b) in zip(STEPS, zip(order, order[1:])):
+            if a == b:
+                lines.append(f"| {name} | zero by construction (the authors' {normalised} normalised its advantages) | 0 |")
+            else:
+                lines.append(f"| {name} | {b} − {a} | {ci(*stats.interval(step(a, b), *mats, reps=reps, seed=7))} |")
+        lines += [f"| total | {symmetric} − {first} | {ci(*stats.interval(step(first, symmetric), *mats, reps=reps, seed=7))} |",
+                  "", "The three steps add up to the total in every bootstrap replicate.", ""]
+    return lines
 
 
 def mean_se(values):
@@ -150,11 +279,17 @@ def main(argv=None):
     parser.add_argument("--exclude-above", type=float, default=None,
                         help="leave improvements above this many % out of the averages (the paper's outlier rule)")
     parser.add_argument("--no-plots", action="store_true", help="tables only")
+    parser.add_argument("--attribution", action="store_true",
+                        help="split symmetric − authors' baseline into advantage normalisation, actor-loss scale and "
+                             "the rest (the arms of benchmark/presets/attribution.sh)")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replicates of the robust statistics (default 2000)")
     args = parser.parse_args(argv)
     if not os.path.isdir(args.sweep):
         parser.error(f"{args.sweep!r} is not a directory")
     if args.exclude_above is not None and not math.isfinite(args.exclude_above):
         parser.error(f"--exclude-above must be a finite number (got {args.exclude_above})")
+    if args.reps < 100:
+        parser.error(f"--reps must be >= 100 (got {args.reps})")
     out = args.out or os.path.join(args.sweep, "report")
     os.makedirs(out, exist_ok=True)
 
@@ -181,7 +316,7 @@ def main(argv=None):
     for r in runs:
         cells[(r["noise"], r["env"], r["method"])].append(r)
     lines = [f"# Report: {args.sweep}", "", f"{len(runs)} runs read, {len(unreadable)} could not be read.", ""]
-    rows = []
+    rows, robust_rows = [], []
     for noise in sorted({k[0] for k in cells}):
         envs = sorted({k[1] for k in cells if k[0] == noise})
         methods = sorted({k[2] for k in cells if k[0] == noise})
@@ -229,6 +364,24 @@ def main(argv=None):
                           *table]
         lines.append("")
 
+        # robust statistics per family of environments (Atari scores are human-normalised; the others are not comparable
+        # with them), over the environments where every method of the family has runs
+        for family, family_envs in (("Atari", [e for e in envs if stats.atari_game(e)]),
+                                    ("continuous", [e for e in envs if not stats.atari_game(e)])):
+            sub = {k: v for k, v in cells.items() if k[0] == noise and k[1] in family_envs}
+            family_methods = sorted({k[2] for k in sub})
+            if not family_methods:
+                continue
+            reference = args.baseline if args.baseline in family_methods else \
+                next((b for b, _ in PAIRS if b in family_methods), family_methods[0])
+            lines += [f"### {family}: robust statistics", ""]
+            robust_lines, robust = robust_section(sub, noise, family_methods, reference, args.reps, out,
+                                                  None if args.no_plots else family)
+            lines += robust_lines
+            robust_rows += robust
+            if args.attribution:
+                lines += attribution_section(sub, noise, family_methods, args.reps)
+
         if not args.no_plots:
             for env in envs:
                 curves = {m: [r["curve"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
@@ -249,8 +402,12 @@ def main(argv=None):
         writer = csv.DictWriter(f, fieldnames=["env", "noise", "method", "n", "mean", "se", "score", "seeds"])
         writer.writeheader()
         writer.writerows(rows)
+    with open(os.path.join(out, "robust.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["noise", "method", "statistic", "point", "lo", "hi", "tasks", "runs", "scores"])
+        writer.writeheader()
+        writer.writerows(robust_rows)
     print("\n".join(lines))
-    print(f"written to {out}/ (report.md, scores.csv{', PNGs' if not args.no_plots else ''})")
+    print(f"written to {out}/ (report.md, scores.csv, robust.csv{', PNGs' if not args.no_plots else ''})")
     return 0 if runs else 1
 
 

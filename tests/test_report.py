@@ -103,3 +103,53 @@ def test_report_command_line_on_a_missing_folder():
     p = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "report.py"), "/nonexistent"],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "is not a directory" in p.stderr
+
+
+def attribution_sweep(root):
+    """Four Atari arms with known human-normalised scores (the same on every game and seed) and three continuous."""
+    levels = {"PPO_authors": 0.1, "PPO": 0.3, "PPO_scaled": 0.4, "SPPO": 0.7}
+    for game in ("Breakout", "Pong", "Alien"):
+        low, high = report.stats.ATARI_RANDOM[game], report.stats.ATARI_HUMAN[game]
+        for method, level in levels.items():
+            for seed in (1, 2, 3):
+                fake_run(root, f"{game}NoFrameskip-v4", method, seed, finals=[low + level * (high - low)] * 10, noise=0.1)
+    for method, value in (("DPPO", 1000.0), ("DPPO_scaled", 1500.0), ("DSPPO", 1200.0)):
+        for seed in (1, 2):
+            fake_run(root, "Hopper-v4", method, seed, evals=[value], noise_flag="reward_noise_std", noise=0.1)
+
+
+def test_attribution_splits_the_gap_into_three_steps_that_add_up(tmp_path):
+    root = str(tmp_path / "sweep")
+    attribution_sweep(root)
+    assert report.main([root, "--no-plots", "--attribution", "--reps", "200"]) == 0
+    md = open(os.path.join(root, "report", "report.md")).read()
+    atari, continuous = md.split("### Atari: robust statistics")[1].split("### continuous: robust statistics")
+    assert "over 3 environments × 3 runs, scores human-normalised" in atari
+    assert "| advantage normalisation | PPO − PPO_authors | 0.200 [0.200, 0.200] |" in atari
+    assert "| actor-loss scale | PPO_scaled − PPO | 0.100 [0.100, 0.100] |" in atari
+    assert "| the rest (value/entropy balance, grad-norm clip) | SPPO − PPO_scaled | 0.300 [0.300, 0.300] |" in atari
+    assert "| total | SPPO − PPO_authors | 0.600 [0.600, 0.600] |" in atari
+    assert "| SPPO | 0.700 [0.700, 0.700] | 0.700 [0.700, 0.700] | 0.300 [0.300, 0.300] | 1.000 [1.000, 1.000] |" in atari
+    assert "| PPO_authors | 0.100 [0.100, 0.100] |" in atari and "| 0.000 [0.000, 0.000] |" in atari  # P(> PPO) = 0
+    # continuous: scores / |mean DPPO|; the normalisation step is zero by construction
+    assert "divided by |mean of DPPO| per env" in continuous
+    assert "| advantage normalisation | zero by construction" in continuous
+    assert "| actor-loss scale | DPPO_scaled − DPPO | 0.500 [0.500, 0.500] |" in continuous
+    assert "| the rest (value/entropy balance, grad-norm clip) | DSPPO − DPPO_scaled | -0.300 [-0.300, -0.300] |" in continuous
+    with open(os.path.join(root, "report", "robust.csv")) as f:
+        rows = [r for r in csv.DictReader(f) if r["method"] == "SPPO" and r["statistic"] == "IQM"]
+    assert len(rows) == 1 and float(rows[0]["point"]) == pytest.approx(0.7)
+
+
+def test_robust_statistics_have_intervals_that_contain_their_points_and_a_profile(sweep, tmp_path):
+    out = str(tmp_path / "out")
+    assert report.main([sweep, "--out", out, "--reps", "300"]) == 0
+    with open(os.path.join(out, "robust.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert {r["statistic"] for r in rows} >= {"IQM", "mean", "optimality gap", "P(> PPO)"}
+    assert all(float(r["lo"]) <= float(r["point"]) + 1e-9 <= float(r["hi"]) + 2e-9 for r in rows)
+    assert os.path.getsize(os.path.join(out, "profile_Atari_0.png")) > 5000
+    missing = [a for a in ("PPO_authors", "PPO_scaled")]
+    assert report.main([sweep, "--no-plots", "--attribution", "--out", out, "--reps", "200"]) == 0
+    md = open(os.path.join(out, "report.md")).read()
+    assert f"arms missing at this noise level: {', '.join(missing)}" in md

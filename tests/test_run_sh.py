@@ -28,7 +28,20 @@ def sh(*argv, check=None, timeout=600):
 def test_dry_run_job_lists_of_the_presets():
     p = sh("--preset", "atari_ppo", "--dry-run", check=0)
     lines = p.stdout.strip().splitlines()
-    assert lines[-1] == "440 jobs -> sweeps/atari_ppo"                          # 22 games x 5 seeds x 4 arms
+    assert lines[-1] == "660 jobs -> sweeps/atari_ppo"                          # 22 games x 5 seeds x 6 arms
+    assert "PPO_authors__Alien__n0.1__s3: python sppo_atari.py --exp-name PPO_authors --env-id Alien --seed 3 " \
+           "--bsc 0.1 --alpha 1 --beta 0 --no-norm-adv" in lines             # the authors' Atari PPO baseline
+    attribution = sh("--preset", "attribution", "--dry-run", check=0).stdout.splitlines()
+    assert attribution[-1] == "2500 jobs -> sweeps/attribution"                 # 22 x 5 x 2 x 4 + 9 x 30 x 2 x 3
+    for arm in ("PPO_authors__Qbert__n0__s5: python sppo_atari.py --exp-name PPO_authors --env-id Qbert --seed 5 --bsc 0 "
+                "--alpha 1 --beta 0 --no-norm-adv",
+                "PPO_scaled__Qbert__n0.1__s5: python sppo_atari.py --exp-name PPO_scaled --env-id Qbert --seed 5 --bsc 0.1 "
+                "--alpha 10.5 --beta 0",
+                "SPPO__Qbert__n0.1__s5: python sppo_atari.py --exp-name SPPO --env-id Qbert --seed 5 --bsc 0.1 --alpha 0.5 "
+                "--beta 10.0",
+                "DPPO_scaled__Swimmer__n0.05__s30: python sppo_continuous_discrete.py --exp-name DPPO_scaled --env-id "
+                "Swimmer --seed 30 --reward-noise-std 0.05 --alpha 50.5 --beta 0 --total-timesteps 2000000"):
+        assert arm in attribution, arm
     assert "SPPO__Alien__n0.1__s3: python sppo_atari.py --exp-name SPPO --env-id Alien --seed 3 --bsc 0.1 " \
            "--alpha 0.5 --beta 10.0" in lines
     assert "PPO__WizardOfWor__n0__s5: python sppo_atari.py --exp-name PPO --env-id WizardOfWor --seed 5 --bsc 0 " \

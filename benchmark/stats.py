@@ -1,0 +1,109 @@
+"""Robust aggregate statistics for benchmark/report.py, after Agarwal et al., "Deep Reinforcement Learning at the
+Edge of the Statistical Precipice" (NeurIPS 2021): interquartile mean, stratified-bootstrap confidence intervals,
+probability of improvement, optimality gap, performance profiles; and human-normalised Atari scores.
+
+The definitions are rliable's (google-research/rliable 1.2.0, `rliable/metrics.py` and `rliable/library.py`),
+written out in numpy because rliable 1.2.0 does not import beside this project's stack: it needs arch < 8, and
+arch 7.2.0 fails at import with pandas 3.1.2 (`deprecate_kwarg() missing ... 'new_arg_name'`), which the RLHF
+stack installs. tests/test_stats.py checks each definition on scores where the answer is known.
+
+A score matrix is (runs x tasks): scores[n, m] is run n's final score on task m.
+"""
+import numpy as np
+
+# Random-agent and human reference scores per Atari game: the table of Mnih et al. (2015), "Human-level control
+# through deep reinforcement learning", Nature 518, as used by Dopamine, by Badia et al. (2020, Agent57) and by
+# Agarwal et al. (2021) for human-normalised scores: (score - random) / (human - random).
+ATARI_RANDOM = {
+    "Alien": 227.8, "Amidar": 5.8, "Assault": 222.4, "Asterix": 210.0, "Asteroids": 719.1, "Atlantis": 12850.0,
+    "BankHeist": 14.2, "BattleZone": 2360.0, "BeamRider": 363.9, "Berzerk": 123.7, "Bowling": 23.1, "Boxing": 0.1,
+    "Breakout": 1.7, "Centipede": 2090.9, "ChopperCommand": 811.0, "CrazyClimber": 10780.5, "DemonAttack": 152.1,
+    "DoubleDunk": -18.6, "Enduro": 0.0, "FishingDerby": -91.7, "Freeway": 0.0, "Frostbite": 65.2, "Gopher": 257.6,
+    "Gravitar": 173.0, "Hero": 1027.0, "IceHockey": -11.2, "Jamesbond": 29.0, "Kangaroo": 52.0, "Krull": 1598.0,
+    "KungFuMaster": 258.5, "MontezumaRevenge": 0.0, "MsPacman": 307.3, "NameThisGame": 2292.3, "Phoenix": 761.4,
+    "Pitfall": -229.4, "Pong": -20.7, "PrivateEye": 24.9, "Qbert": 163.9, "Riverraid": 1338.5, "RoadRunner": 11.5,
+    "Robotank": 2.2, "Seaquest": 68.4, "Skiing": -17098.1, "Solaris": 1236.3, "SpaceInvaders": 148.0,
+    "StarGunner": 664.0, "Tennis": -23.8, "TimePilot": 3568.0, "Tutankham": 11.4, "UpNDown": 533.4, "Venture": 0.0,
+    "VideoPinball": 0.0, "WizardOfWor": 563.5, "YarsRevenge": 3092.9, "Zaxxon": 32.5,
+}
+ATARI_HUMAN = {
+    "Alien": 7127.7, "Amidar": 1719.5, "Assault": 742.0, "Asterix": 8503.3, "Asteroids": 47388.7, "Atlantis": 29028.1,
+    "BankHeist": 753.1, "BattleZone": 37187.5, "BeamRider": 16926.5, "Berzerk": 2630.4, "Bowling": 160.7,
+    "Boxing": 12.1, "Breakout": 30.5, "Centipede": 12017.0, "ChopperCommand": 7387.8, "CrazyClimber": 35829.4,
+    "DemonAttack": 1971.0, "DoubleDunk": -16.4, "Enduro": 860.5, "FishingDerby": -38.7, "Freeway": 29.6,
+    "Frostbite": 4334.7, "Gopher": 2412.5, "Gravitar": 3351.4, "Hero": 30826.4, "IceHockey": 0.9, "Jamesbond": 302.8,
+    "Kangaroo": 3035.0, "Krull": 2665.5, "KungFuMaster": 22736.3, "MontezumaRevenge": 4753.3, "MsPacman": 6951.6,
+    "NameThisGame": 8049.0, "Phoenix": 7242.6, "Pitfall": 6463.7, "Pong": 14.6, "PrivateEye": 69571.3,
+    "Qbert": 13455.0, "Riverraid": 17118.0, "RoadRunner": 7845.0, "Robotank": 11.9, "Seaquest": 42054.7,
+    "Skiing": -4336.9, "Solaris": 12326.7, "SpaceInvaders": 1668.7, "StarGunner": 10250.0, "Tennis": -8.3,
+    "TimePilot": 5229.2, "Tutankham": 167.6, "UpNDown": 11693.2, "Venture": 1187.5, "VideoPinball": 17667.9,
+    "WizardOfWor": 4756.5, "YarsRevenge": 54576.9, "Zaxxon": 9173.3,
+}
+
+
+def atari_game(env_id: str):
+    """`BreakoutNoFrameskip-v4` / `ALE/Breakout-v5` / `Breakout` -> `Breakout`; None for a non-Atari id."""
+    name = env_id.split("/")[-1].split("-")[0].replace("NoFrameskip", "")
+    return name if name in ATARI_HUMAN else None
+
+
+def human_normalized(score, game: str):
+    return (np.asarray(score, dtype=np.float64) - ATARI_RANDOM[game]) / (ATARI_HUMAN[game] - ATARI_RANDOM[game])
+
+
+# ---- aggregate metrics, each over a batch of score matrices: x has shape (..., runs, tasks) ----------------------
+def iqm(x):
+    """Interquartile mean over all runs and tasks: the mean of the middle 50 % of the scores (scipy's trim_mean with
+    proportiontocut 0.25, as rliable's aggregate_iqm)."""
+    x = np.asarray(x, dtype=np.float64)
+    flat = np.sort(x.reshape(x.shape[:-2] + (-1,)), axis=-1)
+    cut = int(0.25 * flat.shape[-1])
+    return flat[..., cut:flat.shape[-1] - cut].mean(axis=-1)
+
+
+def mean(x):
+    return np.asarray(x, dtype=np.float64).mean(axis=(-2, -1))
+
+
+def optimality_gap(x, gamma=1.0):
+    """How far the scores fall short of `gamma` (1: human level), scores above it counting as `gamma`."""
+    return gamma - np.minimum(np.asarray(x, dtype=np.float64), gamma).mean(axis=(-2, -1))
+
+
+def probability_of_improvement(x, y):
+    """P(X > Y) averaged over tasks, ties counting one half: per task the Mann-Whitney U statistic of X's runs
+    against Y's divided by (runs of X) * (runs of Y), as rliable's probability_of_improvement."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    a, b = x[..., :, None, :], y[..., None, :, :]
+    per_task = ((a > b) + 0.5 * (a == b)).mean(axis=(-3, -2))
+    return per_task.mean(axis=-1)
+
+
+# ---- stratified bootstrap ------------------------------------------------------------------------------------------
+def resample(x, reps, rng):
+    """`reps` stratified bootstrap copies of a (runs x tasks) matrix: each task's runs drawn with replacement from
+    that task's own runs (rliable's StratifiedBootstrap without task resampling). -> (reps, runs, tasks)."""
+    x = np.asarray(x, dtype=np.float64)
+    idx = rng.integers(0, x.shape[0], size=(reps,) + x.shape)
+    return np.take_along_axis(np.broadcast_to(x, (reps,) + x.shape), idx, axis=1)
+
+
+def interval(func, *matrices, reps=2000, size=0.95, seed=0):
+    """(point estimate, lower, upper): `func(*matrices)` and its percentile confidence interval over `reps`
+    stratified bootstrap replicates, every matrix resampled independently (different methods' runs are
+    independent), all of them in the same replicate (so differences and sums of several are consistent)."""
+    rng = np.random.default_rng(seed)
+    point = float(func(*matrices))
+    boot = func(*(resample(m, reps, rng) for m in matrices))
+    lo, hi = np.percentile(boot, [50 * (1 - size), 50 * (1 + size)])
+    return point, float(lo), float(hi)
+
+
+def performance_profile(x, taus, reps=2000, size=0.95, seed=0):
+    """Fraction of runs (over all tasks) scoring above each tau, with percentile bootstrap bands: (profile, lo, hi)."""
+    rng = np.random.default_rng(seed)
+    taus = np.asarray(taus, dtype=np.float64)
+    frac = lambda m: (np.asarray(m)[..., None] > taus).mean(axis=(-3, -2))  # noqa: E731
+    boot = frac(resample(x, reps, rng))
+    lo, hi = np.percentile(boot, [50 * (1 - size), 50 * (1 + size)], axis=0)
+    return frac(x), lo, hi
