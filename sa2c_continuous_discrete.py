@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Literal, Optional
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -454,6 +455,17 @@ class DropInfo(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, _ = self.env.step(action)
         return obs, reward, terminated, truncated, {}
+
+
+def mujoco_warning(message):
+    """mujoco 4 writes its warnings to MUJOCO_LOG.TXT in the current directory. The one the paper's -v4 models raise
+    (their `settotalmass` attribute is deprecated) is gymnasium's to fix, not the user's: dropped. Any other goes to
+    Python's warnings, on stderr. Nothing is written outside the run directory."""
+    if "settotalmass" not in message:
+        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+mujoco.set_mju_user_warning(mujoco_warning)
 
 
 def make_env(env_id):

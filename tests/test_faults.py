@@ -456,3 +456,15 @@ def test_run_sh_help_lists_every_flag_one_line_each():
     assert parsed - {"--"} <= set(described), parsed - set(described)
     assert all(len(line.split(None, 1)) == 2 for line in lines[1:])    # a flag and its description, nothing else
     assert "needs a value" in subprocess.run(["bash", run_sh, "--preset"], capture_output=True, text=True).stderr
+
+
+@pytest.mark.parametrize("script", CONTROL)
+def test_a_run_writes_nothing_outside_its_run_directory(script, tmp_path):
+    # (mujoco 4 would write its v4-model deprecation warning to MUJOCO_LOG.TXT in the working directory)
+    scratch = tmp_path / "cwd"
+    scratch.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--run-dir", str(tmp_path / "runs")],
+                       cwd=scratch, capture_output=True, text=True, timeout=300, env=env)
+    assert p.returncode == 0, p.stderr
+    assert os.listdir(scratch) == []
