@@ -64,6 +64,12 @@ class Args:
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
     """if toggled, save the final model weights to `{exp_name}.cleanrl_model` in the run's directory"""
+    eval_only: bool = False
+    """with `--resume`: evaluate that checkpoint's agent (full games, raw score, no reward noise), print, and stop"""
+    eval_episodes: int = 10
+    """games of an `--eval-only` evaluation, one per environment, played in parallel"""
+    eval_sample: bool = False
+    """if toggled, an evaluation samples the policy's actions instead of taking the most probable one"""
     env_backend: Literal["ale-vector", "gymnasium"] = "ale-vector"
     """`ale-vector`: ale-py's C++ vector env, a thread pool (fast); `gymnasium`: the pipeline as Python wrappers, step for step SB3's (the reference). The README says where they differ"""
     env_threads: int = 0
@@ -119,7 +125,8 @@ class Args:
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
 # another device continues from the same state with that device's random streams, so not bit for bit.)
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "log_every", "env_threads"}
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "log_every", "env_threads",
+                     "eval_only", "eval_episodes", "eval_sample"}
 
 
 def fail(flag: str, message: str):
@@ -201,6 +208,8 @@ def parse_args(argv=None):
             new, old = getattr(args, f.name), checkpoint["args"][f.name]
             if f.name not in RESUME_MAY_CHANGE and new != old:
                 fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
+    if args.eval_only and checkpoint is None:
+        fail("--eval-only", "needs --resume CHECKPOINT: the agent to evaluate")
     if not args.alpha > 0:
         fail("--alpha", f"must be > 0 (got {args.alpha})")
     if not args.beta >= 0:
@@ -209,7 +218,7 @@ def parse_args(argv=None):
         fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
     if not 0 <= args.bsc <= 1:
         fail("--bsc", f"is a probability, must be in [0, 1] (got {args.bsc})")
-    for name in ("num_envs", "num_steps", "total_timesteps", "log_every"):
+    for name in ("eval_episodes", "num_envs", "num_steps", "total_timesteps", "log_every"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
     for name, ok, rule in (("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
@@ -258,13 +267,13 @@ def check_flags(args):
 
 def args_from_checkpoint(saved: dict, path: str) -> dict:
     """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
-    (named); a field this revision added since takes its default, with a one-line note."""
+    (named); a field this revision added since takes its default, with a one-line note where it shapes training."""
     known = {f.name for f in fields(Args)}
     unknown = sorted(set(saved) - known)
     if unknown:
         fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
                          f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
-    added = [f for f in fields(Args) if f.name not in saved]
+    added = [f for f in fields(Args) if f.name not in saved and f.name not in RESUME_MAY_CHANGE]
     if added and int(os.environ.get("RANK", "0")) == 0:
         print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
               + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)
@@ -858,10 +867,52 @@ def new_window():
     return {"updates": 0, "flips": 0, "sums": {}, "ev": np.zeros(5)}  # ev: n, sum y, sum y^2, sum e, sum e^2
 
 
+@torch.inference_mode()
+def evaluate(agent, env_id, episodes, seed, backend, device, sample=False):
+    """Full-game raw scores of `episodes` games: all lives, no reward noise, the training preprocessing and its
+    108k-frame cap. One game per environment, played in parallel from seeds seed, seed + 1, ...: each env's first
+    game counts, so short games are not favoured. Actions: the policy's most probable, or sampled (`sample`)."""
+    envs = make_vector_env(env_id, episodes, backend)
+    obs, _ = envs.reset(seed=seed)
+    scores = np.full(episodes, np.nan)
+    while np.isnan(scores).any():
+        logits = agent.get_logits_and_value(torch.as_tensor(obs, device=device))[0].float()
+        action = Categorical(logits=logits).sample() if sample else logits.argmax(-1)
+        obs, _, _, _, infos = envs.step(action.cpu().numpy())
+        if "final_info" in infos:
+            first = infos["final_info"]["_episode"] & np.isnan(scores)
+            scores[first] = infos["final_info"]["episode"]["r"][first]
+    envs.close()
+    return scores.tolist()
+
+
+def evaluate_checkpoint(args: Args, checkpoint: dict):
+    """`--eval-only`: the checkpoint's agent, evaluated; the result printed and logged (`eval/episodic_return` at the
+    checkpoint's step, in `<run dir>/eval`). Reads the run directory's checkpoint only: no lock, no training."""
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    torch.manual_seed(args.seed)  # --eval-sample: the same draws every time
+    num_actions = gym.make(args.env_id).action_space.n
+    agent = Agent(num_actions).to(device, memory_format=torch.channels_last)
+    agent.load_state_dict(checkpoint["model"])
+    agent.eval()
+    returns = evaluate(agent, args.env_id, args.eval_episodes, 1_000_000 + 1000 * args.seed, args.env_backend, device,
+                       sample=args.eval_sample)
+    step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "most probable actions"
+    writer = SummaryWriter(os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval"))
+    writer.add_scalar("eval/episodic_return", np.mean(returns), step)
+    writer.add_scalar("eval/episodic_return_std", np.std(returns), step)
+    writer.close()
+    print(f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
+          f"{np.std(returns):.1f} over {len(returns)} full games")
+    return returns
+
+
 def main(args: Args, checkpoint: Optional[dict] = None):
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
 
+    if args.eval_only:
+        return evaluate_checkpoint(args, checkpoint)
     if checkpoint is None:
         run_name = args.run_name or f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_path = os.path.join(args.run_dir, run_name)

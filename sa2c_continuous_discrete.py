@@ -294,13 +294,13 @@ def check_flags(args):
 
 def args_from_checkpoint(saved: dict, path: str) -> dict:
     """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
-    (named); a field this revision added since takes its default, with a one-line note."""
+    (named); a field this revision added since takes its default, with a one-line note where it shapes training."""
     known = {f.name for f in fields(Args)}
     unknown = sorted(set(saved) - known)
     if unknown:
         fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
                          f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
-    added = [f for f in fields(Args) if f.name not in saved]
+    added = [f for f in fields(Args) if f.name not in saved and f.name not in RESUME_MAY_CHANGE]
     if added and int(os.environ.get("RANK", "0")) == 0:
         print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
               + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)

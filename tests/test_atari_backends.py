@@ -104,7 +104,8 @@ def test_v5_ids_keep_sticky_actions_and_the_frame_limit():
 
 @pytest.mark.parametrize("name", ["Stateful", "EpisodeScore", "NoopReset", "MaxAndSkip", "EpisodicLife", "FireReset",
                                   "GreyResize", "FrameStack", "make_env", "get_env_state", "set_env_state",
-                                  "AleVectorEnv", "make_vector_env", "layer_init", "Agent", "bootstrap_truncated", "bsc"])
+                                  "AleVectorEnv", "make_vector_env", "layer_init", "Agent", "bootstrap_truncated", "bsc",
+                                  "evaluate", "evaluate_checkpoint"])
 def test_the_atari_scripts_share_the_environment_and_network(name):
     assert inspect.getsource(getattr(sppo_atari, name)) == inspect.getsource(getattr(sa2c_atari, name))
 

@@ -338,11 +338,12 @@ def test_a_checkpoint_of_another_revision_is_refused_naming_the_fields(script, t
 def test_a_checkpoint_that_predates_a_defaulted_field_loads_with_a_note(script, tmp_path, capsys):
     module = MODULES[script]
     path = str(tmp_path / "checkpoint.pt")
-    write_checkpoint(module, path, run_name=None)
+    default = module.Args().ent_coef
+    write_checkpoint(module, path, ent_coef=None, run_name=None)    # run_name: bookkeeping, no note
     args, checkpoint = module.parse_args(["--resume", path])
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"note: {path!r} predates --run-name; resuming with the default ''"], err
-    assert args.run_name == "" and checkpoint["args"]["run_name"] == ""
+    assert err == [f"note: {path!r} predates --ent-coef; resuming with the default {default!r}"], err
+    assert args.ent_coef == default and checkpoint["args"]["ent_coef"] == default and args.run_name == ""
 
 
 def test_a_checkpoint_from_before_checksums_loads_with_a_note(tmp_path, capsys):

@@ -206,3 +206,13 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_p
     assert 1 <= done < 60                        # the last update whose state was complete
     run("--resume", run_dir)
     assert [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]] == STEPS
+
+
+def test_eval_only_plays_full_games_and_never_trains(foreign_checkpoints):
+    run_dir = only_run(foreign_checkpoints / "runs")
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    before = open(ckpt, "rb").read()
+    p = run("--resume", run_dir, "--eval-only", "--eval-episodes", "2", "--eval-sample")
+    assert "(step 200, sampled actions)" in p.stdout and "over 2 full games" in p.stdout and "update " not in p.stdout
+    assert open(ckpt, "rb").read() == before
+    assert [s for s, _ in scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]] == [200]

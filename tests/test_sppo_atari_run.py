@@ -226,6 +226,8 @@ BAD = [
     (["--resume", "{run}", "--env-backend", "gymnasium"], "--env-backend", "checkpoint was trained with 'ale-vector'"),
     (["--env-backend", "envpool"], "--env-backend", "envpool"),
     (["--env-threads", "-1"], "--env-threads", ">= 0"),
+    (["--eval-only"], "--eval-only", "needs --resume"),
+    (["--resume", "{run}", "--eval-only", "--eval-episodes", "0"], "--eval-episodes", ">= 1"),
 ]
 
 
@@ -258,3 +260,18 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_p
     run("--resume", run_dir)
     steps = [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]]
     assert steps == [256, 512, 768, 1024]
+
+
+def test_eval_only_plays_full_games_logs_them_and_never_trains(foreign_checkpoints):
+    run_dir = only_run(foreign_checkpoints / "runs")
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    before = open(ckpt, "rb").read(), sorted(os.listdir(run_dir))
+    argv = ["--resume", run_dir, "--eval-only", "--eval-episodes", "3", "--eval-sample"]
+    first, second = run(*argv), run(*argv)
+    line = [x for x in first.stdout.splitlines() if x.startswith("eval of ")]
+    assert line and "(step 256, sampled actions)" in line[0] and "over 3 full games" in line[0], first.stdout
+    assert line[0] in second.stdout                                            # seeded: the same games again
+    assert (open(ckpt, "rb").read(), sorted(os.listdir(run_dir))) == (before[0], sorted(before[1] + ["eval"]))
+    evals = scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]
+    assert [s for s, _ in evals] == [256, 256] and evals[0][1] == evals[1][1]
+    assert "update " not in first.stdout                                       # no training
