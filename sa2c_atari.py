@@ -11,6 +11,7 @@ import copy
 import difflib
 import fcntl
 import hashlib
+import importlib.util
 import io
 import math
 import os
@@ -52,6 +53,12 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """if toggled, use CUDA when it is available (the CPU otherwise)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
+    wandb_project_name: str = "symmetric-rl"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
     run_name: str = ""
@@ -125,7 +132,7 @@ class Args:
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
 # another device continues from the same state with that device's random streams, so not bit for bit.)
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "log_every", "env_threads",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "log_every", "env_threads",
                      "eval_only", "eval_episodes", "eval_sample"}
 
 
@@ -199,6 +206,8 @@ def parse_args(argv=None):
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
     check_flags(args)
+    if args.track and importlib.util.find_spec("wandb") is None:
+        fail("--track", "needs wandb, which is not installed: pip install -r requirements-track.txt")
     try:
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
@@ -907,6 +916,18 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     return returns
 
 
+def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+    """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
+    saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
+    the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
+    import wandb
+
+    wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
+    run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args), dir=run_path,
+                     name=os.path.basename(run_path), id=wandb_id, resume="allow", save_code=True)
+    return run.id
+
+
 def main(args: Args, checkpoint: Optional[dict] = None):
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
@@ -973,6 +994,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         window["sums"] = {k: v.to(device) for k, v in window["sums"].items()}
         print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
 
+    wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id")) if args.track else None
     # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
     writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
@@ -985,7 +1007,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         """The full state at an update boundary: what a resume continues from. The weights and the optimizer are
         the live tensors (saved at once, no copy per update); everything the rollout advances is copied."""
         return {
-            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args),
+            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args), "wandb_id": wandb_id,
             "iteration": iteration, "global_step": global_step,
             "model": agent.state_dict(), "optimizer": optimizer.state_dict(),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
@@ -1135,6 +1157,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         envs.close()
         with contextlib.suppress(OSError):
             writer.close()
+        if args.track:
+            import wandb
+
+            wandb.finish()
         os.close(lock)
     return run_path
 

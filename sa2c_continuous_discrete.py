@@ -12,6 +12,7 @@ import contextlib
 import difflib
 import fcntl
 import hashlib
+import importlib.util
 import io
 import math
 import os
@@ -55,6 +56,12 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = False
     """if toggled, use CUDA when it is available (a 64x64 MLP is faster on the CPU)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
+    wandb_project_name: str = "symmetric-rl"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
     run_name: str = ""
@@ -133,7 +140,7 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "eval_only",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "eval_only",
                      "eval_episodes", "log_every"}
 
 
@@ -222,6 +229,8 @@ def parse_args(argv=None):
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
     check_flags(args)
+    if args.track and importlib.util.find_spec("wandb") is None:
+        fail("--track", "needs wandb, which is not installed: pip install -r requirements-track.txt")
     try:  # makes the environment once, to check that it exists and has a bounded Box action space
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
@@ -769,6 +778,18 @@ def new_window():
     return {"updates": 0, "sums": {}, "ev": np.zeros(5)}  # ev: n, sum y, sum y^2, sum e, sum e^2
 
 
+def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+    """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
+    saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
+    the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
+    import wandb
+
+    wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
+    run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args), dir=run_path,
+                     name=os.path.basename(run_path), id=wandb_id, resume="allow", save_code=True)
+    return run.id
+
+
 def main(args: Args, checkpoint: Optional[dict] = None):
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
@@ -848,6 +869,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     next_obs = normalizer.obs(next_obs, update=True)
     next_done = np.zeros(args.num_envs, dtype=bool)
 
+    wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id")) if args.track else None
     # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
     writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
@@ -868,7 +890,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     def snapshot(iteration):
         """The full learning state at an update boundary: what a resume continues from."""
         return {
-            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": args_dict,
+            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": args_dict, "wandb_id": wandb_id,
             "iteration": iteration, "global_step": global_step, "next_eval": next_eval,
             "model": cloned(agent.state_dict()), "optimizer": cloned(optimizer.state_dict()),
             "normalizer": cloned(normalizer.state_dict()),
@@ -1020,6 +1042,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         envs.close()
         with contextlib.suppress(OSError):
             writer.close()
+        if args.track:
+            import wandb
+
+            wandb.finish()
         os.close(lock)
     return run_path
 
