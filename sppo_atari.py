@@ -59,6 +59,8 @@ class Args:
     """the wandb's project name"""
     wandb_entity: Optional[str] = None
     """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of the agent performances (the first environment's episodes, in `<run>/videos`)"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
     run_name: str = ""
@@ -133,7 +135,7 @@ class Args:
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
 # another device continues from the same state with that device's random streams, so not bit for bit.)
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "env_threads", "eval_only", "eval_episodes", "eval_sample"}
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "capture_video", "env_threads", "eval_only", "eval_episodes", "eval_sample"}
 
 
 def fail(flag: str, message: str):
@@ -891,6 +893,37 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     return returns
 
 
+class VideoRecorder:
+    """`--capture-video`: the first environment's episodes as MP4 files (OpenCV's mp4v; nothing to install) in
+    `<run>/videos/episode-<n>.mp4`, at CleanRL's schedule (gymnasium's capped cubic one: episodes 0, 1, 8, 27, ...,
+    729, then every 1000th). It only watches: the training transitions are the same with and without it."""
+
+    def __init__(self, folder: str, fps: float, episode: int = 0):
+        self.folder, self.fps, self.episode, self.video = folder, fps, episode, None
+
+    def recording(self) -> bool:
+        e = self.episode
+        return self.video is not None or (round(e ** (1 / 3)) ** 3 == e if e < 1000 else e % 1000 == 0)
+
+    def frame(self, image):
+        """One frame of the current episode: HxW grey or HxWx3 RGB, uint8."""
+        image = np.ascontiguousarray(image)
+        if self.video is None:
+            os.makedirs(self.folder, exist_ok=True)
+            path = os.path.join(self.folder, f"episode-{self.episode}.mp4")
+            self.video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, image.shape[1::-1])
+        self.video.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR))
+
+    def end_episode(self):
+        self.close()
+        self.episode += 1
+
+    def close(self):
+        if self.video is not None:
+            self.video.release()
+            self.video = None
+
+
 def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
@@ -970,6 +1003,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     if checkpoint is None:
         table = {**vars(args), "batch_size": batch_size, "minibatch_size": minibatch_size, "num_iterations": num_iterations}
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
+    recorder = VideoRecorder(os.path.join(run_path, "videos"), 15, checkpoint.get("video_episode", 0) if checkpoint else 0) \
+        if args.capture_video else None  # 15 fps: 60 Hz emulation, 4 frames per step; the agent's 84x84 grey frames
+    if recorder is not None and recorder.recording():
+        recorder.frame(next_obs[0, -1])
     print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
           f"minibatch {minibatch_size}, {args.env_id}, {device}")
 
@@ -978,6 +1015,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         the live tensors (saved at once, no copy per update); everything the rollout advances is copied."""
         return {
             "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args), "wandb_id": wandb_id,
+            "video_episode": recorder.episode if recorder is not None else 0,
             "iteration": iteration, "global_step": global_step,
             "model": agent.state_dict(), "optimizer": optimizer.state_dict(),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
@@ -1045,6 +1083,11 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                             recent_returns.append(float(episode["r"][i]))
                             writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
                             writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                    if recorder is not None:  # the first env's frames, while one of its episodes is recorded
+                        if "final_info" in infos and infos["final_info"].get("_episode", [False])[0]:
+                            recorder.end_episode()
+                        if recorder.recording():
+                            recorder.frame(next_obs[0, -1])
                     rewards[step] = torch.as_tensor(reward)
 
                 next_value = torch.as_tensor(value_fn(next_obs), device=device)
@@ -1129,6 +1172,8 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)
     finally:
+        if recorder is not None:
+            recorder.close()
         envs.close()
         with contextlib.suppress(OSError):
             writer.close()

@@ -28,6 +28,10 @@ from collections import deque
 from dataclasses import asdict, dataclass, fields
 from typing import Literal, Optional
 
+if sys.platform.startswith("linux") and "DISPLAY" not in os.environ:  # headless: MuJoCo renders (--capture-video)
+    os.environ.setdefault("MUJOCO_GL", "egl")                           # through EGL, unless told otherwise
+
+import cv2
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -62,6 +66,8 @@ class Args:
     """the wandb's project name"""
     wandb_entity: Optional[str] = None
     """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of the agent performances (the first environment's episodes, in `<run>/videos`)"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
     run_name: str = ""
@@ -139,7 +145,7 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "eval_only",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "capture_video", "eval_only",
                      "eval_episodes"}
 
 
@@ -477,11 +483,11 @@ def mujoco_warning(message):
 mujoco.set_mju_user_warning(mujoco_warning)
 
 
-def make_env(env_id):
+def make_env(env_id, render=False):
     def thunk():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the paper's -v4 MuJoCo ids are deprecated in gymnasium 1.x
-            env = gym.make(env_id)
+            env = gym.make(env_id, render_mode="rgb_array" if render else None)  # (render: --capture-video's env)
         return gym.wrappers.RecordEpisodeStatistics(DropInfo(env))
 
     return thunk
@@ -756,6 +762,37 @@ def bootstrap_truncated(reward, terminations, truncations, final_obs, value_fn, 
     return reward
 
 
+class VideoRecorder:
+    """`--capture-video`: the first environment's episodes as MP4 files (OpenCV's mp4v; nothing to install) in
+    `<run>/videos/episode-<n>.mp4`, at CleanRL's schedule (gymnasium's capped cubic one: episodes 0, 1, 8, 27, ...,
+    729, then every 1000th). It only watches: the training transitions are the same with and without it."""
+
+    def __init__(self, folder: str, fps: float, episode: int = 0):
+        self.folder, self.fps, self.episode, self.video = folder, fps, episode, None
+
+    def recording(self) -> bool:
+        e = self.episode
+        return self.video is not None or (round(e ** (1 / 3)) ** 3 == e if e < 1000 else e % 1000 == 0)
+
+    def frame(self, image):
+        """One frame of the current episode: HxW grey or HxWx3 RGB, uint8."""
+        image = np.ascontiguousarray(image)
+        if self.video is None:
+            os.makedirs(self.folder, exist_ok=True)
+            path = os.path.join(self.folder, f"episode-{self.episode}.mp4")
+            self.video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, image.shape[1::-1])
+        self.video.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR))
+
+    def end_episode(self):
+        self.close()
+        self.episode += 1
+
+    def close(self):
+        if self.video is not None:
+            self.video.release()
+            self.video = None
+
+
 def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
@@ -795,7 +832,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
     # copy=False: the returned observations are normalised into a new array at once, so no copy of them is needed.
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, copy=False
+        [make_env(args.env_id, render=args.capture_video and i == 0) for i in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, copy=False
     )
     space = envs.single_action_space
     obs_dim, action_dim = envs.single_observation_space.shape[0], space.shape[0]
@@ -845,6 +882,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     if checkpoint is None:
         table = {**vars(args), "batch_size": batch_size, "minibatch_size": minibatch_size, "num_iterations": num_iterations}
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
+    recorder = VideoRecorder(os.path.join(run_path, "videos"), envs.envs[0].metadata.get("render_fps", 30),
+                             checkpoint.get("video_episode", 0) if checkpoint else 0) if args.capture_video else None
+    if recorder is not None and recorder.recording():
+        recorder.frame(envs.envs[0].render())
     print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
           f"minibatch {minibatch_size}, {args.env_id}, {args.actions} actions{f' ({bins} bins)' if bins else ''}, {device}")
 
@@ -861,6 +902,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         """The full learning state at an update boundary: what a resume continues from."""
         return {
             "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": args_dict, "wandb_id": wandb_id,
+            "video_episode": recorder.episode if recorder is not None else 0,
             "iteration": iteration, "global_step": global_step, "next_eval": next_eval,
             "model": cloned(agent.state_dict()), "optimizer": cloned(optimizer.state_dict()),
             "normalizer": cloned(normalizer.state_dict()),
@@ -923,6 +965,11 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                                 recent_returns.append(float(episode["r"][i]))
                                 writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
                                 writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                        if recorder is not None:  # the first env's frames, while one of its episodes is recorded
+                            if "final_info" in infos and infos["final_info"].get("_episode", [False])[0]:
+                                recorder.end_episode()
+                            if recorder.recording():
+                                recorder.frame(envs.envs[0].render())
                         rewards[step] = reward
                     next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
                 advantages, returns = gae(torch.from_numpy(rewards), torch.from_numpy(values), torch.from_numpy(dones), next_value,
@@ -1011,6 +1058,8 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)
     finally:
+        if recorder is not None:
+            recorder.close()
         envs.close()
         with contextlib.suppress(OSError):
             writer.close()
