@@ -72,7 +72,7 @@ class Args:
     stop_after_updates: Optional[int] = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
-    """if toggled, save the final model weights to `{exp_name}.cleanrl_model` in the run's directory"""
+    """if toggled, save the final agent to `model.pt` in the run directory (weights and Args, no optimizer: `--eval-only --resume` evaluates it)"""
     eval_only: bool = False
     """with `--resume`: evaluate that checkpoint's agent (full games, raw score, no reward noise), print, and stop"""
     eval_episodes: int = 10
@@ -200,7 +200,7 @@ def parse_args(argv=None):
                 fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
-            if checkpoint.pop("unchecked", False):
+            if checkpoint.pop("unchecked", False) and checkpoint.get("kind") != "model":
                 print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
             checkpoint["path"] = path
             # checkpoints from before the ale-vector backend were made with the Python wrappers
@@ -219,6 +219,9 @@ def parse_args(argv=None):
             new, old = getattr(args, f.name), checkpoint["args"][f.name]
             if f.name not in RESUME_MAY_CHANGE and new != old:
                 fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
+    if checkpoint is not None and checkpoint.get("kind") == "model" and not args.eval_only:
+        fail("--resume", f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
+                         "training from the run's checkpoint.pt")
     if args.eval_only and checkpoint is None:
         fail("--eval-only", "needs --resume CHECKPOINT: the agent to evaluate")
     if not args.alpha > 0:
@@ -854,14 +857,17 @@ def bsc(rewards, p, rng):
 
 
 @torch.inference_mode()
-def evaluate(agent, env_id, episodes, seed, backend, device, sample=False):
+def evaluate(agent, env_id, episodes, seed, backend, device, sample=False, recorder=None):
     """Full-game raw scores of `episodes` games: all lives, no reward noise, the training preprocessing and its
     108k-frame cap. One game per environment, played in parallel from seeds seed, seed + 1, ...: each env's first
-    game counts, so short games are not favoured. Actions: the policy's most probable, or sampled (`sample`)."""
+    game counts, so short games are not favoured. Actions: the policy's most probable, or sampled (`sample`).
+    With a `recorder`, the first environment's game is filmed."""
     envs = make_vector_env(env_id, episodes, backend)
     obs, _ = envs.reset(seed=seed)
     scores = np.full(episodes, np.nan)
     while np.isnan(scores).any():
+        if recorder is not None and np.isnan(scores[0]):
+            recorder.frame(obs[0, -1])
         logits = agent.get_logits_and_value(torch.as_tensor(obs, device=device))[0].float()
         action = Categorical(logits=logits).sample() if sample else logits.argmax(-1)
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
@@ -881,8 +887,12 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     agent = Agent(num_actions).to(device, memory_format=torch.channels_last)
     agent.load_state_dict(checkpoint["model"])
     agent.eval()
+    recorder = VideoRecorder(os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval", "videos",
+                                          f"step-{checkpoint['global_step']}"), 15) if args.capture_video else None
     returns = evaluate(agent, args.env_id, args.eval_episodes, 1_000_000 + 1000 * args.seed, args.env_backend, device,
-                       sample=args.eval_sample)
+                       sample=args.eval_sample, recorder=recorder)
+    if recorder is not None:
+        recorder.close()
     step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "most probable actions"
     writer = SummaryWriter(os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval"))
     writer.add_scalar("eval/episodic_return", np.mean(returns), step)
@@ -1163,8 +1173,9 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             if iteration == num_iterations:
                 save(snapshot(iteration))
                 if args.save_model:
-                    model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
-                    torch.save(agent.state_dict(), model_path)
+                    model_path = os.path.join(run_path, "model.pt")  # portable: torch.load(model_path)["model"]
+                    torch.save({"script": SCRIPT, "version": CHECKPOINT_VERSION, "kind": "model", "args": asdict(args),
+                                "global_step": global_step, "model": agent.state_dict()}, model_path)
                     print(f"model saved to {model_path}")
             writer.close()
     except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands

@@ -79,7 +79,7 @@ class Args:
     stop_after_updates: Optional[int] = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
-    """if toggled, save the final model and normalisation statistics to `{exp_name}.cleanrl_model` in the run directory"""
+    """if toggled, save the final agent to `model.pt` in the run directory (weights and Args, no optimizer: `--eval-only --resume` evaluates it)"""
 
     # Algorithm-specific arguments: SB3's PPO defaults with VecNormalize, as in the paper (rl-zoo3 MuJoCo blocks)
     env_id: str = "Hopper"
@@ -133,7 +133,9 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation (fixed seeds, frozen normalisation statistics, no noise)"""
     eval_only: bool = False
-    """with `--resume`: evaluate that checkpoint's policy (as its run's evaluations do), print the result, and stop"""
+    """with `--resume` (a checkpoint.pt or a model.pt): evaluate that policy (as its run's evaluations do), print the result, and stop"""
+    eval_sample: bool = False
+    """if toggled, an evaluation samples the policy's actions instead of taking the most probable bin (the Gaussian's mean)"""
 
     # Symmetric RL loss
     alpha: float = 0.5
@@ -145,7 +147,7 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "capture_video", "eval_only",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "capture_video", "eval_only", "eval_sample",
                      "eval_episodes"}
 
 
@@ -227,7 +229,7 @@ def parse_args(argv=None):
                 fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
                 fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
-            if checkpoint.pop("unchecked", False):
+            if checkpoint.pop("unchecked", False) and checkpoint.get("kind") != "model":
                 print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
             checkpoint["path"] = path
             checkpoint["args"] = args_from_checkpoint(checkpoint["args"], path)
@@ -245,6 +247,9 @@ def parse_args(argv=None):
             new, old = getattr(args, f.name), checkpoint["args"][f.name]
             if f.name not in RESUME_MAY_CHANGE and new != old:
                 fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
+    if checkpoint is not None and checkpoint.get("kind") == "model" and not args.eval_only:
+        fail("--resume", f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
+                         "training from the run's checkpoint.pt")
     if args.eval_only and checkpoint is None:
         fail("--eval-only", "needs --resume CHECKPOINT: the policy to evaluate")
     if not args.alpha > 0:
@@ -637,17 +642,20 @@ class Policy:
 
 
 @torch.no_grad()
-def evaluate(policy, env_id, episodes, seed):
-    """Raw returns of the deterministic policy (argmax per dimension / the Gaussian mean), one fresh env, episode i
-    seeded `seed + i`: the same episodes at every evaluation. Normalisation statistics are frozen; no noise."""
-    env = make_env(env_id)()
+def evaluate(policy, env_id, episodes, seed, sample=False, recorder=None):
+    """Raw returns of the deterministic policy (argmax per dimension / the Gaussian mean; sampled with `sample`), one
+    fresh env, episode i seeded `seed + i`: the same episodes at every evaluation. Normalisation statistics are
+    frozen; no noise. With a `recorder`, the first episode is filmed."""
+    env = make_env(env_id, render=recorder is not None)()
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         done, total = False, 0.0
         while not done:
+            if recorder is not None and i == 0:
+                recorder.frame(env.render())
             x = torch.as_tensor(policy.normalizer.obs(obs[None]), device=policy.device)
-            action, _ = policy.agent.act(x, deterministic=True, log_prob=False)
+            action, _ = policy.agent.act(x, deterministic=not sample, log_prob=False)
             obs, reward, terminated, truncated, _ = env.step(policy.to_env(action)[0])
             total += float(reward)
             done = terminated or truncated
@@ -793,6 +801,36 @@ class VideoRecorder:
             self.video = None
 
 
+def evaluate_checkpoint(args: Args, checkpoint: dict):
+    """`--eval-only`: the policy of a checkpoint.pt or a model.pt, evaluated as the run's evaluations are; the result
+    printed and logged (`eval/episodic_return` at its step, in `<run dir>/eval`). Reads the file only: no lock, no
+    training."""
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    torch.manual_seed(args.seed)  # --eval-sample: the same draws every time
+    env = make_env(args.env_id)()
+    space, bins = env.action_space, args.bins if args.actions == "discrete" else None
+    agent = Agent(env.observation_space.shape[0], space.shape[0], bins).to(device)
+    agent.load_state_dict(checkpoint["model"])
+    normalizer = Normalizer(env.observation_space.shape, 1, args)
+    normalizer.load_state_dict(checkpoint["normalizer"])
+    env.close()
+    folder = os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval")
+    recorder = VideoRecorder(os.path.join(folder, "videos", f"step-{checkpoint['global_step']}"),
+                             env.metadata.get("render_fps", 30)) if args.capture_video else None
+    returns = evaluate(Policy(agent, normalizer, space, bins, device), args.env_id, args.eval_episodes,
+                       1_000_000 + 1000 * args.seed, sample=args.eval_sample, recorder=recorder)
+    if recorder is not None:
+        recorder.close()
+    step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "deterministic actions"
+    writer = SummaryWriter(folder)
+    writer.add_scalar("eval/episodic_return", np.mean(returns), step)
+    writer.add_scalar("eval/episodic_return_std", np.std(returns), step)
+    writer.close()
+    print(f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
+          f"{np.std(returns):.1f} over {len(returns)} episodes")
+    return returns
+
+
 def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
@@ -811,13 +849,14 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     num_iterations = args.total_timesteps // batch_size
     bins = args.bins if args.actions == "discrete" else None
 
+    if args.eval_only:
+        return evaluate_checkpoint(args, checkpoint)
     if checkpoint is None:
         run_name = args.run_name or f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_path = os.path.join(args.run_dir, run_name)
     else:
         run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    # before any work, held until we exit (an evaluation only reads, so it takes no lock)
-    lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir") if not args.eval_only else None
+    lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")  # before any work; held until we exit
     ckpt_path = os.path.join(run_path, "checkpoint.pt")
     if checkpoint is None:
         start_fresh(run_path)
@@ -861,12 +900,6 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
         next_eval = checkpoint["next_eval"]
         recent_returns.extend(checkpoint["recent_returns"])
-        if args.eval_only:
-            returns = evaluate(policy, args.env_id, args.eval_episodes, eval_seed)
-            print(f"eval of {checkpoint['path']} (step {global_step}): mean return {np.mean(returns):.1f} "
-                  f"+- {np.std(returns):.1f} over {len(returns)} episodes")
-            envs.close()
-            return returns
         print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
     # MuJoCo and Box2D states cannot be saved and restored exactly, so a resumed run starts new episodes (from
     # seeds that depend on the step); the episode in flight at the checkpoint is dropped. What learns (model,
@@ -1049,8 +1082,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             if iteration == num_iterations:
                 save(state)
                 if args.save_model:
-                    model_path = os.path.join(run_path, f"{args.exp_name}.cleanrl_model")
-                    torch.save({"model": agent.state_dict(), "normalizer": normalizer.state_dict(), "args": asdict(args)}, model_path)
+                    model_path = os.path.join(run_path, "model.pt")  # portable: torch.load(model_path)["model"]
+                    torch.save({"script": SCRIPT, "version": CHECKPOINT_VERSION, "kind": "model", "args": asdict(args),
+                                "global_step": global_step, "model": agent.state_dict(),
+                                "normalizer": normalizer.state_dict()}, model_path)
                     print(f"model saved to {model_path}")
             writer.close()
     except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands

@@ -68,7 +68,9 @@ def test_end_to_end_both_scripts_mujoco_and_box2d_both_action_modes(script, env_
 
     # the saved model (weights + normalisation statistics) evaluates exactly as the run's final evaluation did
     module = MODULES[script]
-    saved = torch.load(os.path.join(only_run(tmp_path), f"{script}.cleanrl_model"), weights_only=False)
+    model_path = os.path.join(only_run(tmp_path), "model.pt")
+    saved = torch.load(model_path, weights_only=False)                      # portable: a plain torch file
+    assert saved["kind"] == "model" and "optimizer" not in saved
     args, _ = module.parse_args(["--env-id", env_id, "--actions", actions, *beta])
     envs = module.make_env(args.env_id)()
     agent = module.Agent(envs.observation_space.shape[0], envs.action_space.shape[0], 11 if actions == "discrete" else None)
@@ -78,6 +80,11 @@ def test_end_to_end_both_scripts_mujoco_and_box2d_both_action_modes(script, env_
     policy = module.Policy(agent, normalizer, envs.action_space, agent.bins, "cpu")
     returns = module.evaluate(policy, args.env_id, 2, 1_000_000 + 1000 * saved["args"]["seed"])
     assert np.mean(returns) == pytest.approx(final_eval[1], rel=1e-6)
+    # and so does --eval-only on the model file (which cannot be resumed: it has no optimizer)
+    p = run(script, "--resume", model_path, "--eval-only", "--eval-episodes", "2")
+    assert f"(step {int(steps)}, deterministic actions): mean return {final_eval[1]:.1f}" in p.stdout, p.stdout
+    refused = run(script, "--resume", model_path, check=False)
+    assert refused.returncode == 2 and "is a saved model (weights only)" in refused.stderr
 
 
 @pytest.mark.parametrize("script", MODULES)

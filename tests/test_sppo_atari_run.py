@@ -275,3 +275,18 @@ def test_eval_only_plays_full_games_logs_them_and_never_trains(foreign_checkpoin
     evals = scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]
     assert [s for s, _ in evals] == [256, 256] and evals[0][1] == evals[1][1]
     assert "update " not in first.stdout                                       # no training
+
+
+def test_save_model_then_evaluate_it_with_a_video(tmp_path):
+    run(*GEOMETRY, "--total-timesteps", "256", "--run-dir", str(tmp_path), "--run-name", "r", "--save-model")
+    model = str(tmp_path / "r" / "model.pt")
+    saved = torch.load(model, weights_only=False)                               # portable: a plain torch file
+    assert saved["kind"] == "model" and "optimizer" not in saved and saved["global_step"] == 256
+    p = run("--resume", model, "--eval-only", "--eval-episodes", "2", "--eval-sample", "--capture-video")
+    assert "eval of " in p.stdout and "(step 256, sampled actions)" in p.stdout and "over 2 full games" in p.stdout
+    import cv2
+
+    ok, frame = cv2.VideoCapture(str(tmp_path / "r" / "eval" / "videos" / "step-256" / "episode-0.mp4")).read()
+    assert ok and frame.shape == (84, 84, 3)
+    refused = run("--resume", model, check=False)
+    assert refused.returncode == 2 and "is a saved model (weights only)" in refused.stderr
