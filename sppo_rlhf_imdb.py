@@ -22,6 +22,7 @@ import csv
 import fcntl
 import hashlib
 import importlib.metadata
+import importlib.util
 import io
 import json
 import math
@@ -57,6 +58,12 @@ class Args:
     """seed of the experiment (torch, numpy, python: prompt order, sampling, minibatch order)"""
     cuda: bool = False
     """if toggled, run on CUDA (bf16 autocast where the GPU supports it); the CPU otherwise"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
+    wandb_project_name: str = "symmetric-rl"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, summary.json)"""
     run_name: str = ""
@@ -164,7 +171,7 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "cache_dir",
+RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "cache_dir",
                      "prepare_only", "micro_batch_size"}
 # (--micro-batch-size changes only the order of float sums: the same step up to rounding. --eval-batch-size is not
 # here: it also batches the rollout's sampling, and another batching draws other tokens.)
@@ -229,6 +236,8 @@ def parse_args(argv=None):
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
     check_flags(args)
+    if args.track and importlib.util.find_spec("wandb") is None:
+        fail("--track", "needs wandb, which is not installed: pip install -r requirements-track.txt")
     if checkpoint is not None:
         for f in fields(Args):
             new, old = getattr(args, f.name), checkpoint["args"][f.name]
@@ -851,6 +860,18 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
     return sums, sign_changes, nonzero
 
 
+def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+    """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
+    saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
+    the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
+    import wandb
+
+    wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
+    run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args), dir=run_path,
+                     name=os.path.basename(run_path), id=wandb_id, resume="allow", save_code=True)
+    return run.id
+
+
 def main(args: Args, checkpoint: Optional[dict] = None):
     from accelerate import Accelerator
     from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
@@ -1005,10 +1026,12 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             print(f"resuming {run_path} at update {start_update}")
     ddp_policy, optimizer = accelerator.prepare(policy, optimizer)
 
-    writer = None
+    writer, wandb_id = None, None
     if is_main:
         from torch.utils.tensorboard import SummaryWriter
 
+        if args.track:  # the main process's logs, as its tensorboard events
+            wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id"))
         writer = SummaryWriter(run_path, purge_step=start_update if checkpoint is not None else None)
         if checkpoint is None:
             table = {**vars(args), "processes": world, "policy_path": policy_path, "reward_model_path": rm_path,
@@ -1027,7 +1050,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             torch.distributed.all_gather_object(rngs, rng)
         if is_main:
             state = {"script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args), "update": update, "rng": rngs,
-                     "processes": world, "history": history, "optimizer": optimizer.state_dict(),
+                     "processes": world, "history": history, "optimizer": optimizer.state_dict(), "wandb_id": wandb_id,
                      "model": {k: v for k, v in policy.state_dict().items() if k in trainable}}
             try:
                 save_checkpoint(state, ckpt_path)
@@ -1202,6 +1225,10 @@ def main(args: Args, checkpoint: Optional[dict] = None):
         if writer is not None:
             with contextlib.suppress(OSError):
                 writer.close()
+        if wandb_id is not None:
+            import wandb
+
+            wandb.finish()
         if lock is not None:
             os.close(lock)
     accelerator.wait_for_everyone()

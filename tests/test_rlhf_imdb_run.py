@@ -365,3 +365,20 @@ def test_more_bad_inputs(tiny, two_updates):
     p = run("--resume", two_updates[0], launcher=[*LAUNCH, "--main_process_port", "29523"], check=False)
     assert "--resume: the checkpoint was written by 1 process(es), this run has 2" in p.stderr
     assert p.stderr.count("sppo_rlhf_imdb.py: error:") == 1
+
+
+def test_track_writes_an_offline_wandb_run(tiny):
+    pytest.importorskip("wandb")
+    from test_track import records
+
+    parent = os.path.join(tiny["root"], "track")
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", WANDB_MODE="offline", WANDB_SILENT="true")
+    p = subprocess.run([sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "1", "--run-dir", parent, "--track"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    (path,) = glob.glob(os.path.join(only_run(parent), "wandb", "offline-run-*", "run-*.wandb"))
+    keys = set()
+    for r in records(path):
+        if r.WhichOneof("record_type") == "history":
+            keys |= {i.key or "/".join(i.nested_key) for i in r.history.item}
+    assert {"charts/reward", "losses/reverse_loss", "charts/adv_sign_change_rate", "eval/reward"} <= keys, keys

@@ -85,12 +85,14 @@ def test_track_without_wandb_is_one_line_before_any_work(monkeypatch, capsys):
                                          "pip install -r requirements-track.txt"]
 
 
-def test_the_four_control_scripts_track_with_one_function():
+def test_the_six_scripts_track_with_one_function():
     import inspect
 
     import sa2c_atari
     import sa2c_continuous_discrete
     import sppo_atari
+    import sppo_rlhf_imdb
+    import sppo_rlhf_tldr
 
-    texts = {inspect.getsource(m.start_tracking) for m in (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete)}
-    assert len(texts) == 1
+    modules = (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete, sppo_rlhf_imdb, sppo_rlhf_tldr)
+    assert len({inspect.getsource(m.start_tracking) for m in modules}) == 1
