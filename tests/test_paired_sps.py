@@ -114,7 +114,7 @@ def test_profile_categories_sum_to_the_wall_time():
     for c in ("env step", "rollout forward (no grad)", "training forward (network + loss)", "training backward",
               "optimizer (zero_grad, grad clip, step)", "logging (SummaryWriter)", "checkpoint (state copies, torch.save)"):
         assert cats[c] > 0, c  # each part of an update was seen, rollout and training forwards told apart
-    assert "evaluation" not in cats  # the Atari scripts have none
+    assert cats.get("evaluation", 0.0) == 0.0  # the Atari scripts evaluate only under --eval-only, never in training
     text = paired_sps.profile_table(res)
     assert "| total |" in text and "2 updates, 64 steps" in text
     # every timer is gone afterwards
