@@ -16,6 +16,8 @@ import pytest
 import sa2c_atari
 import sppo_atari
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 ENV_ID = "BreakoutNoFrameskip-v4"
 
 

@@ -16,6 +16,8 @@ import sa2c_continuous_discrete as sa2c
 import sppo_continuous_discrete as sppo
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 MODULES = {"sppo_continuous_discrete": sppo, "sa2c_continuous_discrete": sa2c}
 # small geometries: SPPO 1 env x 128 steps, 2 minibatches, 2 epochs; SA2C 2 envs x 8 steps, scalars every 4 updates
 GEOMETRY = {

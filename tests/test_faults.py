@@ -28,6 +28,8 @@ import sppo_rlhf_imdb
 import sppo_rlhf_tldr
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 MODULES = {m.SCRIPT: m for m in (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete,
                                   sppo_rlhf_imdb, sppo_rlhf_tldr)}
 CONTROL = ["sppo_atari", "sa2c_atari", "sppo_continuous_discrete", "sa2c_continuous_discrete"]

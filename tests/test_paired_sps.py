@@ -91,6 +91,7 @@ def test_bad_input_is_one_line(argv, message, capsys):
     assert err.startswith("paired_sps.py: ") and message in err and "\n" not in err
 
 
+@pytest.mark.slow  # a tiny in-process run of sppo_atari
 def test_profile_categories_sum_to_the_wall_time():
     import copy
 

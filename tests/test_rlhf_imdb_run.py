@@ -19,6 +19,8 @@ import rlhf_fixtures
 import sppo_rlhf_imdb
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 SCRIPT = os.path.join(ROOT, "sppo_rlhf_imdb.py")
 GEOMETRY = ["--rm-train-size", "1", "--rm-eval-size", "1", "--val-size", "8", "--trajectories-per-update", "8",
             "--minibatch-size", "4", "--micro-batch-size", "2", "--update-epochs", "2", "--prompt-len", "16", "--gen-len", "8",

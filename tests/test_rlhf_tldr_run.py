@@ -20,6 +20,8 @@ import rlhf_fixtures
 import sppo_rlhf_tldr
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 SCRIPT = os.path.join(ROOT, "sppo_rlhf_tldr.py")
 GEOMETRY = ["--val-size", "8", "--test-size", "8", "--trajectories-per-update", "8", "--minibatch-size", "4",
             "--micro-batch-size", "2", "--update-epochs", "2", "--prompt-len", "32", "--gen-len", "8", "--eval-prompts", "4",

@@ -12,6 +12,8 @@ import pytest
 
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 RUN = os.path.join(ROOT, "benchmark", "run.sh")
 TINY = ["--", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1", "--total-timesteps", "128",
         "--eval-episodes", "1"]

@@ -16,6 +16,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import sa2c_atari
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 SCRIPT = os.path.join(ROOT, "sa2c_atari.py")
 # 60 updates of 4 envs x 5 steps (300 steps per env: random Breakout games end, so episodic_return is logged),
 # scalars every 10 updates

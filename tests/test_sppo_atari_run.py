@@ -15,6 +15,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import sppo_atari
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 SCRIPT = os.path.join(ROOT, "sppo_atari.py")
 # 4 updates of 4 envs x 64 steps: long enough for random Breakout games to end (episodic_return is logged)
 GEOMETRY = ["--env-id", "Breakout", "--num-envs", "4", "--num-steps", "64", "--num-minibatches", "2",

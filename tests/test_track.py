@@ -14,6 +14,8 @@ from conftest import ROOT
 wandb = pytest.importorskip("wandb")
 from wandb.proto import wandb_internal_pb2  # noqa: E402
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 TINY = ["--env-id", "InvertedDoublePendulum", "--num-steps", "32", "--num-minibatches", "1", "--update-epochs", "1",
         "--total-timesteps", "128", "--eval-every", "0", "--eval-episodes", "1", "--beta", "20", "--alpha", "0.5"]
 

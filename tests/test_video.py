@@ -16,6 +16,8 @@ import sppo_atari
 import sppo_continuous_discrete
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
+
 CASES = {
     "sppo_atari": (["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
                     "--total-timesteps", "512", "--env-threads", "1"], (84, 84)),
