@@ -129,10 +129,11 @@ def test_two_resumes_of_one_run_at_once_one_is_refused(tmp_path):
     script = "sppo_continuous_discrete"
     cli(script, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--stop-after-updates", "1")
     run = str(tmp_path / "r")
-    slow = 'import time; real = m.save_checkpoint\ndef slow(*a):\n    time.sleep(1.0); real(*a)\nm.save_checkpoint = slow\n'
+    # every checkpoint of the first takes 6 s: it holds the run for longer than the second needs to start
+    slow = 'import time; real = m.save_checkpoint\ndef slow(*a):\n    time.sleep(6.0); real(*a)\nm.save_checkpoint = slow\n'
     first = subprocess.Popen([sys.executable, "-c", f"import sys; sys.path.insert(0, {ROOT!r}); import {script} as m\n{slow}"
                               "m.main(*m.parse_args(sys.argv[1:]))", "--resume", run,
-                              "--stop-after-updates", "100"],
+                              "--stop-after-updates", "100", "--checkpoint-every", "1"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while "pid " not in open(os.path.join(run, ".lock")).read() or open(os.path.join(run, ".lock")).read().split()[1] != str(first.pid):
