@@ -1,0 +1,49 @@
+"""Sibling scripts share code on purpose (single-file scripts, no utility module): every function or class that two
+siblings both define must be the same text, or be named here with the reason it differs. A new copy that drifts
+fails here. (The run-directory block, shared by all six, is pinned in tests/test_faults.py as well.)"""
+import ast
+import os
+
+import pytest
+
+from conftest import ROOT
+
+ALGORITHM = {"Args": "each algorithm's flags and defaults", "parse_args": "each algorithm's checks of them",
+             "main": "the update: PPO's epochs of minibatches, A2C's one step"}
+SIBLINGS = {
+    ("sppo_atari", "sa2c_atari"): {**ALGORITHM, "gae": "docstring only: A2C's n-step reading of lambda = 1"},
+    ("sppo_continuous_discrete", "sa2c_continuous_discrete"): {**ALGORITHM, "gae": "docstring only: A2C's n-step reading"},
+    ("sppo_rlhf_imdb", "sppo_rlhf_tldr"): {
+        "Args": "the tasks' data, models and evaluation flags", "parse_args": "their checks", "main": "the tasks' pipelines",
+        "encode_prompts": "TL;DR prompts end with a fixed suffix that is never cut",
+        "generate": "IMDB samples exactly --gen-len tokens; TL;DR stops at end-of-text and decodes greedily to evaluate",
+        "offline_policy": "each task's offline base model", "offline_reward_model": "a classifier (IMDB), a pairwise model (TL;DR)"},
+}
+
+
+def definitions(name):
+    source = open(os.path.join(ROOT, f"{name}.py")).read()
+    return {n.name: n for n in ast.parse(source).body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}, source
+
+
+def without_docstring(node):
+    node = ast.parse(ast.unparse(node)).body[0]
+    if node.body and isinstance(node.body[0], ast.Expr) and isinstance(node.body[0].value, ast.Constant):
+        node.body = node.body[1:]
+    return ast.dump(node)
+
+
+@pytest.mark.parametrize("pair", SIBLINGS, ids=lambda p: " = ".join(p))
+def test_siblings_share_their_common_code_verbatim(pair):
+    (a, a_source), (b, b_source) = definitions(pair[0]), definitions(pair[1])
+    allowed = SIBLINGS[pair]
+    common = sorted(set(a) & set(b))
+    assert len(common) >= 15, common
+    for name in common:
+        if name in allowed:
+            if allowed[name].startswith("docstring only"):
+                assert without_docstring(a[name]) == without_docstring(b[name]), name
+            continue
+        assert ast.get_source_segment(a_source, a[name]) == ast.get_source_segment(b_source, b[name]), \
+            f"{name} differs between {pair[0]}.py and {pair[1]}.py: make them one text, or say here why not"
+    assert set(allowed) <= set(common), set(allowed) - set(common)    # no stale entry
