@@ -80,7 +80,7 @@ class Args:
     eval_sample: bool = False
     """if toggled, an evaluation samples the policy's actions instead of taking the most probable one"""
     env_backend: Literal["ale-vector", "gymnasium"] = "ale-vector"
-    """`ale-vector`: ale-py's C++ vector env, a thread pool (fast); `gymnasium`: the pipeline as Python wrappers, step for step SB3's (the reference). The README says where they differ"""
+    """`ale-vector`: ale-py's C++ vector env, a thread pool (fast); `gymnasium`: the pipeline as Python wrappers, step for step SB3's (the reference). docs/usage.md says where they differ"""
     env_threads: int = 0
     """threads of the `ale-vector` backend's pool (0: one per available core)"""
     bf16: bool = False
@@ -638,7 +638,7 @@ class AleVectorEnv:
       episode and plays on. So it runs with `episodic_life=False`, and a lost life is marked as a termination
       here, with the frame stack zero-padded after it as FrameStack's reset does.
     - the full-game raw score (all lives) and length: `reward_clipping=False`, summed here.
-    What cannot be matched, and the README lists: ALE presses FIRE for one frame *before* U{0..28} no-op frames
+    What cannot be matched, and docs/usage.md lists: ALE presses FIRE for one frame *before* U{0..28} no-op frames
     on a real reset (SB3: U{1..30} no-ops, then FIRE and action 2 as two skipped steps), and after a lost life
     it does not press anything (SB3: NOOP, FIRE, 2, unseen by the agent): the agent presses FIRE itself. Its
     108k-frame limit counts from after the reset's no-ops, and the emulator state cannot be saved (a resume

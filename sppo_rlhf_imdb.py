@@ -14,7 +14,7 @@ reverse RL loss are per token, with padding masked out everywhere.
   python sppo_rlhf_imdb.py --alpha 1 --beta 0               # plain PPO, through the same code
   python sppo_rlhf_imdb.py --policy gpt2 --reward-model lvwerra/distilbert-imdb --dataset imdb   # the paper's
   accelerate launch --multi_gpu --num_processes 2 sppo_rlhf_imdb.py ...   # data parallel (CPU: gloo)
-  python sppo_rlhf_imdb.py --num-updates 24 --trajectories-per-update 16 --minibatch-size 8 ...  # CPU-sized: README
+  python sppo_rlhf_imdb.py --num-updates 24 --trajectories-per-update 16 --minibatch-size 8 ...  # CPU-sized: docs/rlhf.md
 """
 import contextlib
 import copy

@@ -25,7 +25,7 @@ All of these are built once and cached. Where the hub is reachable the paper's s
   python sppo_rlhf_tldr.py --alpha 1 --beta 0               # plain PPO, through the same code
   python sppo_rlhf_tldr.py --judge-url https://api.openai.com/v1 --judge-model gpt-4-turbo-2024-04-09   # + LLM judge
   accelerate launch --multi_gpu --num_processes 2 sppo_rlhf_tldr.py ...   # data parallel (CPU: gloo)
-  python sppo_rlhf_tldr.py --num-updates 12 --trajectories-per-update 16 --prompt-len 96 ...   # CPU-sized: README
+  python sppo_rlhf_tldr.py --num-updates 12 --trajectories-per-update 16 --prompt-len 96 ...   # CPU-sized: docs/rlhf.md
 """
 import contextlib
 import copy
