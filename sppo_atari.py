@@ -6,6 +6,7 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env wrappers -> network
   python sppo_atari.py --env-id Alien --beta 10 --bsc 0.1     # SPPO under BSC(0.1) reward noise
   python sppo_atari.py --env-id Alien --alpha 1 --beta 0      # plain PPO, through the same code
 """
+
 import contextlib
 import copy
 import difflib
@@ -135,7 +136,23 @@ class Args:
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only. (`--cuda` too, though a resume on
 # another device continues from the same state with that device's random streams, so not bit for bit.)
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "capture_video", "env_threads", "eval_only", "eval_episodes", "eval_sample"}
+RESUME_MAY_CHANGE = {
+    "resume",
+    "cuda",
+    "checkpoint_every",
+    "stop_after_updates",
+    "save_model",
+    "run_dir",
+    "run_name",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "env_threads",
+    "eval_only",
+    "eval_episodes",
+    "eval_sample",
+}
 
 
 def fail(flag: str, message: str):
@@ -195,13 +212,21 @@ def parse_args(argv=None):
             try:
                 checkpoint = load_checkpoint(path)
             except Exception as e:
-                fail("--resume", f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}")
+                fail(
+                    "--resume",
+                    f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}",
+                )
             if not isinstance(checkpoint, dict) or "args" not in checkpoint:
                 fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
-                fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+                fail(
+                    "--resume",
+                    f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one",
+                )
             if checkpoint.pop("unchecked", False) and checkpoint.get("kind") != "model":
-                print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
+                print(
+                    f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr
+                )
             checkpoint["path"] = path
             # checkpoints from before the ale-vector backend were made with the Python wrappers
             checkpoint["args"] = args_from_checkpoint({"env_backend": "gymnasium", **checkpoint["args"]}, path)
@@ -220,8 +245,11 @@ def parse_args(argv=None):
             if f.name not in RESUME_MAY_CHANGE and new != old:
                 fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
     if checkpoint is not None and checkpoint.get("kind") == "model" and not args.eval_only:
-        fail("--resume", f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
-                         "training from the run's checkpoint.pt")
+        fail(
+            "--resume",
+            f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
+            "training from the run's checkpoint.pt",
+        )
     if args.eval_only and checkpoint is None:
         fail("--eval-only", "needs --resume CHECKPOINT: the agent to evaluate")
     if not args.alpha > 0:
@@ -235,15 +263,23 @@ def parse_args(argv=None):
     for name in ("eval_episodes", "num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
-                           ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("clip_coef", args.clip_coef > 0, "> 0"),
-                           ("ent_coef", args.ent_coef >= 0, ">= 0"), ("vf_coef", args.vf_coef >= 0, ">= 0"),
-                           ("max_grad_norm", args.max_grad_norm > 0, "> 0")):
+    for name, ok, rule in (
+        ("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"),
+        ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+        ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"),
+        ("clip_coef", args.clip_coef > 0, "> 0"),
+        ("ent_coef", args.ent_coef >= 0, ">= 0"),
+        ("vf_coef", args.vf_coef >= 0, ">= 0"),
+        ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
+    ):
         if not ok:
             fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
-        fail("--num-minibatches", f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}")
+        fail(
+            "--num-minibatches",
+            f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}",
+        )
     if args.total_timesteps < batch_size:
         fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
     if args.checkpoint_every < 0:
@@ -276,8 +312,13 @@ def check_flags(args):
             fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
     for name in ("exp_name", "run_name"):
         value = getattr(args, name)
-        if (value or name == "exp_name") and (not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value):
-            fail(f"--{name.replace('_', '-')}", f"{value!r} must be a plain name (no path separator, no '..'): it names a folder")
+        if (value or name == "exp_name") and (
+            not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value
+        ):
+            fail(
+                f"--{name.replace('_', '-')}",
+                f"{value!r} must be a plain name (no path separator, no '..'): it names a folder",
+            )
 
 
 def args_from_checkpoint(saved: dict, path: str) -> dict:
@@ -286,12 +327,20 @@ def args_from_checkpoint(saved: dict, path: str) -> dict:
     known = {f.name for f in fields(Args)}
     unknown = sorted(set(saved) - known)
     if unknown:
-        fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
-                         f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
+        fail(
+            "--resume",
+            f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
+            f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it",
+        )
     added = [f for f in fields(Args) if f.name not in saved and f.name not in RESUME_MAY_CHANGE]
     if added and int(os.environ.get("RANK", "0")) == 0:
-        print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
-              + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)
+        print(
+            f"note: {path!r} predates "
+            + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
+            + "; resuming with the default "
+            + ", ".join(repr(f.default) for f in added),
+            file=sys.stderr,
+        )
     defaults = Args()
     return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
 
@@ -323,13 +372,18 @@ def start_fresh(path: str):
     """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
     killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
     if os.path.exists(os.path.join(path, "checkpoint.pt")):
-        fail("--run-name", f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name")
+        fail(
+            "--run-name",
+            f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name",
+        )
     stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
     for name in stale:
         os.remove(os.path.join(path, name))
     if stale:
-        print(f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
-              file=sys.stderr)
+        print(
+            f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
+            file=sys.stderr,
+        )
 
 
 def save_checkpoint(state: dict, path: str):
@@ -349,7 +403,9 @@ def save_checkpoint(state: dict, path: str):
     except OSError as e:
         with contextlib.suppress(OSError):
             os.remove(tmp)
-        raise WriteError(f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged") from None
+        raise WriteError(
+            f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged"
+        ) from None
     with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
         fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
         try:
@@ -369,7 +425,7 @@ def load_checkpoint(path: str) -> dict:
         header, _, payload = data.partition(b"\n")
         if not header.startswith(CHECKPOINT_HEADER):
             raise ValueError("not a checkpoint of these scripts, or its header is damaged")
-        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER):]:
+        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER) :]:
             raise ValueError("its bytes are damaged: the checksum does not match")
         unchecked = False
     checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
@@ -399,8 +455,11 @@ class StopRequest:
         return bool(self.signals)
 
     def handle(self, signum, frame):
-        what = ("stopping at the end of this update, with a checkpoint" if not self.signals else
-                "already stopping: the checkpoint is written at the end of this update")
+        what = (
+            "stopping at the end of this update, with a checkpoint"
+            if not self.signals
+            else "already stopping: the checkpoint is written at the end of this update"
+        )
         os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
         self.signals.append(signum)
 
@@ -423,8 +482,11 @@ def first_non_finite(module, optimizer):
     named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
     names = {id(p): name for name, p in named}
     named = [(f"weight {name}", p) for name, p in named] + [
-        (f"optimizer state {key} of {names.get(id(p), '?')}", v) for p, state in optimizer.state.items()
-        for key, v in state.items() if torch.is_tensor(v) and v.is_floating_point()]
+        (f"optimizer state {key} of {names.get(id(p), '?')}", v)
+        for p, state in optimizer.state.items()
+        for key, v in state.items()
+        if torch.is_tensor(v) and v.is_floating_point()
+    ]
     with torch.no_grad():
         if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
             return None
@@ -612,7 +674,10 @@ def make_env(env_id, noop_max=30):
 
 def get_env_state(env) -> dict:
     """Everything needed to continue one environment exactly: emulator + its RNG, and each wrapper's state."""
-    state = {"ale": env.unwrapped.clone_state(include_rng=True), "np_random": env.unwrapped.np_random.bit_generator.state}
+    state = {
+        "ale": env.unwrapped.clone_state(include_rng=True),
+        "np_random": env.unwrapped.np_random.bit_generator.state,
+    }
     while isinstance(env, gym.Wrapper):
         if isinstance(env, Stateful):
             state[type(env).__name__] = env.get_state()
@@ -649,10 +714,22 @@ class AleVectorEnv:
     def __init__(self, env_id, num_envs, threads=0, noop_max=30, fire_reset=True):  # (the test pins the no-ops)
         spec = gym.registry[env_id].kwargs  # the id's game, sticky actions, action set and frame limit
         self.envs = AtariVectorEnv(
-            spec["game"], num_envs, num_threads=threads, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-            repeat_action_probability=spec["repeat_action_probability"], full_action_space=spec["full_action_space"],
-            max_num_frames_per_episode=spec["max_num_frames_per_episode"], frameskip=4, maxpool=True, grayscale=True,
-            img_height=84, img_width=84, stack_num=4, noop_max=noop_max, use_fire_reset=fire_reset, episodic_life=False,
+            spec["game"],
+            num_envs,
+            num_threads=threads,
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+            repeat_action_probability=spec["repeat_action_probability"],
+            full_action_space=spec["full_action_space"],
+            max_num_frames_per_episode=spec["max_num_frames_per_episode"],
+            frameskip=4,
+            maxpool=True,
+            grayscale=True,
+            img_height=84,
+            img_width=84,
+            stack_num=4,
+            noop_max=noop_max,
+            use_fire_reset=fire_reset,
+            episodic_life=False,
             reward_clipping=False,
         )
         self.num_envs = num_envs
@@ -685,7 +762,9 @@ class AleVectorEnv:
         infos = {}
         if done.any():
             start = info["frame_number"] - info["episode_frame_number"]
-            infos["final_obs"] = np.array([info["final_obs"][i] if d else None for i, d in enumerate(done)], dtype=object)
+            infos["final_obs"] = np.array(
+                [info["final_obs"][i] if d else None for i, d in enumerate(done)], dtype=object
+            )
             infos["final_info"] = {"episode": {"r": self.score.copy(), "l": start - self.start}, "_episode": done}
             self._new_games(info, done)
         self.fresh[lost_life] = 1
@@ -703,7 +782,9 @@ def make_vector_env(env_id, num_envs, backend="ale-vector", threads=0):
     observation and puts the last one in infos["final_obs"], so a truncation is bootstrapped in place)."""
     if backend == "ale-vector":
         return AleVectorEnv(env_id, num_envs, threads)
-    return gym.vector.SyncVectorEnv([make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    return gym.vector.SyncVectorEnv(
+        [make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -748,8 +829,24 @@ class Agent(nn.Module):
 # ------------------------------------------------------------------------------------------------
 # The loss
 # ------------------------------------------------------------------------------------------------
-def sppo_loss(logits, actions, old_logprobs, advantages, values, returns, old_values, *, alpha, beta, z,
-              clip_coef, ent_coef, vf_coef, norm_adv=True, clip_vloss=False):
+def sppo_loss(
+    logits,
+    actions,
+    old_logprobs,
+    advantages,
+    values,
+    returns,
+    old_values,
+    *,
+    alpha,
+    beta,
+    z,
+    clip_coef,
+    ent_coef,
+    vf_coef,
+    norm_adv=True,
+    clip_vloss=False,
+):
     """Symmetric PPO loss on one minibatch:  alpha * L_clip + beta * L_rppo + vf_coef * L_V - ent_coef * H.
 
     L_clip = mean( max(-A r, -A clip(r, 1-eps, 1+eps)) ),  r = pi(a)/pi_old(a)         (PPO)
@@ -887,10 +984,29 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     agent = Agent(num_actions).to(device, memory_format=torch.channels_last)
     agent.load_state_dict(checkpoint["model"])
     agent.eval()
-    recorder = VideoRecorder(os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval", "videos",
-                                          f"step-{checkpoint['global_step']}"), 15) if args.capture_video else None
-    returns = evaluate(agent, args.env_id, args.eval_episodes, 1_000_000 + 1000 * args.seed, args.env_backend, device,
-                       sample=args.eval_sample, recorder=recorder)
+    recorder = (
+        VideoRecorder(
+            os.path.join(
+                os.path.dirname(os.path.abspath(checkpoint["path"])),
+                "eval",
+                "videos",
+                f"step-{checkpoint['global_step']}",
+            ),
+            15,
+        )
+        if args.capture_video
+        else None
+    )
+    returns = evaluate(
+        agent,
+        args.env_id,
+        args.eval_episodes,
+        1_000_000 + 1000 * args.seed,
+        args.env_backend,
+        device,
+        sample=args.eval_sample,
+        recorder=recorder,
+    )
     if recorder is not None:
         recorder.close()
     step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "most probable actions"
@@ -898,8 +1014,10 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     writer.add_scalar("eval/episodic_return", np.mean(returns), step)
     writer.add_scalar("eval/episodic_return_std", np.std(returns), step)
     writer.close()
-    print(f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
-          f"{np.std(returns):.1f} over {len(returns)} full games")
+    print(
+        f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
+        f"{np.std(returns):.1f} over {len(returns)} full games"
+    )
     return returns
 
 
@@ -941,8 +1059,16 @@ def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     import wandb
 
     wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
-    run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args), dir=run_path,
-                     name=os.path.basename(run_path), id=wandb_id, resume="allow", save_code=True)
+    run = wandb.init(
+        project=args.wandb_project_name,
+        entity=args.wandb_entity,
+        config=vars(args),
+        dir=run_path,
+        name=os.path.basename(run_path),
+        id=wandb_id,
+        resume="allow",
+        save_code=True,
+    )
     return run.id
 
 
@@ -1011,28 +1137,51 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
     writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
-        table = {**vars(args), "batch_size": batch_size, "minibatch_size": minibatch_size, "num_iterations": num_iterations}
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
-    recorder = VideoRecorder(os.path.join(run_path, "videos"), 15, checkpoint.get("video_episode", 0) if checkpoint else 0) \
-        if args.capture_video else None  # 15 fps: 60 Hz emulation, 4 frames per step; the agent's 84x84 grey frames
+        table = {
+            **vars(args),
+            "batch_size": batch_size,
+            "minibatch_size": minibatch_size,
+            "num_iterations": num_iterations,
+        }
+        writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items())
+        )
+    recorder = (
+        VideoRecorder(os.path.join(run_path, "videos"), 15, checkpoint.get("video_episode", 0) if checkpoint else 0)
+        if args.capture_video
+        else None
+    )  # 15 fps: 60 Hz emulation, 4 frames per step; the agent's 84x84 grey frames
     if recorder is not None and recorder.recording():
         recorder.frame(next_obs[0, -1])
-    print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
-          f"minibatch {minibatch_size}, {args.env_id}, {device}")
+    print(
+        f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+        f"minibatch {minibatch_size}, {args.env_id}, {device}"
+    )
 
     def snapshot(iteration):
         """The full state at an update boundary: what a resume continues from. The weights and the optimizer are
         the live tensors (saved at once, no copy per update); everything the rollout advances is copied."""
         return {
-            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": asdict(args), "wandb_id": wandb_id,
+            "script": SCRIPT,
+            "version": CHECKPOINT_VERSION,
+            "args": asdict(args),
+            "wandb_id": wandb_id,
             "video_episode": recorder.episode if recorder is not None else 0,
-            "iteration": iteration, "global_step": global_step,
-            "model": agent.state_dict(), "optimizer": optimizer.state_dict(),
-            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
-                    "noise": noise_rng.bit_generator.state},
+            "iteration": iteration,
+            "global_step": global_step,
+            "model": agent.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng": {
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+                "torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
+                "noise": noise_rng.bit_generator.state,
+            },
             "envs": [get_env_state(env) for env in envs.envs] if args.env_backend == "gymnasium" else None,
-            "next_obs": next_obs.copy(), "next_done": next_done.copy(), "recent_returns": list(recent_returns),
+            "next_obs": next_obs.copy(),
+            "next_done": next_done.copy(),
+            "recent_returns": list(recent_returns),
         }
 
     def save(state):
@@ -1044,12 +1193,17 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     def diverged(what, before):
         """Non-finite numbers: stop, with the state before this update (finite weights) as the checkpoint."""
         save(before)
-        print(f"{SCRIPT}.py: non-finite {what} at update {before['iteration'] + 1}, step {global_step}; saved the state "
-              f"before this update to {ckpt_path}; stopping", file=sys.stderr)
+        print(
+            f"{SCRIPT}.py: non-finite {what} at update {before['iteration'] + 1}, step {global_step}; saved the state "
+            f"before this update to {ckpt_path}; stopping",
+            file=sys.stderr,
+        )
         sys.exit(EXIT_NON_FINITE)
 
     # the rollout lives on the device: one host->device copy of the observations per step, none per minibatch
-    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8, device=device)
+    obs = torch.zeros(
+        (args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8, device=device
+    )
     actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
     logprobs = torch.zeros((args.num_steps, args.num_envs), device=device)
     rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
@@ -1064,8 +1218,13 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     try:
         with StopRequest() as stop:
             for iteration in range(start_iteration, num_iterations + 1):
-                before = snapshot(iteration - 1)  # what the NaN guard saves; the weights change in this update, so copy them
-                before["model"], before["optimizer"] = copy.deepcopy(before["model"]), copy.deepcopy(before["optimizer"])
+                before = snapshot(
+                    iteration - 1
+                )  # what the NaN guard saves; the weights change in this update, so copy them
+                before["model"], before["optimizer"] = (
+                    copy.deepcopy(before["model"]),
+                    copy.deepcopy(before["optimizer"]),
+                )
                 frac = 1.0 - (iteration - 1.0) / num_iterations
                 lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
                 clip_coef = frac * args.clip_coef if args.anneal_clip else args.clip_coef
@@ -1087,7 +1246,9 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                     flips += int(flipped.sum())
                     next_done = np.logical_or(terminations, truncations)
                     if "final_info" in infos:
-                        reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                        reward = bootstrap_truncated(
+                            reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma
+                        )
                         episode = infos["final_info"].get("episode")
                         for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
                             recent_returns.append(float(episode["r"][i]))
@@ -1101,8 +1262,15 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                     rewards[step] = torch.as_tensor(reward)
 
                 next_value = torch.as_tensor(value_fn(next_obs), device=device)
-                advantages, returns = gae(rewards, values, dones, next_value, torch.as_tensor(next_done, dtype=torch.float32, device=device),
-                                          args.gamma, args.gae_lambda)
+                advantages, returns = gae(
+                    rewards,
+                    values,
+                    dones,
+                    next_value,
+                    torch.as_tensor(next_done, dtype=torch.float32, device=device),
+                    args.gamma,
+                    args.gae_lambda,
+                )
 
                 b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
                 b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
@@ -1113,17 +1281,33 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 for epoch in range(args.update_epochs):
                     np.random.shuffle(b_inds)
                     for start in range(0, batch_size, minibatch_size):
-                        mb = torch.as_tensor(b_inds[start:start + minibatch_size])
+                        mb = torch.as_tensor(b_inds[start : start + minibatch_size])
                         mb = mb.to(device)
                         with autocast():
                             logits, newvalue = agent.get_logits_and_value(b_obs[mb])
                         loss, stats = sppo_loss(
-                            logits.float(), b_actions[mb], b_logprobs[mb], b_advantages[mb], newvalue.float(), b_returns[mb], b_values[mb],
-                            alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=clip_coef, ent_coef=args.ent_coef,
-                            vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
+                            logits.float(),
+                            b_actions[mb],
+                            b_logprobs[mb],
+                            b_advantages[mb],
+                            newvalue.float(),
+                            b_returns[mb],
+                            b_values[mb],
+                            alpha=args.alpha,
+                            beta=args.beta,
+                            z=args.z,
+                            clip_coef=clip_coef,
+                            ent_coef=args.ent_coef,
+                            vf_coef=args.vf_coef,
+                            norm_adv=args.norm_adv,
+                            clip_vloss=args.clip_vloss,
                         )
                         optimizer.zero_grad()
-                        what = None if torch.isfinite(loss) else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                        what = (
+                            None
+                            if torch.isfinite(loss)
+                            else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                        )
                         if what is None:
                             loss.backward()
                             grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
@@ -1155,9 +1339,12 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 writer.add_scalar("charts/SPS", sps, global_step)
                 writer.flush()
                 mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                      f"actor {sums['actor_loss'] / n_minibatches:.4f}  reverse {sums['reverse_loss'] / n_minibatches:.4f}  "
-                      f"value {sums['value_loss'] / n_minibatches:.4f}  sign-change {sign_change_rate:.1f}%", flush=True)
+                print(
+                    f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                    f"actor {sums['actor_loss'] / n_minibatches:.4f}  reverse {sums['reverse_loss'] / n_minibatches:.4f}  "
+                    f"value {sums['value_loss'] / n_minibatches:.4f}  sign-change {sign_change_rate:.1f}%",
+                    flush=True,
+                )
 
                 if args.checkpoint_every and iteration % args.checkpoint_every == 0:
                     save(snapshot(iteration))
@@ -1166,7 +1353,11 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                         save(snapshot(iteration))
                     print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
                     sys.exit(EXIT_INTERRUPTED)
-                if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                if (
+                    args.stop_after_updates
+                    and iteration - start_iteration + 1 >= args.stop_after_updates
+                    and iteration < num_iterations
+                ):
                     save(snapshot(iteration))
                     print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
                     break
@@ -1174,11 +1365,23 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 save(snapshot(iteration))
                 if args.save_model:
                     model_path = os.path.join(run_path, "model.pt")  # portable: torch.load(model_path)["model"]
-                    torch.save({"script": SCRIPT, "version": CHECKPOINT_VERSION, "kind": "model", "args": asdict(args),
-                                "global_step": global_step, "model": agent.state_dict()}, model_path)
+                    torch.save(
+                        {
+                            "script": SCRIPT,
+                            "version": CHECKPOINT_VERSION,
+                            "kind": "model",
+                            "args": asdict(args),
+                            "global_step": global_step,
+                            "model": agent.state_dict(),
+                        },
+                        model_path,
+                    )
                     print(f"model saved to {model_path}")
             writer.close()
-    except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+    except (
+        WriteError,
+        OSError,
+    ) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
         why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
         print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)

@@ -8,6 +8,7 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> n
   python sppo_continuous_discrete.py --env-id Hopper --alpha 1 --beta 0               # DPPO
   python sppo_continuous_discrete.py --env-id Hopper --alpha 1 --beta 0 --actions gaussian   # Gaussian PPO
 """
+
 import contextlib
 import difflib
 import fcntl
@@ -29,7 +30,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Literal, Optional
 
 if sys.platform.startswith("linux") and "DISPLAY" not in os.environ:  # headless: MuJoCo renders (--capture-video)
-    os.environ.setdefault("MUJOCO_GL", "egl")                           # through EGL, unless told otherwise
+    os.environ.setdefault("MUJOCO_GL", "egl")  # through EGL, unless told otherwise
 
 import cv2
 import gymnasium as gym
@@ -44,9 +45,15 @@ SCRIPT = "sppo_continuous_discrete"
 CHECKPOINT_VERSION = 1
 # the paper's environments: short name -> the id it used (-v5 MuJoCo ids and other full ids are accepted too)
 PAPER_ENVS = {
-    "Ant": "Ant-v4", "HalfCheetah": "HalfCheetah-v4", "Hopper": "Hopper-v4", "HumanoidStandup": "HumanoidStandup-v4",
-    "InvertedDoublePendulum": "InvertedDoublePendulum-v4", "Swimmer": "Swimmer-v4", "Walker2d": "Walker2d-v4",
-    "BipedalWalker": "BipedalWalker-v3", "LunarLanderContinuous": "LunarLanderContinuous-v3",
+    "Ant": "Ant-v4",
+    "HalfCheetah": "HalfCheetah-v4",
+    "Hopper": "Hopper-v4",
+    "HumanoidStandup": "HumanoidStandup-v4",
+    "InvertedDoublePendulum": "InvertedDoublePendulum-v4",
+    "Swimmer": "Swimmer-v4",
+    "Walker2d": "Walker2d-v4",
+    "BipedalWalker": "BipedalWalker-v3",
+    "LunarLanderContinuous": "LunarLanderContinuous-v3",
 }
 
 
@@ -147,8 +154,22 @@ class Args:
 
 
 # Flags that may differ between a run and its `--resume`: bookkeeping only.
-RESUME_MAY_CHANGE = {"resume", "cuda", "checkpoint_every", "stop_after_updates", "save_model", "run_dir", "run_name", "track", "wandb_project_name", "wandb_entity", "capture_video", "eval_only", "eval_sample",
-                     "eval_episodes"}
+RESUME_MAY_CHANGE = {
+    "resume",
+    "cuda",
+    "checkpoint_every",
+    "stop_after_updates",
+    "save_model",
+    "run_dir",
+    "run_name",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "eval_only",
+    "eval_sample",
+    "eval_episodes",
+}
 
 
 def fail(flag: str, message: str):
@@ -224,13 +245,21 @@ def parse_args(argv=None):
             try:
                 checkpoint = load_checkpoint(path)
             except Exception as e:
-                fail("--resume", f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}")
+                fail(
+                    "--resume",
+                    f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}",
+                )
             if not isinstance(checkpoint, dict) or "args" not in checkpoint:
                 fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
             if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
-                fail("--resume", f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one")
+                fail(
+                    "--resume",
+                    f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one",
+                )
             if checkpoint.pop("unchecked", False) and checkpoint.get("kind") != "model":
-                print(f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr)
+                print(
+                    f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr
+                )
             checkpoint["path"] = path
             checkpoint["args"] = args_from_checkpoint(checkpoint["args"], path)
             default = Args(**checkpoint["args"])
@@ -248,8 +277,11 @@ def parse_args(argv=None):
             if f.name not in RESUME_MAY_CHANGE and new != old:
                 fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
     if checkpoint is not None and checkpoint.get("kind") == "model" and not args.eval_only:
-        fail("--resume", f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
-                         "training from the run's checkpoint.pt")
+        fail(
+            "--resume",
+            f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
+            "training from the run's checkpoint.pt",
+        )
     if args.eval_only and checkpoint is None:
         fail("--eval-only", "needs --resume CHECKPOINT: the policy to evaluate")
     if not args.alpha > 0:
@@ -257,8 +289,11 @@ def parse_args(argv=None):
     if not args.beta >= 0:
         fail("--beta", f"must be >= 0 (got {args.beta})")
     if args.actions == "gaussian" and args.beta != 0:
-        fail("--beta", f"must be 0 with --actions gaussian: the reverse loss needs action probabilities, a Gaussian "
-                       f"has densities (got {args.beta})")
+        fail(
+            "--beta",
+            f"must be 0 with --actions gaussian: the reverse loss needs action probabilities, a Gaussian "
+            f"has densities (got {args.beta})",
+        )
     if not args.z < 0:
         fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
     if args.bins < 2:
@@ -268,16 +303,26 @@ def parse_args(argv=None):
     for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps", "eval_episodes"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"), ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
-                           ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"), ("clip_coef", args.clip_coef > 0, "> 0"),
-                           ("ent_coef", args.ent_coef >= 0, ">= 0"), ("vf_coef", args.vf_coef >= 0, ">= 0"),
-                           ("max_grad_norm", args.max_grad_norm > 0, "> 0"), ("clip_obs", args.clip_obs > 0, "> 0"),
-                           ("clip_reward", args.clip_reward > 0, "> 0"), ("eval_every", args.eval_every >= 0, ">= 0")):
+    for name, ok, rule in (
+        ("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"),
+        ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+        ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"),
+        ("clip_coef", args.clip_coef > 0, "> 0"),
+        ("ent_coef", args.ent_coef >= 0, ">= 0"),
+        ("vf_coef", args.vf_coef >= 0, ">= 0"),
+        ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
+        ("clip_obs", args.clip_obs > 0, "> 0"),
+        ("clip_reward", args.clip_reward > 0, "> 0"),
+        ("eval_every", args.eval_every >= 0, ">= 0"),
+    ):
         if not ok:
             fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
-        fail("--num-minibatches", f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}")
+        fail(
+            "--num-minibatches",
+            f"{args.num_minibatches} does not divide the batch of {args.num_envs} envs x {args.num_steps} steps = {batch_size}",
+        )
     if args.total_timesteps < batch_size:
         fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
     if args.checkpoint_every < 0:
@@ -308,8 +353,13 @@ def check_flags(args):
             fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
     for name in ("exp_name", "run_name"):
         value = getattr(args, name)
-        if (value or name == "exp_name") and (not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value):
-            fail(f"--{name.replace('_', '-')}", f"{value!r} must be a plain name (no path separator, no '..'): it names a folder")
+        if (value or name == "exp_name") and (
+            not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value
+        ):
+            fail(
+                f"--{name.replace('_', '-')}",
+                f"{value!r} must be a plain name (no path separator, no '..'): it names a folder",
+            )
 
 
 def args_from_checkpoint(saved: dict, path: str) -> dict:
@@ -318,12 +368,20 @@ def args_from_checkpoint(saved: dict, path: str) -> dict:
     known = {f.name for f in fields(Args)}
     unknown = sorted(set(saved) - known)
     if unknown:
-        fail("--resume", f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
-                         f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it")
+        fail(
+            "--resume",
+            f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
+            f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it",
+        )
     added = [f for f in fields(Args) if f.name not in saved and f.name not in RESUME_MAY_CHANGE]
     if added and int(os.environ.get("RANK", "0")) == 0:
-        print(f"note: {path!r} predates " + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
-              + "; resuming with the default " + ", ".join(repr(f.default) for f in added), file=sys.stderr)
+        print(
+            f"note: {path!r} predates "
+            + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
+            + "; resuming with the default "
+            + ", ".join(repr(f.default) for f in added),
+            file=sys.stderr,
+        )
     defaults = Args()
     return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
 
@@ -355,13 +413,18 @@ def start_fresh(path: str):
     """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
     killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
     if os.path.exists(os.path.join(path, "checkpoint.pt")):
-        fail("--run-name", f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name")
+        fail(
+            "--run-name",
+            f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name",
+        )
     stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
     for name in stale:
         os.remove(os.path.join(path, name))
     if stale:
-        print(f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
-              file=sys.stderr)
+        print(
+            f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
+            file=sys.stderr,
+        )
 
 
 def save_checkpoint(state: dict, path: str):
@@ -381,7 +444,9 @@ def save_checkpoint(state: dict, path: str):
     except OSError as e:
         with contextlib.suppress(OSError):
             os.remove(tmp)
-        raise WriteError(f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged") from None
+        raise WriteError(
+            f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged"
+        ) from None
     with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
         fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
         try:
@@ -401,7 +466,7 @@ def load_checkpoint(path: str) -> dict:
         header, _, payload = data.partition(b"\n")
         if not header.startswith(CHECKPOINT_HEADER):
             raise ValueError("not a checkpoint of these scripts, or its header is damaged")
-        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER):]:
+        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER) :]:
             raise ValueError("its bytes are damaged: the checksum does not match")
         unchecked = False
     checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
@@ -431,8 +496,11 @@ class StopRequest:
         return bool(self.signals)
 
     def handle(self, signum, frame):
-        what = ("stopping at the end of this update, with a checkpoint" if not self.signals else
-                "already stopping: the checkpoint is written at the end of this update")
+        what = (
+            "stopping at the end of this update, with a checkpoint"
+            if not self.signals
+            else "already stopping: the checkpoint is written at the end of this update"
+        )
         os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
         self.signals.append(signum)
 
@@ -455,8 +523,11 @@ def first_non_finite(module, optimizer):
     named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
     names = {id(p): name for name, p in named}
     named = [(f"weight {name}", p) for name, p in named] + [
-        (f"optimizer state {key} of {names.get(id(p), '?')}", v) for p, state in optimizer.state.items()
-        for key, v in state.items() if torch.is_tensor(v) and v.is_floating_point()]
+        (f"optimizer state {key} of {names.get(id(p), '?')}", v)
+        for p, state in optimizer.state.items()
+        for key, v in state.items()
+        if torch.is_tensor(v) and v.is_floating_point()
+    ]
     with torch.no_grad():
         if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
             return None
@@ -517,7 +588,7 @@ class RunningMeanStd:
         centred = x - batch_mean
         batch_var = (centred * centred).sum(axis=0) / n
         delta, total = batch_mean - self.mean, self.count + n
-        m2 = self.var * self.count + batch_var * n + delta ** 2 * self.count * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
         self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
 
 
@@ -537,7 +608,11 @@ class Normalizer:
             return obs.astype(np.float32)
         if update:
             self.obs_rms.update(obs)
-        return ((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)).clip(-self.clip_obs, self.clip_obs).astype(np.float32)
+        return (
+            ((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8))
+            .clip(-self.clip_obs, self.clip_obs)
+            .astype(np.float32)
+        )
 
     def reward(self, reward, dones):
         """Update the return statistics with this step's clean rewards, then scale them."""
@@ -549,7 +624,11 @@ class Normalizer:
         return (reward / np.sqrt(self.ret_rms.var + 1e-8)).clip(-self.clip_reward, self.clip_reward)
 
     def state_dict(self):
-        return {"obs_rms": vars(self.obs_rms).copy(), "ret_rms": vars(self.ret_rms).copy(), "returns": self.returns.copy()}
+        return {
+            "obs_rms": vars(self.obs_rms).copy(),
+            "ret_rms": vars(self.ret_rms).copy(),
+            "returns": self.returns.copy(),
+        }
 
     def load_state_dict(self, state):
         vars(self.obs_rms).update(state["obs_rms"])
@@ -569,8 +648,13 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 
 
 def mlp(n_in, n_out, out_std):
-    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(),
-                         layer_init(nn.Linear(64, n_out), std=out_std))
+    return nn.Sequential(
+        layer_init(nn.Linear(n_in, 64)),
+        nn.Tanh(),
+        layer_init(nn.Linear(64, 64)),
+        nn.Tanh(),
+        layer_init(nn.Linear(64, n_out), std=out_std),
+    )
 
 
 class Agent(nn.Module):
@@ -622,7 +706,7 @@ class Agent(nn.Module):
 
 
 def normal_log_prob(value, mean, std):
-    var, log_std = std ** 2, std.log()
+    var, log_std = std**2, std.log()
     return -((value - mean) ** 2) / (2 * var) - log_std - math.log(math.sqrt(2 * math.pi))
 
 
@@ -667,8 +751,24 @@ def evaluate(policy, env_id, episodes, seed, sample=False, recorder=None):
 # ------------------------------------------------------------------------------------------------
 # The loss
 # ------------------------------------------------------------------------------------------------
-def sppo_loss(logprobs, entropy, old_logprobs, advantages, values, returns, old_values, *, alpha, beta, z,
-              clip_coef, ent_coef, vf_coef, norm_adv=True, clip_vloss=False):
+def sppo_loss(
+    logprobs,
+    entropy,
+    old_logprobs,
+    advantages,
+    values,
+    returns,
+    old_values,
+    *,
+    alpha,
+    beta,
+    z,
+    clip_coef,
+    ent_coef,
+    vf_coef,
+    norm_adv=True,
+    clip_vloss=False,
+):
     """Symmetric PPO loss on one minibatch:  alpha * L_clip + beta * L_rppo + vf_coef * L_V - ent_coef * H.
 
     L_clip = mean( max(-A r, -A clip(r, 1-eps, 1+eps)) ),  r = pi(a)/pi_old(a)         (PPO)
@@ -815,10 +915,21 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     normalizer.load_state_dict(checkpoint["normalizer"])
     env.close()
     folder = os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval")
-    recorder = VideoRecorder(os.path.join(folder, "videos", f"step-{checkpoint['global_step']}"),
-                             env.metadata.get("render_fps", 30)) if args.capture_video else None
-    returns = evaluate(Policy(agent, normalizer, space, bins, device), args.env_id, args.eval_episodes,
-                       1_000_000 + 1000 * args.seed, sample=args.eval_sample, recorder=recorder)
+    recorder = (
+        VideoRecorder(
+            os.path.join(folder, "videos", f"step-{checkpoint['global_step']}"), env.metadata.get("render_fps", 30)
+        )
+        if args.capture_video
+        else None
+    )
+    returns = evaluate(
+        Policy(agent, normalizer, space, bins, device),
+        args.env_id,
+        args.eval_episodes,
+        1_000_000 + 1000 * args.seed,
+        sample=args.eval_sample,
+        recorder=recorder,
+    )
     if recorder is not None:
         recorder.close()
     step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "deterministic actions"
@@ -826,8 +937,10 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     writer.add_scalar("eval/episodic_return", np.mean(returns), step)
     writer.add_scalar("eval/episodic_return_std", np.std(returns), step)
     writer.close()
-    print(f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
-          f"{np.std(returns):.1f} over {len(returns)} episodes")
+    print(
+        f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
+        f"{np.std(returns):.1f} over {len(returns)} episodes"
+    )
     return returns
 
 
@@ -838,8 +951,16 @@ def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     import wandb
 
     wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
-    run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args), dir=run_path,
-                     name=os.path.basename(run_path), id=wandb_id, resume="allow", save_code=True)
+    run = wandb.init(
+        project=args.wandb_project_name,
+        entity=args.wandb_entity,
+        config=vars(args),
+        dir=run_path,
+        name=os.path.basename(run_path),
+        id=wandb_id,
+        resume="allow",
+        save_code=True,
+    )
     return run.id
 
 
@@ -871,12 +992,16 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
     # copy=False: the returned observations are normalised into a new array at once, so no copy of them is needed.
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, render=args.capture_video and i == 0) for i in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, copy=False
+        [make_env(args.env_id, render=args.capture_video and i == 0) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        copy=False,
     )
     space = envs.single_action_space
     obs_dim, action_dim = envs.single_observation_space.shape[0], space.shape[0]
     agent = Agent(obs_dim, action_dim, bins).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)  # same bits, fewer ops
+    optimizer = torch.optim.Adam(
+        agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True
+    )  # same bits, fewer ops
     normalizer = Normalizer(envs.single_observation_space.shape, args.num_envs, args)
     policy = Policy(agent, normalizer, space, bins, device)
     noise_rng = np.random.default_rng(args.seed)
@@ -913,34 +1038,63 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
     writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
-        table = {**vars(args), "batch_size": batch_size, "minibatch_size": minibatch_size, "num_iterations": num_iterations}
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items()))
-    recorder = VideoRecorder(os.path.join(run_path, "videos"), envs.envs[0].metadata.get("render_fps", 30),
-                             checkpoint.get("video_episode", 0) if checkpoint else 0) if args.capture_video else None
+        table = {
+            **vars(args),
+            "batch_size": batch_size,
+            "minibatch_size": minibatch_size,
+            "num_iterations": num_iterations,
+        }
+        writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items())
+        )
+    recorder = (
+        VideoRecorder(
+            os.path.join(run_path, "videos"),
+            envs.envs[0].metadata.get("render_fps", 30),
+            checkpoint.get("video_episode", 0) if checkpoint else 0,
+        )
+        if args.capture_video
+        else None
+    )
     if recorder is not None and recorder.recording():
         recorder.frame(envs.envs[0].render())
-    print(f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
-          f"minibatch {minibatch_size}, {args.env_id}, {args.actions} actions{f' ({bins} bins)' if bins else ''}, {device}")
+    print(
+        f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+        f"minibatch {minibatch_size}, {args.env_id}, {args.actions} actions{f' ({bins} bins)' if bins else ''}, {device}"
+    )
 
     def run_evaluation():
         returns = evaluate(policy, args.env_id, args.eval_episodes, eval_seed)
         writer.add_scalar("eval/episodic_return", np.mean(returns), global_step)
         writer.add_scalar("eval/episodic_return_std", np.std(returns), global_step)
-        print(f"eval at step {global_step}: mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
-              f"over {len(returns)} episodes", flush=True)
+        print(
+            f"eval at step {global_step}: mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
+            f"over {len(returns)} episodes",
+            flush=True,
+        )
 
     args_dict = asdict(args)
 
     def snapshot(iteration):
         """The full learning state at an update boundary: what a resume continues from."""
         return {
-            "script": SCRIPT, "version": CHECKPOINT_VERSION, "args": args_dict, "wandb_id": wandb_id,
+            "script": SCRIPT,
+            "version": CHECKPOINT_VERSION,
+            "args": args_dict,
+            "wandb_id": wandb_id,
             "video_episode": recorder.episode if recorder is not None else 0,
-            "iteration": iteration, "global_step": global_step, "next_eval": next_eval,
-            "model": cloned(agent.state_dict()), "optimizer": cloned(optimizer.state_dict()),
+            "iteration": iteration,
+            "global_step": global_step,
+            "next_eval": next_eval,
+            "model": cloned(agent.state_dict()),
+            "optimizer": cloned(optimizer.state_dict()),
             "normalizer": cloned(normalizer.state_dict()),
-            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                    "noise": noise_rng.bit_generator.state},
+            "rng": {
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+                "torch": torch.get_rng_state(),
+                "noise": noise_rng.bit_generator.state,
+            },
             "recent_returns": list(recent_returns),
         }
 
@@ -953,8 +1107,11 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     def diverged(what):
         """Non-finite numbers: stop, with the state before this update (finite weights) as the checkpoint."""
         save(state)
-        print(f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; saved the state before this "
-              f"update to {ckpt_path}; stopping", file=sys.stderr)
+        print(
+            f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; saved the state before this "
+            f"update to {ckpt_path}; stopping",
+            file=sys.stderr,
+        )
         sys.exit(EXIT_NON_FINITE)
 
     # rollout storage in numpy (a numpy row write costs a fraction of a torch one), seen as tensors without a copy
@@ -974,7 +1131,9 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
                 optimizer.param_groups[0]["lr"] = lr
 
-                with torch.inference_mode():  # the rollout's forward passes are data, not graph: no autograd bookkeeping
+                with (
+                    torch.inference_mode()
+                ):  # the rollout's forward passes are data, not graph: no autograd bookkeeping
                     for step in range(args.num_steps):
                         global_step += args.num_envs
                         obs[step], dones[step] = next_obs, next_done
@@ -992,7 +1151,9 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                             reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
                         next_obs = normalizer.obs(raw_obs, update=True)
                         if "final_info" in infos:
-                            reward = bootstrap_truncated(reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma)
+                            reward = bootstrap_truncated(
+                                reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma
+                            )
                             episode = infos["final_info"].get("episode")
                             for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
                                 recent_returns.append(float(episode["r"][i]))
@@ -1005,10 +1166,20 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                                 recorder.frame(envs.envs[0].render())
                         rewards[step] = reward
                     next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
-                advantages, returns = gae(torch.from_numpy(rewards), torch.from_numpy(values), torch.from_numpy(dones), next_value,
-                                          torch.from_numpy(next_done.astype(np.float32)), args.gamma, args.gae_lambda)
+                advantages, returns = gae(
+                    torch.from_numpy(rewards),
+                    torch.from_numpy(values),
+                    torch.from_numpy(dones),
+                    next_value,
+                    torch.from_numpy(next_done.astype(np.float32)),
+                    args.gamma,
+                    args.gae_lambda,
+                )
 
-                b_obs, b_actions = torch.from_numpy(obs).reshape(-1, obs_dim), torch.from_numpy(actions).reshape(-1, action_dim)
+                b_obs, b_actions = (
+                    torch.from_numpy(obs).reshape(-1, obs_dim),
+                    torch.from_numpy(actions).reshape(-1, action_dim),
+                )
                 b_logprobs, b_advantages = torch.from_numpy(logprobs).reshape(-1), advantages.reshape(-1)
                 b_returns, b_values = returns.reshape(-1), torch.from_numpy(values).reshape(-1)
 
@@ -1017,16 +1188,31 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 for epoch in range(args.update_epochs):
                     np.random.shuffle(b_inds)
                     for start in range(0, batch_size, minibatch_size):
-                        mb = torch.as_tensor(b_inds[start:start + minibatch_size])
+                        mb = torch.as_tensor(b_inds[start : start + minibatch_size])
                         newlogprob, entropy, newvalue = agent.evaluate(b_obs[mb].to(device), b_actions[mb].to(device))
                         loss, stats = sppo_loss(
-                            newlogprob, entropy, b_logprobs[mb].to(device), b_advantages[mb].to(device),
-                            newvalue, b_returns[mb].to(device), b_values[mb].to(device),
-                            alpha=args.alpha, beta=args.beta, z=args.z, clip_coef=args.clip_coef, ent_coef=args.ent_coef,
-                            vf_coef=args.vf_coef, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
+                            newlogprob,
+                            entropy,
+                            b_logprobs[mb].to(device),
+                            b_advantages[mb].to(device),
+                            newvalue,
+                            b_returns[mb].to(device),
+                            b_values[mb].to(device),
+                            alpha=args.alpha,
+                            beta=args.beta,
+                            z=args.z,
+                            clip_coef=args.clip_coef,
+                            ent_coef=args.ent_coef,
+                            vf_coef=args.vf_coef,
+                            norm_adv=args.norm_adv,
+                            clip_vloss=args.clip_vloss,
                         )
                         optimizer.zero_grad()
-                        what = None if torch.isfinite(loss) else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                        what = (
+                            None
+                            if torch.isfinite(loss)
+                            else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                        )
                         if what is None:
                             loss.backward()
                             grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
@@ -1059,9 +1245,12 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 if not bins:
                     writer.add_scalar("charts/action_std", agent.log_std.exp().mean().item(), global_step)
                 mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                print(f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                      f"actor {sums['actor_loss'] / n_minibatches:.4f}  value {sums['value_loss'] / n_minibatches:.4f}  "
-                      f"sign-change {sign_change_rate:.1f}%", flush=True)
+                print(
+                    f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                    f"actor {sums['actor_loss'] / n_minibatches:.4f}  value {sums['value_loss'] / n_minibatches:.4f}  "
+                    f"sign-change {sign_change_rate:.1f}%",
+                    flush=True,
+                )
                 if iteration == num_iterations or (next_eval is not None and global_step >= next_eval):
                     run_evaluation()
                     next_eval = next_eval and (global_step // args.eval_every + 1) * args.eval_every
@@ -1075,7 +1264,11 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                         save(state)
                     print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
                     sys.exit(EXIT_INTERRUPTED)
-                if args.stop_after_updates and iteration - start_iteration + 1 >= args.stop_after_updates and iteration < num_iterations:
+                if (
+                    args.stop_after_updates
+                    and iteration - start_iteration + 1 >= args.stop_after_updates
+                    and iteration < num_iterations
+                ):
                     save(state)
                     print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
                     break
@@ -1083,12 +1276,24 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 save(state)
                 if args.save_model:
                     model_path = os.path.join(run_path, "model.pt")  # portable: torch.load(model_path)["model"]
-                    torch.save({"script": SCRIPT, "version": CHECKPOINT_VERSION, "kind": "model", "args": asdict(args),
-                                "global_step": global_step, "model": agent.state_dict(),
-                                "normalizer": normalizer.state_dict()}, model_path)
+                    torch.save(
+                        {
+                            "script": SCRIPT,
+                            "version": CHECKPOINT_VERSION,
+                            "kind": "model",
+                            "args": asdict(args),
+                            "global_step": global_step,
+                            "model": agent.state_dict(),
+                            "normalizer": normalizer.state_dict(),
+                        },
+                        model_path,
+                    )
                     print(f"model saved to {model_path}")
             writer.close()
-    except (WriteError, OSError) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+    except (
+        WriteError,
+        OSError,
+    ) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
         why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
         print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)

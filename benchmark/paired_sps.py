@@ -33,6 +33,7 @@ ours / theirs with its min-max.
     python benchmark/paired_sps.py --only atari-ppo --dry-run            # the commands, in order, nothing run
     python benchmark/paired_sps.py --profile sppo_atari                  # where one update's time goes, in-process
 """
+
 import argparse
 import contextlib
 import datetime
@@ -59,30 +60,62 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLEANRL_REPO = "vwxyzjn/cleanrl"
 CLEANRL_COMMIT = "fe8d8a03c41a7ef5b523e2e354bd01c363e786bb"  # 2026-04-20, "docs: fix PPO title, ..." (#549)
 # the two scripts, and the package ppo_atari.py imports its Atari wrappers from (since #505 it no longer needs SB3)
-CLEANRL_FILES = ("cleanrl/ppo_atari.py", "cleanrl/ppo_continuous_action.py",
-                 "cleanrl_utils/__init__.py", "cleanrl_utils/atari_wrappers.py")
+CLEANRL_FILES = (
+    "cleanrl/ppo_atari.py",
+    "cleanrl/ppo_continuous_action.py",
+    "cleanrl_utils/__init__.py",
+    "cleanrl_utils/atari_wrappers.py",
+)
 SB3_VERSION = "2.9.2"
 # Exact pins, so that a rerun measures the same code. torch==2.13.0 resolves to the CPU wheel on this project's
 # machines; an open range would pull a multi-GB CUDA build.
 VENVS = {
     # CleanRL's own era: gymnasium 0.29 (its ResizeObservation / GrayScaleObservation / FrameStack), ale-py 0.9,
     # numpy 1.x; opencv for those wrappers, imageio for gymnasium 0.29's MuJoCo envs (CleanRL's extras pin both)
-    "cleanrl": ["torch==2.13.0", "gymnasium==0.29.1", "ale-py==0.9.1", "numpy==1.26.4", "mujoco==3.1.6",
-                "opencv-python-headless==4.10.0.84", "imageio==2.37.0", "tyro==1.0.16", "tensorboard==2.21.0"],
+    "cleanrl": [
+        "torch==2.13.0",
+        "gymnasium==0.29.1",
+        "ale-py==0.9.1",
+        "numpy==1.26.4",
+        "mujoco==3.1.6",
+        "opencv-python-headless==4.10.0.84",
+        "imageio==2.37.0",
+        "tyro==1.0.16",
+        "tensorboard==2.21.0",
+    ],
     # SB3 on the same env libraries as ours (this environment's versions): the difference measured is SB3 itself;
     # imageio and packaging are what gymnasium 1.x's MuJoCo envs import (its [mujoco] extra)
-    "sb3": ["torch==2.13.0", f"stable-baselines3=={SB3_VERSION}", "gymnasium==1.4.0", "ale-py==0.12.1",
-            "numpy==2.4.6", "mujoco==4.0.1", "opencv-python-headless==5.0.0.93", "imageio==2.38.2", "packaging==26.2"],
+    "sb3": [
+        "torch==2.13.0",
+        f"stable-baselines3=={SB3_VERSION}",
+        "gymnasium==1.4.0",
+        "ale-py==0.12.1",
+        "numpy==2.4.6",
+        "mujoco==4.0.1",
+        "opencv-python-headless==5.0.0.93",
+        "imageio==2.38.2",
+        "packaging==26.2",
+    ],
 }
 
 SETTINGS = ("atari-ppo", "atari-a2c", "hopper-ppo", "halfcheetah-a2c", "atari-env-ceiling")
 # Defaults sized so that every setting, 3 rounds, takes about 20-25 min on 2 idle cores (an estimate from the SPS
 # the README reports, not a measured run time), each run still logging 4-5 updates (3-4 measured intervals).
-DEFAULT_STEPS = {"atari-ppo": 5120, "atari-a2c": 6400, "hopper-ppo": 10240, "halfcheetah-a2c": 16000,
-                 "atari-env-ceiling": 4096}
+DEFAULT_STEPS = {
+    "atari-ppo": 5120,
+    "atari-a2c": 6400,
+    "hopper-ppo": 10240,
+    "halfcheetah-a2c": 16000,
+    "atari-env-ceiling": 4096,
+}
 # steps between two logged updates: a run needs 3 of them (SB3 drops its first dump when that precedes any training)
-LOG_PERIOD = {"atari-ppo": 8 * 128, "atari-a2c": 16 * 5 * 20, "hopper-ppo": 2048, "halfcheetah-a2c": 4 * 8 * 100,
-              "atari-env-ceiling": 32}
+LOG_PERIOD = {
+    "atari-ppo": 8 * 128,
+    "atari-a2c": 16 * 5 * 20,
+    "hopper-ppo": 2048,
+    "halfcheetah-a2c": 4 * 8 * 100,
+    "atari-env-ceiling": 32,
+}
 TITLES = {
     "atari-ppo": "Breakout (BreakoutNoFrameskip-v4), PPO: 8 envs x 128 steps, 4 minibatches x 4 epochs",
     "atari-a2c": "Breakout, A2C: 16 envs x 5 steps, TF-style RMSprop (eps 1e-5), logged every 20 updates",
@@ -105,7 +138,7 @@ class BenchError(Exception):
 # ------------------------------------------------------------------------------------------------
 # Helper programs written into the cache. They run in the side venvs, so they import nothing from here.
 # ------------------------------------------------------------------------------------------------
-CLEANRL_LAUNCHER = '''\
+CLEANRL_LAUNCHER = """\
 # Written by benchmark/paired_sps.py. Runs an unmodified CleanRL script: ale-py 0.9 registers the ALE ids with
 # gymnasium 0.29 only once imported, and the scripts import cleanrl_utils from the repository's root (this folder).
 import os, runpy, sys
@@ -113,9 +146,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import ale_py  # noqa: F401
 sys.argv = sys.argv[1:]
 runpy.run_path(sys.argv[0], run_name="__main__")
-'''
+"""
 
-SB3_DRIVER = '''\
+SB3_DRIVER = """\
 # Written by benchmark/paired_sps.py. Trains SB3 for a fixed number of steps; at each of SB3's logger dumps it
 # records (steps so far, wall clock) through a KVWriter on SB3's own logger: no callback in the training loop.
 import json, sys, time
@@ -153,9 +186,9 @@ model.set_logger(Logger(None, [Stamp()]))
 model.learn(cfg["steps"], log_interval=cfg["log_interval"])
 with open(cfg["out"], "w") as f:
     json.dump({"points": points}, f)
-'''
+"""
 
-CEILING_DRIVER = '''\
+CEILING_DRIVER = """\
 # Written by benchmark/paired_sps.py. Steps a vector env with uniform random actions (a zero-cost policy) and
 # reports env steps/s for each env count, after a short warm-up.
 import json, os, sys, time
@@ -193,7 +226,7 @@ for n in cfg["num_envs"]:
     envs.close()
 with open(cfg["out"], "w") as f:
     json.dump(out, f)
-'''
+"""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -202,11 +235,11 @@ with open(cfg["out"], "w") as f:
 @dataclass
 class Run:
     setting: str
-    impl: str          # the row's label
+    impl: str  # the row's label
     ours: bool
     argv: list
-    metric: str        # "tb": tensorboard charts/SPS under run_dir; "sb3": the driver's stamps; "ceiling": its JSON
-    venv: str = None   # None: this interpreter
+    metric: str  # "tb": tensorboard charts/SPS under run_dir; "sb3": the driver's stamps; "ceiling": its JSON
+    venv: str = None  # None: this interpreter
     cwd_is_run_dir: bool = False  # CleanRL writes runs/ under its working directory
     extra: dict = field(default_factory=dict)
 
@@ -214,8 +247,12 @@ class Run:
 def help_text(script):
     """The script's --help (cached): the benchmark passes a flag only where the script has it."""
     if script not in _HELP:
-        p = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), "--help"], capture_output=True,
-                           text=True, env={**os.environ, "COLUMNS": "200"})
+        p = subprocess.run(
+            [sys.executable, os.path.join(ROOT, f"{script}.py"), "--help"],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "COLUMNS": "200"},
+        )
         if p.returncode != 0:
             raise BenchError(f"{script}.py --help failed: {(p.stderr or p.stdout).strip().splitlines()[-1:]}")
         _HELP[script] = p.stdout
@@ -247,14 +284,16 @@ def plan(args, paths):
 
     def ours(script, label, flags):
         rows = []
-        for backend in (backends(script) if script.endswith("atari") else [None]):
+        for backend in backends(script) if script.endswith("atari") else [None]:
             extra = []
             if backend is not None:
                 extra = ["--env-backend", backend]
                 if backend != "gymnasium" and "--env-threads" in help_text(script):  # the thread pool's size
                     extra += ["--env-threads", str(t)]
             name = label if backend is None else f"{label} [{backend}]"
-            rows.append((name, [py, os.path.join(ROOT, f"{script}.py"), *flags, *extra, *dev, "--checkpoint-every", "0"]))
+            rows.append(
+                (name, [py, os.path.join(ROOT, f"{script}.py"), *flags, *extra, *dev, "--checkpoint-every", "0"])
+            )
         return rows
 
     def sb3(setting, cfg):
@@ -264,79 +303,310 @@ def plan(args, paths):
     per_setting = {}
     if "atari-ppo" in args.only:
         s = steps["atari-ppo"]
-        geo = ["--env-id", "Breakout", "--num-envs", "8", "--num-steps", "128", "--num-minibatches", "4",
-               "--update-epochs", "4", "--total-timesteps", str(s), "--seed", "1"]
-        rows = [Run("atari-ppo", n, True, a, "tb") for n, a in
-                ours("sppo_atari", "ours: sppo_atari.py (SPPO)", geo)
-                + ours("sppo_atari", "ours: sppo_atari.py --alpha 1 --beta 0 (PPO)", geo + ["--alpha", "1", "--beta", "0"])]
-        rows.append(Run("atari-ppo", "CleanRL ppo_atari.py", False,
-                        [crl_py, launcher, crl("ppo_atari.py"), "--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "8",
-                         "--num-steps", "128", "--num-minibatches", "4", "--update-epochs", "4", "--total-timesteps", str(s),
-                         "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
-        rows.append(Run("atari-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("atari-ppo", dict(
-            algo="PPO", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=8, log_interval=1, linear_schedules=True,
-            kwargs=dict(n_steps=128, n_epochs=4, batch_size=256, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01,
-                        vf_coef=0.5))), "sb3", venv="sb3"))
+        geo = [
+            "--env-id",
+            "Breakout",
+            "--num-envs",
+            "8",
+            "--num-steps",
+            "128",
+            "--num-minibatches",
+            "4",
+            "--update-epochs",
+            "4",
+            "--total-timesteps",
+            str(s),
+            "--seed",
+            "1",
+        ]
+        rows = [
+            Run("atari-ppo", n, True, a, "tb")
+            for n, a in ours("sppo_atari", "ours: sppo_atari.py (SPPO)", geo)
+            + ours("sppo_atari", "ours: sppo_atari.py --alpha 1 --beta 0 (PPO)", geo + ["--alpha", "1", "--beta", "0"])
+        ]
+        rows.append(
+            Run(
+                "atari-ppo",
+                "CleanRL ppo_atari.py",
+                False,
+                [
+                    crl_py,
+                    launcher,
+                    crl("ppo_atari.py"),
+                    "--env-id",
+                    "BreakoutNoFrameskip-v4",
+                    "--num-envs",
+                    "8",
+                    "--num-steps",
+                    "128",
+                    "--num-minibatches",
+                    "4",
+                    "--update-epochs",
+                    "4",
+                    "--total-timesteps",
+                    str(s),
+                    "--seed",
+                    "1",
+                    *dev,
+                ],
+                "tb",
+                venv="cleanrl",
+                cwd_is_run_dir=True,
+            )
+        )
+        rows.append(
+            Run(
+                "atari-ppo",
+                f"SB3 {SB3_VERSION} PPO",
+                False,
+                sb3(
+                    "atari-ppo",
+                    dict(
+                        algo="PPO",
+                        atari=True,
+                        env_id="BreakoutNoFrameskip-v4",
+                        n_envs=8,
+                        log_interval=1,
+                        linear_schedules=True,
+                        kwargs=dict(
+                            n_steps=128,
+                            n_epochs=4,
+                            batch_size=256,
+                            learning_rate=2.5e-4,
+                            clip_range=0.1,
+                            ent_coef=0.01,
+                            vf_coef=0.5,
+                        ),
+                    ),
+                ),
+                "sb3",
+                venv="sb3",
+            )
+        )
         per_setting["atari-ppo"] = rows
 
     if "atari-a2c" in args.only:
         s = steps["atari-a2c"]
-        geo = ["--env-id", "Breakout", "--num-envs", "16", "--num-steps", "5", "--total-timesteps", str(s),
-               "--log-every", "20", "--seed", "1"]
-        rows = [Run("atari-a2c", n, True, a, "tb") for n, a in
-                ours("sa2c_atari", "ours: sa2c_atari.py (SA2C)", geo)
-                + ours("sa2c_atari", "ours: sa2c_atari.py --alpha 1 --beta 0 (A2C)", geo + ["--alpha", "1", "--beta", "0"])]
-        rows.append(Run("atari-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("atari-a2c", dict(
-            algo="A2C", atari=True, env_id="BreakoutNoFrameskip-v4", n_envs=16, log_interval=20, rmsprop_tf=True,
-            kwargs=dict(n_steps=5, ent_coef=0.01, vf_coef=0.25))), "sb3", venv="sb3"))
+        geo = [
+            "--env-id",
+            "Breakout",
+            "--num-envs",
+            "16",
+            "--num-steps",
+            "5",
+            "--total-timesteps",
+            str(s),
+            "--log-every",
+            "20",
+            "--seed",
+            "1",
+        ]
+        rows = [
+            Run("atari-a2c", n, True, a, "tb")
+            for n, a in ours("sa2c_atari", "ours: sa2c_atari.py (SA2C)", geo)
+            + ours("sa2c_atari", "ours: sa2c_atari.py --alpha 1 --beta 0 (A2C)", geo + ["--alpha", "1", "--beta", "0"])
+        ]
+        rows.append(
+            Run(
+                "atari-a2c",
+                f"SB3 {SB3_VERSION} A2C",
+                False,
+                sb3(
+                    "atari-a2c",
+                    dict(
+                        algo="A2C",
+                        atari=True,
+                        env_id="BreakoutNoFrameskip-v4",
+                        n_envs=16,
+                        log_interval=20,
+                        rmsprop_tf=True,
+                        kwargs=dict(n_steps=5, ent_coef=0.01, vf_coef=0.25),
+                    ),
+                ),
+                "sb3",
+                venv="sb3",
+            )
+        )
         per_setting["atari-a2c"] = rows
 
     if "hopper-ppo" in args.only:
         s = steps["hopper-ppo"]
-        geo = ["--env-id", "Hopper", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
-               "--update-epochs", "10", "--total-timesteps", str(s), "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
-        rows = [Run("hopper-ppo", n, True, a, "tb") for n, a in
-                ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py (DSPPO)", geo)
-                + ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (PPO)",
-                       geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
-        rows.append(Run("hopper-ppo", "CleanRL ppo_continuous_action.py", False,
-                        [crl_py, launcher, crl("ppo_continuous_action.py"), "--env-id", "Hopper-v4", "--num-envs", "1",
-                         "--num-steps", "2048", "--num-minibatches", "32", "--update-epochs", "10",
-                         "--total-timesteps", str(s), "--seed", "1", *dev], "tb", venv="cleanrl", cwd_is_run_dir=True))
-        rows.append(Run("hopper-ppo", f"SB3 {SB3_VERSION} PPO", False, sb3("hopper-ppo", dict(
-            algo="PPO", atari=False, env_id="Hopper-v4", n_envs=1, log_interval=1,
-            kwargs=dict(n_steps=2048, batch_size=64, n_epochs=10))), "sb3", venv="sb3"))
+        geo = [
+            "--env-id",
+            "Hopper",
+            "--num-envs",
+            "1",
+            "--num-steps",
+            "2048",
+            "--num-minibatches",
+            "32",
+            "--update-epochs",
+            "10",
+            "--total-timesteps",
+            str(s),
+            "--eval-every",
+            "0",
+            "--eval-episodes",
+            "1",
+            "--seed",
+            "1",
+        ]
+        rows = [
+            Run("hopper-ppo", n, True, a, "tb")
+            for n, a in ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py (DSPPO)", geo)
+            + ours(
+                "sppo_continuous_discrete",
+                "ours: sppo_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (PPO)",
+                geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"],
+            )
+        ]
+        rows.append(
+            Run(
+                "hopper-ppo",
+                "CleanRL ppo_continuous_action.py",
+                False,
+                [
+                    crl_py,
+                    launcher,
+                    crl("ppo_continuous_action.py"),
+                    "--env-id",
+                    "Hopper-v4",
+                    "--num-envs",
+                    "1",
+                    "--num-steps",
+                    "2048",
+                    "--num-minibatches",
+                    "32",
+                    "--update-epochs",
+                    "10",
+                    "--total-timesteps",
+                    str(s),
+                    "--seed",
+                    "1",
+                    *dev,
+                ],
+                "tb",
+                venv="cleanrl",
+                cwd_is_run_dir=True,
+            )
+        )
+        rows.append(
+            Run(
+                "hopper-ppo",
+                f"SB3 {SB3_VERSION} PPO",
+                False,
+                sb3(
+                    "hopper-ppo",
+                    dict(
+                        algo="PPO",
+                        atari=False,
+                        env_id="Hopper-v4",
+                        n_envs=1,
+                        log_interval=1,
+                        kwargs=dict(n_steps=2048, batch_size=64, n_epochs=10),
+                    ),
+                ),
+                "sb3",
+                venv="sb3",
+            )
+        )
         per_setting["hopper-ppo"] = rows
 
     if "halfcheetah-a2c" in args.only:
         s = steps["halfcheetah-a2c"]
-        geo = ["--env-id", "HalfCheetah", "--num-envs", "4", "--num-steps", "8", "--total-timesteps", str(s),
-               "--log-every", "100", "--eval-every", "0", "--eval-episodes", "1", "--seed", "1"]
-        rows = [Run("halfcheetah-a2c", n, True, a, "tb") for n, a in
-                ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py (DSA2C)", geo)
-                + ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (A2C)",
-                       geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])]
-        rows.append(Run("halfcheetah-a2c", f"SB3 {SB3_VERSION} A2C", False, sb3("halfcheetah-a2c", dict(
-            algo="A2C", atari=False, env_id="HalfCheetah-v4", n_envs=4, log_interval=100, rmsprop_tf=True,
-            kwargs=dict(n_steps=8))), "sb3", venv="sb3"))
+        geo = [
+            "--env-id",
+            "HalfCheetah",
+            "--num-envs",
+            "4",
+            "--num-steps",
+            "8",
+            "--total-timesteps",
+            str(s),
+            "--log-every",
+            "100",
+            "--eval-every",
+            "0",
+            "--eval-episodes",
+            "1",
+            "--seed",
+            "1",
+        ]
+        rows = [
+            Run("halfcheetah-a2c", n, True, a, "tb")
+            for n, a in ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py (DSA2C)", geo)
+            + ours(
+                "sa2c_continuous_discrete",
+                "ours: sa2c_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (A2C)",
+                geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"],
+            )
+        ]
+        rows.append(
+            Run(
+                "halfcheetah-a2c",
+                f"SB3 {SB3_VERSION} A2C",
+                False,
+                sb3(
+                    "halfcheetah-a2c",
+                    dict(
+                        algo="A2C",
+                        atari=False,
+                        env_id="HalfCheetah-v4",
+                        n_envs=4,
+                        log_interval=100,
+                        rmsprop_tf=True,
+                        kwargs=dict(n_steps=8),
+                    ),
+                ),
+                "sb3",
+                venv="sb3",
+            )
+        )
         per_setting["halfcheetah-a2c"] = rows
 
     if "atari-env-ceiling" in args.only:
         rows = []
         all_threads = os.cpu_count() or 1
         for threads in sorted({1, all_threads}):
-            common = {"env_id": "BreakoutNoFrameskip-v4", "num_envs": [8, 32], "steps": steps["atari-env-ceiling"],
-                      "threads": threads}
+            common = {
+                "env_id": "BreakoutNoFrameskip-v4",
+                "num_envs": [8, 32],
+                "steps": steps["atari-env-ceiling"],
+                "threads": threads,
+            }
             ours_stacks = backends("sppo_atari")
             for backend in ours_stacks:
                 label = "ours: sppo_atari " + ("make_vector_env" if backend else "make_env + SyncVectorEnv (SAME_STEP)")
                 label += f" [{backend}]" if backend else ""
-                rows.append(Run("atari-env-ceiling", label, True, [py, paths["ceiling_driver"], dict(
-                    common, stack="ours", root=ROOT, backend=backend or "gymnasium")], "ceiling", extra={"threads": threads}))
-            rows.append(Run("atari-env-ceiling", "CleanRL ppo_atari.make_env + SyncVectorEnv", False,
-                            [crl_py, paths["ceiling_driver"], dict(common, stack="cleanrl", cleanrl_root=paths["cleanrl_root"],
-                                                                   script=crl("ppo_atari.py"))],
-                            "ceiling", venv="cleanrl", extra={"threads": threads}))
+                rows.append(
+                    Run(
+                        "atari-env-ceiling",
+                        label,
+                        True,
+                        [
+                            py,
+                            paths["ceiling_driver"],
+                            dict(common, stack="ours", root=ROOT, backend=backend or "gymnasium"),
+                        ],
+                        "ceiling",
+                        extra={"threads": threads},
+                    )
+                )
+            rows.append(
+                Run(
+                    "atari-env-ceiling",
+                    "CleanRL ppo_atari.make_env + SyncVectorEnv",
+                    False,
+                    [
+                        crl_py,
+                        paths["ceiling_driver"],
+                        dict(common, stack="cleanrl", cleanrl_root=paths["cleanrl_root"], script=crl("ppo_atari.py")),
+                    ],
+                    "ceiling",
+                    venv="cleanrl",
+                    extra={"threads": threads},
+                )
+            )
         per_setting["atari-env-ceiling"] = rows
 
     runs = []
@@ -386,8 +656,10 @@ def build_venv(cache, name):
     print(f"building the {name} venv at {path} ({' '.join(VENVS[name])}); log: {log}", flush=True)
     with open(log, "w") as f:
         # the venv's own python, not this environment's: nothing installed here is seen there
-        for cmd in ([sys.executable, "-m", "venv", path],
-                    [os.path.join(path, "bin", "python"), "-m", "pip", "install", "--no-input", *VENVS[name]]):
+        for cmd in (
+            [sys.executable, "-m", "venv", path],
+            [os.path.join(path, "bin", "python"), "-m", "pip", "install", "--no-input", *VENVS[name]],
+        ):
             if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=run_env(1, True, name)).returncode != 0:
                 raise BenchError(f"building the {name} venv failed ({shown(cmd[:4])} ...); see {log}")
     with open(os.path.join(path, ".complete"), "w") as f:
@@ -395,8 +667,12 @@ def build_venv(cache, name):
 
 
 def venv_version(cache, name, package):
-    p = subprocess.run([venv_python(cache, name), "-c", f"import importlib.metadata as m; print(m.version({package!r}))"],
-                       capture_output=True, text=True, env=run_env(1, False, name))
+    p = subprocess.run(
+        [venv_python(cache, name), "-c", f"import importlib.metadata as m; print(m.version({package!r}))"],
+        capture_output=True,
+        text=True,
+        env=run_env(1, False, name),
+    )
     return p.stdout.strip() or "?"
 
 
@@ -416,13 +692,18 @@ def fetch_cleanrl(cache, source, commit):
                 return f.read().strip()
         try:
             import urllib.request
+
             for f in CLEANRL_FILES:
-                with urllib.request.urlopen(f"https://raw.githubusercontent.com/{CLEANRL_REPO}/{commit}/{f}", timeout=30) as reply:
+                with urllib.request.urlopen(
+                    f"https://raw.githubusercontent.com/{CLEANRL_REPO}/{commit}/{f}", timeout=30
+                ) as reply:
                     files[f] = reply.read()
         except OSError as e:
-            raise BenchError(f"CleanRL's scripts are not in the cache and could not be downloaded ({type(e).__name__}): "
-                             f"pass --cleanrl-dir PATH (a checkout of {CLEANRL_REPO} or its bare git dir holding "
-                             f"commit {commit[:7]})") from None
+            raise BenchError(
+                f"CleanRL's scripts are not in the cache and could not be downloaded ({type(e).__name__}): "
+                f"pass --cleanrl-dir PATH (a checkout of {CLEANRL_REPO} or its bare git dir holding "
+                f"commit {commit[:7]})"
+            ) from None
     elif not os.path.isdir(source):
         raise BenchError(f"--cleanrl-dir {source!r} is not a directory")
     else:
@@ -431,8 +712,10 @@ def fetch_cleanrl(cache, source, commit):
             if os.path.exists(git_dir):
                 p = subprocess.run(["git", "--git-dir", git_dir, "show", f"{commit}:{f}"], capture_output=True)
                 if p.returncode != 0:
-                    raise BenchError(f"--cleanrl-dir {source!r}: no {f} at commit {commit[:7]} "
-                                     f"({p.stderr.decode(errors='replace').strip().splitlines()[-1:] or 'git failed'})")
+                    raise BenchError(
+                        f"--cleanrl-dir {source!r}: no {f} at commit {commit[:7]} "
+                        f"({p.stderr.decode(errors='replace').strip().splitlines()[-1:] or 'git failed'})"
+                    )
                 files[f] = p.stdout
             else:  # a plain copy of the files: the commit cannot be checked
                 if not os.path.isfile(os.path.join(source, f)):
@@ -451,14 +734,22 @@ def fetch_cleanrl(cache, source, commit):
 
 def paths_for(cache, commit):
     root = cleanrl_root(cache, commit)
-    return {"cleanrl_root": root, "launcher": os.path.join(root, "launch.py"),
-            "cleanrl_python": venv_python(cache, "cleanrl"), "sb3_python": venv_python(cache, "sb3"),
-            "sb3_driver": os.path.join(cache, "sb3_driver.py"), "ceiling_driver": os.path.join(cache, "ceiling_driver.py")}
+    return {
+        "cleanrl_root": root,
+        "launcher": os.path.join(root, "launch.py"),
+        "cleanrl_python": venv_python(cache, "cleanrl"),
+        "sb3_python": venv_python(cache, "sb3"),
+        "sb3_driver": os.path.join(cache, "sb3_driver.py"),
+        "ceiling_driver": os.path.join(cache, "ceiling_driver.py"),
+    }
 
 
 def write_helpers(paths):
-    for path, text in ((paths["launcher"], CLEANRL_LAUNCHER), (paths["sb3_driver"], SB3_DRIVER),
-                       (paths["ceiling_driver"], CEILING_DRIVER)):
+    for path, text in (
+        (paths["launcher"], CLEANRL_LAUNCHER),
+        (paths["sb3_driver"], SB3_DRIVER),
+        (paths["ceiling_driver"], CEILING_DRIVER),
+    ):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "w") as f:
             f.write(text)
@@ -480,6 +771,7 @@ def sps_between(points):
 def tb_points(run_dir):
     """(step, wall time) of every charts/SPS event under run_dir."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     files = glob.glob(os.path.join(run_dir, "**", "events.out.tfevents.*"), recursive=True)
     if len(files) != 1:
         raise BenchError(f"expected one tensorboard events file under {run_dir}, found {len(files)}")
@@ -507,8 +799,9 @@ def measure(run, run_dir, log, args):
         argv += ["--run-dir", os.path.join(run_dir, "runs")]
     threads = run.extra.get("threads", args.threads)
     with open(log, "w") as f:
-        p = subprocess.run(argv, cwd=run_dir, stdout=f, stderr=subprocess.STDOUT,
-                           env=run_env(threads, args.cuda, run.venv))
+        p = subprocess.run(
+            argv, cwd=run_dir, stdout=f, stderr=subprocess.STDOUT, env=run_env(threads, args.cuda, run.venv)
+        )
     if p.returncode != 0:
         raise BenchError(f"exit code {p.returncode}; see {log}")
     if run.metric == "tb":
@@ -563,16 +856,26 @@ def report(args, results, rows, meta):
     for setting in args.only:
         out += [f"### {setting}: {TITLES[setting]}", ""]
         if setting == "atari-env-ceiling":
-            out.append(f"{args.steps[setting]:,} env steps per measurement after 20 warm-up steps, {args.rounds} rounds; "
-                       "each process measures 8 then 32 envs, at the thread count named (not --threads).")
+            out.append(
+                f"{args.steps[setting]:,} env steps per measurement after 20 warm-up steps, {args.rounds} rounds; "
+                "each process measures 8 then 32 envs, at the thread count named (not --threads)."
+            )
             out.append("")
             for cond in sorted(results[setting]):
                 n, threads = cond
-                out += [f"{n} envs, {threads} thread{'s' if threads > 1 else ''}:", "",
-                        table(setting, rows[setting], results[setting][cond]), ""]
+                out += [
+                    f"{n} envs, {threads} thread{'s' if threads > 1 else ''}:",
+                    "",
+                    table(setting, rows[setting], results[setting][cond]),
+                    "",
+                ]
         else:
-            out += [f"{args.steps[setting]:,} steps per run, {args.rounds} rounds.", "",
-                    table(setting, rows[setting], results[setting][None]), ""]
+            out += [
+                f"{args.steps[setting]:,} steps per run, {args.rounds} rounds.",
+                "",
+                table(setting, rows[setting], results[setting][None]),
+                "",
+            ]
     return "\n".join(out)
 
 
@@ -592,15 +895,15 @@ def machine_meta(args, cleanrl_how, versions, load_start=float("nan")):
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": f"{os.cpu_count()} CPUs ({cpu or platform.processor() or '?'}), {platform.system()} {platform.release()}; "
-                   f"1-min load average {load_start:.2f} at the start, {load} at the end",
+        f"1-min load average {load_start:.2f} at the start, {load} at the end",
         "threads": f"{args.threads} per process (OMP_NUM_THREADS, MKL_NUM_THREADS, torch threads, our --env-threads); "
-                   f"device: {'CUDA' if args.cuda else 'CPU'}",
+        f"device: {'CUDA' if args.cuda else 'CPU'}",
         "ours": f"commit {ours}; Python {platform.python_version()}, {versions['ours']}",
         "CleanRL": f"{CLEANRL_REPO} at {cleanrl_how}; venv: {' '.join(VENVS['cleanrl'])}",
         "SB3": f"stable-baselines3 {versions.get('sb3', SB3_VERSION)}; venv: {' '.join(VENVS['sb3'])}",
         "SPS": "steps between a run's first and last logged update / wall time between them (start-up and the first "
-               "update excluded): tensorboard event times of charts/SPS for ours and CleanRL; for SB3 a KVWriter on "
-               "its logger stamping each dump (no callback), from the first dump after a training phase",
+        "update excluded): tensorboard event times of charts/SPS for ours and CleanRL; for SB3 a KVWriter on "
+        "its logger stamping each dump (no callback), from the first dump after a training phase",
     }
 
 
@@ -655,11 +958,17 @@ def run_benchmark(args):
         if run.metric == "ceiling":
             for n, v in value.items():
                 results[run.setting][(n, run.extra["threads"])][run.impl][r] = v
-            shown_value = ", ".join(f"{n} envs {v:,.0f}" for n, v in value.items()) + f" env steps/s at {run.extra['threads']} thr"
+            shown_value = (
+                ", ".join(f"{n} envs {v:,.0f}" for n, v in value.items())
+                + f" env steps/s at {run.extra['threads']} thr"
+            )
         else:
             results[run.setting][None][run.impl][r] = value
             shown_value = f"{value:,.0f} SPS"
-        print(f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: {shown_value} ({time.time() - start:.0f} s)", flush=True)
+        print(
+            f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: {shown_value} ({time.time() - start:.0f} s)",
+            flush=True,
+        )
 
     text = report(args, results, rows, machine_meta(args, cleanrl_how, versions, load_start))
     print("\n" + text)
@@ -674,9 +983,17 @@ def run_benchmark(args):
 # ------------------------------------------------------------------------------------------------
 # --profile: where one update's time goes, in-process, the script unmodified
 # ------------------------------------------------------------------------------------------------
-CATEGORIES = ("env step", "rollout forward (no grad)", "training forward (network + loss)", "training backward",
-              "optimizer (zero_grad, grad clip, step)", "logging (SummaryWriter)", "checkpoint (state copies, torch.save)",
-              "evaluation", "rest (Python: storage, GAE, bookkeeping)")
+CATEGORIES = (
+    "env step",
+    "rollout forward (no grad)",
+    "training forward (network + loss)",
+    "training backward",
+    "optimizer (zero_grad, grad clip, step)",
+    "logging (SummaryWriter)",
+    "checkpoint (state copies, torch.save)",
+    "evaluation",
+    "rest (Python: storage, GAE, bookkeeping)",
+)
 
 
 class Profiler:
@@ -705,9 +1022,12 @@ class Profiler:
                 return fn(*a, **k)
             finally:
                 prof.depth -= 1
-                (prof.totals if prof.window_start is not None else prof.setup_totals)[cat] += time.perf_counter() - start
+                (prof.totals if prof.window_start is not None else prof.setup_totals)[cat] += (
+                    time.perf_counter() - start
+                )
                 if on_return is not None:
                     on_return()
+
         return wrapper
 
     def patch(self, owner, name, category, on_return=None):
@@ -729,6 +1049,7 @@ class Profiler:
 
 def forward_category():
     import torch
+
     return "training forward (network + loss)" if torch.is_grad_enabled() else "rollout forward (no grad)"
 
 
@@ -756,6 +1077,7 @@ def instrument(prof, module):
             envs = make(*a, **k)
             patch_env_class(type(envs))
             return envs
+
         prof.patches.append((module, "make_vector_env", make))
         module.make_vector_env = make_vector_env
 
@@ -792,17 +1114,19 @@ def profile(script, argv, threads, cuda=False):
     if script not in PROFILE_SCRIPTS:
         raise BenchError(f"--profile {script!r}: choose from {', '.join(PROFILE_SCRIPTS)}")
     import torch
+
     sys.path.insert(0, ROOT)
     module = importlib.import_module(script)
     old_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     flags = [a.split("=")[0] for a in argv if a.startswith("--")]
     defaults = PROFILE_SCRIPTS[script]
-    base = [x for i in range(0, len(defaults), 2) if defaults[i] not in flags for x in defaults[i:i + 2]]
+    base = [x for i in range(0, len(defaults), 2) if defaults[i] not in flags for x in defaults[i : i + 2]]
     prof = Profiler()
     with tempfile.TemporaryDirectory() as tmp:
-        shown_argv = [*base, *argv] + ([] if "--cuda" in flags or "--no-cuda" in flags else
-                                       ["--cuda" if cuda else "--no-cuda"])
+        shown_argv = [*base, *argv] + (
+            [] if "--cuda" in flags or "--no-cuda" in flags else ["--cuda" if cuda else "--no-cuda"]
+        )
         full = [*shown_argv, "--run-dir", tmp]
         try:
             parsed = module.parse_args(full)
@@ -822,20 +1146,35 @@ def profile(script, argv, threads, cuda=False):
     if prof.window_start is None:
         raise BenchError(f"{script}: the training env's reset was not seen; cannot time the updates")
     window = end - prof.window_start
-    cats = {c: prof.totals.get(c, 0.0) for c in CATEGORIES if not c.startswith("rest")
-            and (c != "evaluation" or callable(getattr(module, "evaluate", None)))}
+    cats = {
+        c: prof.totals.get(c, 0.0)
+        for c in CATEGORIES
+        if not c.startswith("rest") and (c != "evaluation" or callable(getattr(module, "evaluate", None)))
+    }
     cats = {**cats, CATEGORIES[-1]: window - sum(cats.values())}
-    return {"script": script, "argv": shown_argv, "categories": cats, "window": window, "wall": end - start,
-            "setup": prof.window_start - start, "updates": updates, "steps": updates * args.num_envs * args.num_steps,
-            "threads": threads}
+    return {
+        "script": script,
+        "argv": shown_argv,
+        "categories": cats,
+        "window": window,
+        "wall": end - start,
+        "setup": prof.window_start - start,
+        "updates": updates,
+        "steps": updates * args.num_envs * args.num_steps,
+        "threads": threads,
+    }
 
 
 def profile_table(res):
     n, w = res["updates"], res["window"]
-    lines = [f"{res['script']}.py {shown(res['argv'])}",
-             f"{n} updates, {res['steps']:,} steps in {w:.2f} s ({res['steps'] / w:,.0f} SPS) at {res['threads']} "
-             f"thread(s); setup up to the end of the first env reset (excluded): {res['setup']:.2f} s",
-             "", "| where | s per update | % of wall |", "|---|---|---|"]
+    lines = [
+        f"{res['script']}.py {shown(res['argv'])}",
+        f"{n} updates, {res['steps']:,} steps in {w:.2f} s ({res['steps'] / w:,.0f} SPS) at {res['threads']} "
+        f"thread(s); setup up to the end of the first env reset (excluded): {res['setup']:.2f} s",
+        "",
+        "| where | s per update | % of wall |",
+        "|---|---|---|",
+    ]
     for c, v in res["categories"].items():
         lines.append(f"| {c} | {v / n:.4f} | {100 * v / w:.1f} |")
     lines.append(f"| total | {w / n:.4f} | 100.0 |")
@@ -860,7 +1199,7 @@ def parse_steps(text):
             raise BenchError(f"--steps: {value!r} is not an integer")
         if n < 1:
             raise BenchError(f"--steps: must be >= 1 (got {n})")
-        for s in ([name] if name else SETTINGS):
+        for s in [name] if name else SETTINGS:
             steps[s] = n
     return steps
 
@@ -872,24 +1211,43 @@ class Parser(argparse.ArgumentParser):
 
 def parse_args(argv=None):
     p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--cleanrl-dir", help="a checkout of vwxyzjn/cleanrl, or its bare git dir, holding --cleanrl-commit "
-                                         "(needed once: the files are copied into the cache)")
+    p.add_argument(
+        "--cleanrl-dir",
+        help="a checkout of vwxyzjn/cleanrl, or its bare git dir, holding --cleanrl-commit "
+        "(needed once: the files are copied into the cache)",
+    )
     p.add_argument("--cleanrl-commit", default=CLEANRL_COMMIT, help="CleanRL commit to run (default: %(default)s)")
-    p.add_argument("--cache-dir", default="~/.cache/symmetric_rl/paired_sps", help="side venvs, CleanRL's files, the "
-                   "last invocation's logs (default: %(default)s)")
-    p.add_argument("--only", default=",".join(SETTINGS), help=f"comma-separated settings, run in this order: "
-                   f"{', '.join(SETTINGS)} (default: all)")
+    p.add_argument(
+        "--cache-dir",
+        default="~/.cache/symmetric_rl/paired_sps",
+        help="side venvs, CleanRL's files, the last invocation's logs (default: %(default)s)",
+    )
+    p.add_argument(
+        "--only",
+        default=",".join(SETTINGS),
+        help=f"comma-separated settings, run in this order: {', '.join(SETTINGS)} (default: all)",
+    )
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds, >= 3 (default: %(default)s)")
-    p.add_argument("--steps", help="steps per run: N for every setting, or SETTING=N,... (defaults: " +
-                   ", ".join(f"{k}={v}" for k, v in DEFAULT_STEPS.items()) + "; atari-env-ceiling: env steps per count)")
+    p.add_argument(
+        "--steps",
+        help="steps per run: N for every setting, or SETTING=N,... (defaults: "
+        + ", ".join(f"{k}={v}" for k, v in DEFAULT_STEPS.items())
+        + "; atari-env-ceiling: env steps per count)",
+    )
     p.add_argument("--threads", type=int, default=2, help="threads of every process (default: %(default)s)")
     p.add_argument("--cuda", action="store_true", help="use CUDA in every implementation (default: the CPU)")
     p.add_argument("--out", help="also write the markdown table to this file (default: print only)")
     p.add_argument("--dry-run", action="store_true", help="print the commands in order, run nothing, build nothing")
-    p.add_argument("--profile", metavar="SCRIPT", help=f"instead: time one of our scripts' updates by category "
-                   f"({', '.join(PROFILE_SCRIPTS)})")
-    p.add_argument("--profile-args", default="", help="extra flags for the profiled script, one string "
-                   "(e.g. \"--num-envs 2 --total-timesteps 512\")")
+    p.add_argument(
+        "--profile",
+        metavar="SCRIPT",
+        help=f"instead: time one of our scripts' updates by category ({', '.join(PROFILE_SCRIPTS)})",
+    )
+    p.add_argument(
+        "--profile-args",
+        default="",
+        help='extra flags for the profiled script, one string (e.g. "--num-envs 2 --total-timesteps 512")',
+    )
     args = p.parse_args(argv)
     args.only = [s.strip() for s in args.only.split(",") if s.strip()]
     for s in args.only:
@@ -906,8 +1264,10 @@ def parse_args(argv=None):
     args.steps = parse_steps(args.steps)
     for s in args.only:
         if args.steps[s] < 3 * LOG_PERIOD[s]:
-            raise BenchError(f"--steps: {s} needs at least {3 * LOG_PERIOD[s]} (3 logged updates of {LOG_PERIOD[s]} steps), "
-                             f"got {args.steps[s]}")
+            raise BenchError(
+                f"--steps: {s} needs at least {3 * LOG_PERIOD[s]} (3 logged updates of {LOG_PERIOD[s]} steps), "
+                f"got {args.steps[s]}"
+            )
     return args
 
 

@@ -29,6 +29,7 @@ in report.md with the reason, and skipped. Each (env, method, noise, seed) count
 several runs of one (a copied run, a rerun under another name), the newest is used and the others are named,
 in a warning and in report.md.
 """
+
 import argparse
 import csv
 import glob
@@ -55,7 +56,9 @@ STEPS = ["advantage normalisation", "actor-loss scale", "the rest (value/entropy
 
 def find_runs(root):
     """Folders holding tensorboard event files."""
-    return sorted({os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "events.out.tfevents.*"), recursive=True)})
+    return sorted(
+        {os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "events.out.tfevents.*"), recursive=True)}
+    )
 
 
 def read_run(path):
@@ -87,12 +90,18 @@ def read_run(path):
             raise ValueError("no finished training episode yet")
         final, kind = float(values[-10:].mean()), "mean of the last 10 training episodes"
         # the curve: the running mean of the last 10 episodes
-        values = np.array([values[max(0, i - 9):i + 1].mean() for i in range(len(values))])
+        values = np.array([values[max(0, i - 9) : i + 1].mean() for i in range(len(values))])
     noise = float(params.get("bsc", 0) or 0) or float(params.get("reward_noise_std", 0) or 0)
     return {
-        "env": params.get("env_id", "?"), "method": params.get("exp_name", "?"), "noise": noise,
-        "seed": params.get("seed", "?"), "final": final, "kind": kind, "curve": (steps, values),
-        "sign_change": series("charts/adv_sign_change_rate"), "path": path,
+        "env": params.get("env_id", "?"),
+        "method": params.get("exp_name", "?"),
+        "noise": noise,
+        "seed": params.get("seed", "?"),
+        "final": final,
+        "kind": kind,
+        "curve": (steps, values),
+        "sign_change": series("charts/adv_sign_change_rate"),
+        "path": path,
         "written": max(os.path.getmtime(f) for f in glob.glob(os.path.join(path, "events.out.tfevents.*"))),
     }
 
@@ -113,8 +122,10 @@ def score_matrices(cells, noise, methods, reference):
 
     Tasks: the environments where every method has runs; runs: the smallest seed count among them (the lowest
     seeds). Atari scores are human-normalised; others are divided by |the reference method's mean| on the env."""
-    tasks = sorted({e for (n, e, m) in cells if n == noise} & set.intersection(
-        *({e for (n, e, m) in cells if n == noise and m == method} for method in methods)))
+    tasks = sorted(
+        {e for (n, e, m) in cells if n == noise}
+        & set.intersection(*({e for (n, e, m) in cells if n == noise and m == method} for method in methods))
+    )
     if not tasks:
         return {}, [], 0, ""
     runs = min(len(cells[(noise, e, m)]) for e in tasks for m in methods)
@@ -130,7 +141,11 @@ def score_matrices(cells, noise, methods, reference):
                 scale = abs(np.mean([r["final"] for r in cells.get((noise, e, reference), [])] or [np.nan]))
                 columns.append(np.asarray(finals) / scale)
         matrices[m] = np.stack(columns, axis=1)
-    how = "human-normalised ((score − random) / (human − random))" if atari else f"divided by |mean of {reference}| per env"
+    how = (
+        "human-normalised ((score − random) / (human − random))"
+        if atari
+        else f"divided by |mean of {reference}| per env"
+    )
     return matrices, tasks, runs, how
 
 
@@ -143,24 +158,48 @@ def robust_section(cells, noise, methods, baseline, reps, out, family):
     probability of improvement over `baseline`; a performance-profile PNG."""
     matrices, tasks, runs, how = score_matrices(cells, noise, methods, baseline)
     if not tasks or any(not np.isfinite(x).all() for x in matrices.values()):
-        return [f"Robust statistics: no environment where all of {', '.join(methods)} have runs with a usable "
-                f"reference ({baseline}).", ""], []
-    lines = [f"Robust statistics over {len(tasks)} environments × {runs} runs, scores {how}; 95 % percentile "
-             f"intervals from {reps} stratified bootstrap replicates (Agarwal et al., 2021):", "",
-             f"| method | IQM | mean | optimality gap | P(method > {baseline}) |", "|---|---|---|---|---|"]
+        return [
+            f"Robust statistics: no environment where all of {', '.join(methods)} have runs with a usable "
+            f"reference ({baseline}).",
+            "",
+        ], []
+    lines = [
+        f"Robust statistics over {len(tasks)} environments × {runs} runs, scores {how}; 95 % percentile "
+        f"intervals from {reps} stratified bootstrap replicates (Agarwal et al., 2021):",
+        "",
+        f"| method | IQM | mean | optimality gap | P(method > {baseline}) |",
+        "|---|---|---|---|---|",
+    ]
     rows = []
     for i, m in enumerate(methods):
-        cols = {"IQM": stats.interval(stats.iqm, matrices[m], reps=reps, seed=i),
-                "mean": stats.interval(stats.mean, matrices[m], reps=reps, seed=i),
-                "optimality gap": stats.interval(stats.optimality_gap, matrices[m], reps=reps, seed=i)}
+        cols = {
+            "IQM": stats.interval(stats.iqm, matrices[m], reps=reps, seed=i),
+            "mean": stats.interval(stats.mean, matrices[m], reps=reps, seed=i),
+            "optimality gap": stats.interval(stats.optimality_gap, matrices[m], reps=reps, seed=i),
+        }
         if m != baseline and baseline in matrices:
-            cols[f"P(> {baseline})"] = stats.interval(stats.probability_of_improvement, matrices[m], matrices[baseline],
-                                                     reps=reps, seed=i)
+            cols[f"P(> {baseline})"] = stats.interval(
+                stats.probability_of_improvement, matrices[m], matrices[baseline], reps=reps, seed=i
+            )
         poi = cols.get(f"P(> {baseline})")
-        lines.append(f"| {m} | {ci(*cols['IQM'])} | {ci(*cols['mean'])} | {ci(*cols['optimality gap'])} | "
-                     f"{ci(*poi) if poi else '–'} |")
-        rows += [{"noise": noise, "method": m, "statistic": k, "point": v[0], "lo": v[1], "hi": v[2], "tasks": len(tasks),
-                  "runs": runs, "scores": how} for k, v in cols.items()]
+        lines.append(
+            f"| {m} | {ci(*cols['IQM'])} | {ci(*cols['mean'])} | {ci(*cols['optimality gap'])} | "
+            f"{ci(*poi) if poi else '–'} |"
+        )
+        rows += [
+            {
+                "noise": noise,
+                "method": m,
+                "statistic": k,
+                "point": v[0],
+                "lo": v[1],
+                "hi": v[2],
+                "tasks": len(tasks),
+                "runs": runs,
+                "scores": how,
+            }
+            for k, v in cols.items()
+        ]
     lines.append("")
     if family:  # the PNG's name part; None: no plots
         import matplotlib
@@ -210,16 +249,26 @@ def attribution_section(cells, noise, methods, reps):
             return lambda *m: stats.iqm(m[idx[b]]) - stats.iqm(m[idx[a]])
 
         mats = [matrices[a] for a in arms]
-        lines += [f"Attribution of {symmetric} − {first} over {len(tasks)} environments × {runs} runs (difference of "
-                  f"IQM, scores {how}; 95 % intervals, {reps} stratified bootstrap replicates):", "",
-                  "| step | arms | Δ IQM |", "|---|---|---|"]
+        lines += [
+            f"Attribution of {symmetric} − {first} over {len(tasks)} environments × {runs} runs (difference of "
+            f"IQM, scores {how}; 95 % intervals, {reps} stratified bootstrap replicates):",
+            "",
+            "| step | arms | Δ IQM |",
+            "|---|---|---|",
+        ]
         for name, (a, b) in zip(STEPS, zip(order, order[1:])):
             if a == b:
-                lines.append(f"| {name} | zero by construction (the authors' {normalised} normalised its advantages) | 0 |")
+                lines.append(
+                    f"| {name} | zero by construction (the authors' {normalised} normalised its advantages) | 0 |"
+                )
             else:
                 lines.append(f"| {name} | {b} − {a} | {ci(*stats.interval(step(a, b), *mats, reps=reps, seed=7))} |")
-        lines += [f"| total | {symmetric} − {first} | {ci(*stats.interval(step(first, symmetric), *mats, reps=reps, seed=7))} |",
-                  "", "The three steps add up to the total in every bootstrap replicate.", ""]
+        lines += [
+            f"| total | {symmetric} − {first} | {ci(*stats.interval(step(first, symmetric), *mats, reps=reps, seed=7))} |",
+            "",
+            "The three steps add up to the total in every bootstrap replicate.",
+            "",
+        ]
     return lines
 
 
@@ -274,15 +323,27 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", help="a sweep directory (or any folder holding runs)")
     parser.add_argument("--out", help="output folder (default: <sweep>/report)")
-    parser.add_argument("--baseline", default=None, help="method the % improvements are computed against "
-                                                         "(default: each of PPO, A2C, DPPO, DA2C present)")
-    parser.add_argument("--exclude-above", type=float, default=None,
-                        help="leave improvements above this many % out of the averages (the paper's outlier rule)")
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        help="method the % improvements are computed against (default: each of PPO, A2C, DPPO, DA2C present)",
+    )
+    parser.add_argument(
+        "--exclude-above",
+        type=float,
+        default=None,
+        help="leave improvements above this many % out of the averages (the paper's outlier rule)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
-    parser.add_argument("--attribution", action="store_true",
-                        help="split symmetric − authors' baseline into advantage normalisation, actor-loss scale and "
-                             "the rest (the arms of benchmark/presets/attribution.sh)")
-    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replicates of the robust statistics (default 2000)")
+    parser.add_argument(
+        "--attribution",
+        action="store_true",
+        help="split symmetric − authors' baseline into advantage normalisation, actor-loss scale and "
+        "the rest (the arms of benchmark/presets/attribution.sh)",
+    )
+    parser.add_argument(
+        "--reps", type=int, default=2000, help="bootstrap replicates of the robust statistics (default 2000)"
+    )
     args = parser.parse_args(argv)
     if not os.path.isdir(args.sweep):
         parser.error(f"{args.sweep!r} is not a directory")
@@ -303,15 +364,21 @@ def main(argv=None):
             unreadable.append((path, str(e)))
     # a run folder with no event file at all (a job that died before logging) is a failure to report too
     for job in sorted(glob.glob(os.path.join(args.sweep, "jobs", "*"))):
-        if os.path.isdir(job) and not any(os.path.abspath(r["path"]).startswith(os.path.abspath(job)) for r in runs) \
-                and not any(os.path.abspath(p).startswith(os.path.abspath(job)) for p, _ in unreadable):
+        if (
+            os.path.isdir(job)
+            and not any(os.path.abspath(r["path"]).startswith(os.path.abspath(job)) for r in runs)
+            and not any(os.path.abspath(p).startswith(os.path.abspath(job)) for p, _ in unreadable)
+        ):
             unreadable.append((job, "no event file (the job did not start logging)"))
 
     # a seed counts once, however many runs of it a folder holds (a copied run, a rerun under another name)
     runs, duplicates = one_per_seed(runs)
     for d, kept in duplicates:
-        print(f"report.py: warning: {d['path']} is another run of {d['env']} {d['method']} noise {d['noise']:g} seed "
-              f"{d['seed']}; using the newer {kept['path']}", file=sys.stderr)
+        print(
+            f"report.py: warning: {d['path']} is another run of {d['env']} {d['method']} noise {d['noise']:g} seed "
+            f"{d['seed']}; using the newer {kept['path']}",
+            file=sys.stderr,
+        )
     cells = defaultdict(list)  # (noise, env, method) -> runs
     for r in runs:
         cells[(r["noise"], r["env"], r["method"])].append(r)
@@ -320,9 +387,14 @@ def main(argv=None):
     for noise in sorted({k[0] for k in cells}):
         envs = sorted({k[1] for k in cells if k[0] == noise})
         methods = sorted({k[2] for k in cells if k[0] == noise})
-        lines += [f"## Noise {noise:g}", "", "Final score of each run as the last column says; mean ± standard error "
-                  "across seeds (number of seeds).", "", "| env | " + " | ".join(methods) + " | final score |",
-                  "|---|" + "---|" * (len(methods) + 1)]
+        lines += [
+            f"## Noise {noise:g}",
+            "",
+            "Final score of each run as the last column says; mean ± standard error across seeds (number of seeds).",
+            "",
+            "| env | " + " | ".join(methods) + " | final score |",
+            "|---|" + "---|" * (len(methods) + 1),
+        ]
         means, env_kinds = {}, {}
         for env in envs:
             row = [env]
@@ -334,9 +406,18 @@ def main(argv=None):
                 mean, se = mean_se([r["final"] for r in rs])
                 means[(env, m)] = mean
                 row.append(fmt(mean, se, len(rs)))
-                rows.append({"env": env, "noise": noise, "method": m, "n": len(rs), "mean": mean, "se": se,
-                             "score": rs[0]["kind"] if len({r["kind"] for r in rs}) == 1 else "mixed",
-                             "seeds": " ".join(sorted(str(r["seed"]) for r in rs))})
+                rows.append(
+                    {
+                        "env": env,
+                        "noise": noise,
+                        "method": m,
+                        "n": len(rs),
+                        "mean": mean,
+                        "se": se,
+                        "score": rs[0]["kind"] if len({r["kind"] for r in rs}) == 1 else "mixed",
+                        "seeds": " ".join(sorted(str(r["seed"]) for r in rs)),
+                    }
+                )
             env_kinds[env] = {r["kind"] for m in methods for r in cells.get((noise, env, m), [])}
             lines.append("| " + " | ".join(row) + " | " + " / ".join(sorted(env_kinds[env])) + " |")
         lines.append("")
@@ -350,33 +431,50 @@ def main(argv=None):
         for baseline in (b for b in baselines if b in methods):
             table = []
             for m in methods:
-                gains = [100.0 * (means[(e, m)] - means[(e, baseline)]) / abs(means[(e, baseline)])
-                         for e in envs if (e, m) in means and (e, baseline) in means and means[(e, baseline)] != 0]
+                gains = [
+                    100.0 * (means[(e, m)] - means[(e, baseline)]) / abs(means[(e, baseline)])
+                    for e in envs
+                    if (e, m) in means and (e, baseline) in means and means[(e, baseline)] != 0
+                ]
                 if m == baseline or not gains:  # no environment in common with the baseline
                     continue
                 kept = [g for g in gains if args.exclude_above is None or g <= args.exclude_above]
                 value = f"{np.mean(kept):+.2f} %" if kept else "n/a"
                 table.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
             if table:
-                rule = "; improvements above %g %% left out" % args.exclude_above if args.exclude_above is not None else ""
-                lines += ["", f"% improvement over {baseline} (mean over environments of (method − {baseline}) / "
-                          f"|{baseline}|{rule}):", "", "| method | improvement | environments used |", "|---|---|---|",
-                          *table]
+                rule = (
+                    "; improvements above %g %% left out" % args.exclude_above if args.exclude_above is not None else ""
+                )
+                lines += [
+                    "",
+                    f"% improvement over {baseline} (mean over environments of (method − {baseline}) / "
+                    f"|{baseline}|{rule}):",
+                    "",
+                    "| method | improvement | environments used |",
+                    "|---|---|---|",
+                    *table,
+                ]
         lines.append("")
 
         # robust statistics per family of environments (Atari scores are human-normalised; the others are not comparable
         # with them), over the environments where every method of the family has runs
-        for family, family_envs in (("Atari", [e for e in envs if stats.atari_game(e)]),
-                                    ("continuous", [e for e in envs if not stats.atari_game(e)])):
+        for family, family_envs in (
+            ("Atari", [e for e in envs if stats.atari_game(e)]),
+            ("continuous", [e for e in envs if not stats.atari_game(e)]),
+        ):
             sub = {k: v for k, v in cells.items() if k[0] == noise and k[1] in family_envs}
             family_methods = sorted({k[2] for k in sub})
             if not family_methods:
                 continue
-            reference = args.baseline if args.baseline in family_methods else \
-                next((b for b, _ in PAIRS if b in family_methods), family_methods[0])
+            reference = (
+                args.baseline
+                if args.baseline in family_methods
+                else next((b for b, _ in PAIRS if b in family_methods), family_methods[0])
+            )
             lines += [f"### {family}: robust statistics", ""]
-            robust_lines, robust = robust_section(sub, noise, family_methods, reference, args.reps, out,
-                                                  None if args.no_plots else family)
+            robust_lines, robust = robust_section(
+                sub, noise, family_methods, reference, args.reps, out, None if args.no_plots else family
+            )
             lines += robust_lines
             robust_rows += robust
             if args.attribution:
@@ -385,13 +483,29 @@ def main(argv=None):
         if not args.no_plots:
             for env in envs:
                 curves = {m: [r["curve"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
-                label = "evaluation return" if env_kinds[env] == {"last evaluation"} else "training return (mean of last 10)"
+                label = (
+                    "evaluation return"
+                    if env_kinds[env] == {"last evaluation"}
+                    else "training return (mean of last 10)"
+                )
                 safe = re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
                 plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"))
-                signs = {m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
-                plot(signs, "advantage sign change (%)", f"{env}, noise {noise:g}", os.path.join(out, f"sign_change_{safe}.png"))
+                signs = {
+                    m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells
+                }
+                plot(
+                    signs,
+                    "advantage sign change (%)",
+                    f"{env}, noise {noise:g}",
+                    os.path.join(out, f"sign_change_{safe}.png"),
+                )
     if duplicates:
-        lines += ["## Runs left out as duplicates", "", "Each (env, method, noise, seed) counts once, its newest run:", ""]
+        lines += [
+            "## Runs left out as duplicates",
+            "",
+            "Each (env, method, noise, seed) counts once, its newest run:",
+            "",
+        ]
         lines += [f"- `{d['path']}`: same as `{kept['path']}`" for d, kept in duplicates] + [""]
     if unreadable:
         lines += ["## Runs that could not be read", ""] + [f"- `{p}`: {why}" for p, why in unreadable] + [""]
@@ -403,7 +517,9 @@ def main(argv=None):
         writer.writeheader()
         writer.writerows(rows)
     with open(os.path.join(out, "robust.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["noise", "method", "statistic", "point", "lo", "hi", "tasks", "runs", "scores"])
+        writer = csv.DictWriter(
+            f, fieldnames=["noise", "method", "statistic", "point", "lo", "hi", "tasks", "runs", "scores"]
+        )
         writer.writeheader()
         writer.writerows(robust_rows)
     print("\n".join(lines))

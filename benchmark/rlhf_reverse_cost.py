@@ -9,6 +9,7 @@ the tokens say. Tokens/s counts the generated (trained) tokens of every epoch.
     python benchmark/rlhf_reverse_cost.py                       # SmolLM2-135M (offline), beta 0.4 vs 0
     python benchmark/rlhf_reverse_cost.py --policy gpt2 --trajectories 28 --minibatch 28 --prompt-len 64 --gen-len 48
 """
+
 import argparse
 import os
 import statistics
@@ -62,25 +63,36 @@ def main():
     def one_update(beta):
         policy.load_state_dict(initial)  # every update starts from the same weights: same ratios, same clipping
         optimizer = torch.optim.AdamW(params, lr=5e-6, eps=1e-5, weight_decay=1e-6)
-        args = m.Args(alpha=0.5 if beta else 1.0, beta=beta, trajectories_per_update=B, minibatch_size=a.minibatch,
-                      update_epochs=a.epochs, gen_len=G, prompt_len=P)
+        args = m.Args(
+            alpha=0.5 if beta else 1.0,
+            beta=beta,
+            trajectories_per_update=B,
+            minibatch_size=a.minibatch,
+            update_epochs=a.epochs,
+            gen_len=G,
+            prompt_len=P,
+        )
         torch.manual_seed(1)
         start = time.perf_counter()
         m.ppo_update(policy, optimizer, params, b, args, accelerator, lambda t: t, a.minibatch)
         return B * G * a.epochs / (time.perf_counter() - start)
 
-    print(f"{path}: one PPO update = {a.epochs} epoch(s) x {B // a.minibatch} minibatches of {a.minibatch} x "
-          f"({P} prompt + {G} generated tokens), {torch.get_num_threads()} threads")
+    print(
+        f"{path}: one PPO update = {a.epochs} epoch(s) x {B // a.minibatch} minibatches of {a.minibatch} x "
+        f"({P} prompt + {G} generated tokens), {torch.get_num_threads()} threads"
+    )
     one_update(0.0)  # warm-up (allocator, first-call overheads), not counted
     rates = {0.0: [], a.beta: []}
     for r in range(a.repeats):
-        for beta in ((0.0, a.beta) if r % 2 == 0 else (a.beta, 0.0)):  # ABBA: drifts hit both arms alike
+        for beta in (0.0, a.beta) if r % 2 == 0 else (a.beta, 0.0):  # ABBA: drifts hit both arms alike
             for _ in range(2):
                 rates[beta].append(one_update(beta))
                 print(f"  beta {beta:g}: {rates[beta][-1]:.1f} tokens/s", flush=True)
     base, rev = statistics.median(rates[0.0]), statistics.median(rates[a.beta])
-    print(f"tokens/s of one update (median of {len(rates[0.0])}): beta 0 {base:.1f}, beta {a.beta:g} {rev:.1f}; "
-          f"ratio beta>0 / beta 0 = {rev / base:.3f} ({100 * (base / rev - 1):+.1f}% time)")
+    print(
+        f"tokens/s of one update (median of {len(rates[0.0])}): beta 0 {base:.1f}, beta {a.beta:g} {rev:.1f}; "
+        f"ratio beta>0 / beta 0 = {rev / base:.3f} ({100 * (base / rev - 1):+.1f}% time)"
+    )
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ Two measurements, each interleaved A/B/B/A in this one process so that machine n
     python benchmark/sps_reverse_cost.py --script sppo_continuous_discrete   # beta 20 vs 0
     python benchmark/sps_reverse_cost.py --script sa2c_continuous_discrete   # beta 0.2 vs 0
 """
+
 import argparse
 import importlib
 import os
@@ -33,10 +34,18 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 SCRIPTS = {
     "sppo_atari": (1.0, dict(epochs=4, size=256), ["--env-id", "Breakout"], 8192),
     "sa2c_atari": (5.0, dict(epochs=1, size=80, updates=100), ["--env-id", "Breakout"], 16000),
-    "sppo_continuous_discrete": (20.0, dict(epochs=10, size=64), ["--env-id", "Hopper", "--eval-every", "0",
-                                                                  "--eval-episodes", "1"], 16384),
-    "sa2c_continuous_discrete": (0.2, dict(epochs=1, size=32, updates=100), ["--env-id", "Hopper", "--eval-every", "0",
-                                                                             "--eval-episodes", "1"], 16000),
+    "sppo_continuous_discrete": (
+        20.0,
+        dict(epochs=10, size=64),
+        ["--env-id", "Hopper", "--eval-every", "0", "--eval-episodes", "1"],
+        16384,
+    ),
+    "sa2c_continuous_discrete": (
+        0.2,
+        dict(epochs=1, size=32, updates=100),
+        ["--env-id", "Hopper", "--eval-every", "0", "--eval-episodes", "1"],
+        16000,
+    ),
 }
 
 
@@ -70,8 +79,11 @@ def time_update(script, module, agent, optimizer, batch, beta, epochs, size, upd
     start = time.perf_counter()
     for _ in range(epochs):
         perm = torch.randperm(n)
-        chunks = [perm[i:i + size] for i in range(0, n, size)] if updates is None else \
-            [torch.arange(u * size, (u + 1) * size) % n for u in range(updates)]
+        chunks = (
+            [perm[i : i + size] for i in range(0, n, size)]
+            if updates is None
+            else [torch.arange(u * size, (u + 1) * size) % n for u in range(updates)]
+        )
         for mb in chunks:
             if script.endswith("atari"):
                 logits, newvalue = agent.get_logits_and_value(obs[mb])
@@ -80,17 +92,63 @@ def time_update(script, module, agent, optimizer, batch, beta, epochs, size, upd
             else:
                 newlogprob, entropy, newvalue = agent.evaluate(obs[mb], actions[mb])
             if script == "sppo_atari":
-                loss, _ = module.sppo_loss(logits, actions[mb], logprobs[mb], advantages[mb], newvalue, returns[mb],
-                                           values[mb], alpha=0.5, beta=beta, z=-1.0, clip_coef=0.1, ent_coef=0.01, vf_coef=0.5)
+                loss, _ = module.sppo_loss(
+                    logits,
+                    actions[mb],
+                    logprobs[mb],
+                    advantages[mb],
+                    newvalue,
+                    returns[mb],
+                    values[mb],
+                    alpha=0.5,
+                    beta=beta,
+                    z=-1.0,
+                    clip_coef=0.1,
+                    ent_coef=0.01,
+                    vf_coef=0.5,
+                )
             elif script == "sa2c_atari":
-                loss, _ = module.sa2c_loss(logits, actions[mb], advantages[mb], newvalue, returns[mb], alpha=0.5,
-                                           beta=beta, z=-1.0, ent_coef=0.01, vf_coef=0.25)
+                loss, _ = module.sa2c_loss(
+                    logits,
+                    actions[mb],
+                    advantages[mb],
+                    newvalue,
+                    returns[mb],
+                    alpha=0.5,
+                    beta=beta,
+                    z=-1.0,
+                    ent_coef=0.01,
+                    vf_coef=0.25,
+                )
             elif script == "sppo_continuous_discrete":
-                loss, _ = module.sppo_loss(newlogprob, entropy, logprobs[mb], advantages[mb], newvalue, returns[mb],
-                                           values[mb], alpha=0.5, beta=beta, z=-1.0, clip_coef=0.2, ent_coef=0.0, vf_coef=0.5)
+                loss, _ = module.sppo_loss(
+                    newlogprob,
+                    entropy,
+                    logprobs[mb],
+                    advantages[mb],
+                    newvalue,
+                    returns[mb],
+                    values[mb],
+                    alpha=0.5,
+                    beta=beta,
+                    z=-1.0,
+                    clip_coef=0.2,
+                    ent_coef=0.0,
+                    vf_coef=0.5,
+                )
             else:
-                loss, _ = module.sa2c_loss(newlogprob, entropy, advantages[mb], newvalue, returns[mb], alpha=0.5,
-                                           beta=beta, z=-1.0, ent_coef=0.0, vf_coef=0.5)
+                loss, _ = module.sa2c_loss(
+                    newlogprob,
+                    entropy,
+                    advantages[mb],
+                    newvalue,
+                    returns[mb],
+                    alpha=0.5,
+                    beta=beta,
+                    z=-1.0,
+                    ent_coef=0.0,
+                    vf_coef=0.5,
+                )
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
@@ -106,7 +164,7 @@ def update_phase(script, beta, repeats):
     time_update(script, module, agent, optimizer, batch, beta, **geometry)  # warm-up
     times = {0.0: [], beta: []}
     for r in range(repeats):
-        for b in ((0.0, beta) if r % 2 == 0 else (beta, 0.0)):  # ABBA: drifts hit both arms alike
+        for b in (0.0, beta) if r % 2 == 0 else (beta, 0.0):  # ABBA: drifts hit both arms alike
             times[b].append(time_update(script, module, agent, optimizer, batch, b, **geometry))
     return {b: statistics.median(t) for b, t in times.items()}
 
@@ -115,11 +173,25 @@ def end_to_end_sps(script, beta, repeats, timesteps):
     sps = {0.0: [], beta: []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            for b in ((0.0, beta) if r % 2 == 0 else (beta, 0.0)):
+            for b in (0.0, beta) if r % 2 == 0 else (beta, 0.0):
                 run_dir = os.path.join(tmp, f"{b}_{r}")
-                subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *SCRIPTS[script][2],
-                                "--total-timesteps", str(timesteps), "--beta", str(b), "--run-dir", run_dir,
-                                "--checkpoint-every", "0"], check=True, capture_output=True)
+                subprocess.run(
+                    [
+                        sys.executable,
+                        os.path.join(ROOT, f"{script}.py"),
+                        *SCRIPTS[script][2],
+                        "--total-timesteps",
+                        str(timesteps),
+                        "--beta",
+                        str(b),
+                        "--run-dir",
+                        run_dir,
+                        "--checkpoint-every",
+                        "0",
+                    ],
+                    check=True,
+                    capture_output=True,
+                )
                 (path,) = [os.path.join(run_dir, d) for d in os.listdir(run_dir)]
                 acc = EventAccumulator(path)
                 acc.Reload()
@@ -130,7 +202,9 @@ def end_to_end_sps(script, beta, repeats, timesteps):
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", choices=list(SCRIPTS), default="sppo_atari")
-    parser.add_argument("--beta", type=float, default=None, help="the beta > 0 arm (default: the paper's for the script)")
+    parser.add_argument(
+        "--beta", type=float, default=None, help="the beta > 0 arm (default: the paper's for the script)"
+    )
     parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--timesteps", type=int, default=None, help="steps per end-to-end run (default: per script)")
     args = parser.parse_args()
@@ -139,8 +213,12 @@ if __name__ == "__main__":
     print(f"{args.script}: torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores")
 
     t = update_phase(args.script, beta, args.repeats)
-    print(f"update phase ({SCRIPTS[args.script][1]}), median of {args.repeats}: beta=0 {t[0.0]:.3f} s, "
-          f"beta={beta:g} {t[beta]:.3f} s, cost of the reverse term {100 * (t[beta] / t[0.0] - 1):+.1f}%")
+    print(
+        f"update phase ({SCRIPTS[args.script][1]}), median of {args.repeats}: beta=0 {t[0.0]:.3f} s, "
+        f"beta={beta:g} {t[beta]:.3f} s, cost of the reverse term {100 * (t[beta] / t[0.0] - 1):+.1f}%"
+    )
     s = end_to_end_sps(args.script, beta, args.repeats, timesteps)
-    print(f"end-to-end {SCRIPTS[args.script][2][1]}, {timesteps} steps, median of {args.repeats}: SPS beta=0 {s[0.0]:.0f}, "
-          f"beta={beta:g} {s[beta]:.0f}, ratio beta>0 / beta=0 = {s[beta] / s[0.0]:.3f}")
+    print(
+        f"end-to-end {SCRIPTS[args.script][2][1]}, {timesteps} steps, median of {args.repeats}: SPS beta=0 {s[0.0]:.0f}, "
+        f"beta={beta:g} {s[beta]:.0f}, ratio beta>0 / beta=0 = {s[beta] / s[0.0]:.3f}"
+    )

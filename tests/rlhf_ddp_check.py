@@ -7,6 +7,7 @@ one-process step. Rows have different lengths (padding), so the processes hold d
 
     python tests/rlhf_ddp_check.py POLICY_DIR OUT.pt [--poison-rank R]
 """
+
 import argparse
 import os
 import sys
@@ -43,16 +44,34 @@ def main():
     with torch.no_grad():
         logits, values = policy(ids, attention, G)
         logprobs = m.token_logprobs(logits, ids[:, P:])[0]
-    b = {"input_ids": ids, "attention_mask": attention, "responses": ids[:, P:], "mask": mask,
-         "logprobs": logprobs + 0.05 * torch.randn(B, G, generator=g), "values": values * mask,
-         "advantages": torch.randn(B, G, generator=g) * mask, "returns": torch.randn(B, G, generator=g) * mask}
+    b = {
+        "input_ids": ids,
+        "attention_mask": attention,
+        "responses": ids[:, P:],
+        "mask": mask,
+        "logprobs": logprobs + 0.05 * torch.randn(B, G, generator=g),
+        "values": values * mask,
+        "advantages": torch.randn(B, G, generator=g) * mask,
+        "returns": torch.randn(B, G, generator=g) * mask,
+    }
     b = {k: v[rank::world] for k, v in b.items()}
     if rank == a.poison_rank:
         b["advantages"][0, 0] = float("nan")
-    args = m.Args(alpha=0.5, beta=0.4, trajectories_per_update=B, minibatch_size=B, update_epochs=1, gen_len=G,
-                  prompt_len=P, learning_rate=1e-3, ent_coef=0.01)
+    args = m.Args(
+        alpha=0.5,
+        beta=0.4,
+        trajectories_per_update=B,
+        minibatch_size=B,
+        update_epochs=1,
+        gen_len=G,
+        prompt_len=P,
+        learning_rate=1e-3,
+        ent_coef=0.01,
+    )
     params = [q for q in policy.parameters() if q.requires_grad]
-    optimizer = torch.optim.SGD(params, lr=1e-2)  # the step is lr x the gradient: differences are not rescaled, as Adam's are
+    optimizer = torch.optim.SGD(
+        params, lr=1e-2
+    )  # the step is lr x the gradient: differences are not rescaled, as Adam's are
     ddp_policy, optimizer = accelerator.prepare(policy, optimizer)
 
     def all_reduce(t):

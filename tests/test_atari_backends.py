@@ -7,6 +7,7 @@ unseen by the agent (FIRE, 2 after a reset; NOOP, FIRE, 2 after a lost life) giv
 they must agree frame for frame: observations, rewards, terminations, truncations, scores and lengths. The
 one difference ALE itself makes is bounded: the last observation of a game over (never bootstrapped).
 """
+
 import inspect
 
 import gymnasium as gym
@@ -23,7 +24,9 @@ ENV_ID = "BreakoutNoFrameskip-v4"
 
 def lockstep(steps, seed=3):
     """Drive both backends with one random action sequence; yield per-step (python, ale) results."""
-    py = gym.vector.SyncVectorEnv([sppo_atari.make_env(ENV_ID, noop_max=0)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    py = gym.vector.SyncVectorEnv(
+        [sppo_atari.make_env(ENV_ID, noop_max=0)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
     ale = sppo_atari.AleVectorEnv(ENV_ID, 1, threads=1, noop_max=0, fire_reset=False)
     py_obs, _ = py.reset(seed=seed)
     ale.reset(seed=seed)
@@ -104,10 +107,29 @@ def test_v5_ids_keep_sticky_actions_and_the_frame_limit():
     envs.close()
 
 
-@pytest.mark.parametrize("name", ["Stateful", "EpisodeScore", "NoopReset", "MaxAndSkip", "EpisodicLife", "FireReset",
-                                  "GreyResize", "FrameStack", "make_env", "get_env_state", "set_env_state",
-                                  "AleVectorEnv", "make_vector_env", "layer_init", "Agent", "bootstrap_truncated", "bsc",
-                                  "evaluate", "evaluate_checkpoint"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "Stateful",
+        "EpisodeScore",
+        "NoopReset",
+        "MaxAndSkip",
+        "EpisodicLife",
+        "FireReset",
+        "GreyResize",
+        "FrameStack",
+        "make_env",
+        "get_env_state",
+        "set_env_state",
+        "AleVectorEnv",
+        "make_vector_env",
+        "layer_init",
+        "Agent",
+        "bootstrap_truncated",
+        "bsc",
+        "evaluate",
+        "evaluate_checkpoint",
+    ],
+)
 def test_the_atari_scripts_share_the_environment_and_network(name):
     assert inspect.getsource(getattr(sppo_atari, name)) == inspect.getsource(getattr(sa2c_atari, name))
-

@@ -1,6 +1,7 @@
 """The mathematics of sppo_continuous_discrete.py and sa2c_continuous_discrete.py: the action bins, the
 factorised categorical's joint log-prob and entropy, the symmetric losses on the joint probability, and the
 VecNormalize-style normaliser."""
+
 import copy
 import itertools
 from types import SimpleNamespace
@@ -24,12 +25,12 @@ def float64():
 @pytest.mark.parametrize("module", [sppo, sa2c])
 def test_bin_values_endpoints_count_dtype_and_per_dimension_bounds(module):
     low = np.array([-1.0, 0.0, -0.4], dtype=np.float32)
-    high = np.array([1.0, 2.0, 0.4], dtype=np.float32)   # an asymmetric box: each dimension its own bounds
+    high = np.array([1.0, 2.0, 0.4], dtype=np.float32)  # an asymmetric box: each dimension its own bounds
     table = module.bin_values(low, high, 11)
     assert table.shape == (3, 11) and table.dtype == np.float32
     np.testing.assert_array_equal(table[:, 0], low)
     np.testing.assert_array_equal(table[:, -1], high)
-    np.testing.assert_allclose(table[0], np.linspace(-1, 1, 11), atol=1e-7)   # -1, -0.8, ..., 1: 0 is a bin
+    np.testing.assert_allclose(table[0], np.linspace(-1, 1, 11), atol=1e-7)  # -1, -0.8, ..., 1: 0 is a bin
     np.testing.assert_allclose(table[1], np.arange(11) * 0.2, atol=1e-6)
     np.testing.assert_allclose(np.diff(table[2]), 0.08, atol=1e-6)
     np.testing.assert_array_equal(module.bin_values(low, high, 2), np.stack([low, high], axis=1))  # K = 2: the bounds
@@ -54,7 +55,9 @@ def test_joint_log_prob_and_entropy_of_the_factorised_categorical(module):
     probs = torch.softmax(agent.actor(x).view(n, d, k), -1)
     # direct computation: the joint distribution over all k^d actions
     for row in range(n):
-        joint = {a: np.prod([probs[row, i, a[i]].item() for i in range(d)]) for a in itertools.product(range(k), repeat=d)}
+        joint = {
+            a: np.prod([probs[row, i, a[i]].item() for i in range(d)]) for a in itertools.product(range(k), repeat=d)
+        }
         assert abs(sum(joint.values()) - 1) < 1e-12
         assert logprob[row].item() == pytest.approx(np.log(joint[tuple(action[row].tolist())]), abs=1e-12)
         assert entropy[row].item() == pytest.approx(-sum(p * np.log(p) for p in joint.values()), abs=1e-10)
@@ -77,8 +80,9 @@ def sppo_grad(logits, actions, old_logprobs, advantages, **kw):
     zeros = torch.zeros(len(actions))
     opts = dict(alpha=1.0, beta=0.0, z=-1.0, clip_coef=0.2, ent_coef=0.0, vf_coef=0.0, norm_adv=False)
     opts.update(kw)
-    loss, _ = sppo.sppo_loss(dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), old_logprobs, advantages,
-                             zeros, zeros, zeros, **opts)
+    loss, _ = sppo.sppo_loss(
+        dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), old_logprobs, advantages, zeros, zeros, zeros, **opts
+    )
     loss.backward()
     return logits.grad
 
@@ -109,18 +113,28 @@ def test_ra2c_closed_form_on_the_joint_probability(z):
         lg = logits.clone().requires_grad_(True)
         dist = torch.distributions.Categorical(logits=lg)
         zeros = torch.zeros(n)
-        loss, _ = sa2c.sa2c_loss(dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), advantages, zeros, zeros,
-                                 alpha=alpha, beta=beta, z=z, ent_coef=0.0, vf_coef=0.0)
+        loss, _ = sa2c.sa2c_loss(
+            dist.log_prob(actions).sum(-1),
+            dist.entropy().sum(-1),
+            advantages,
+            zeros,
+            zeros,
+            alpha=alpha,
+            beta=beta,
+            z=z,
+            ent_coef=0.0,
+            vf_coef=0.0,
+        )
         loss.backward()
         return lg.grad
 
-    pi = torch.softmax(logits, -1)                                          # (n, d, k)
+    pi = torch.softmax(logits, -1)  # (n, d, k)
     onehot = torch.nn.functional.one_hot(actions, k).to(pi.dtype)
-    joint = (pi * onehot).sum(-1).prod(-1)                                  # pi(a) = prod_d pi_d(a_d)
+    joint = (pi * onehot).sum(-1).prod(-1)  # pi(a) = prod_d pi_d(a_d)
     A = advantages[:, None, None]
     # d pi(a) / d z_{d,y} = pi(a) (1[y = a_d] - pi_{d,y}); L_ra2c = mean(-A Z (1 - pi(a)))
     expected_rev = (A * z * joint[:, None, None] * (onehot - pi)) / n
-    expected_a2c = (-A * (onehot - pi)) / n                                 # L_a2c = mean(-A sum_d log pi_d(a_d))
+    expected_a2c = (-A * (onehot - pi)) / n  # L_a2c = mean(-A sum_d log pi_d(a_d))
     torch.testing.assert_close(grad(0.0, 1.0), expected_rev, rtol=1e-10, atol=1e-13)
     torch.testing.assert_close(grad(1.0, 0.0), expected_a2c, rtol=1e-10, atol=1e-13)
     # the same direction for every logit as A2C's, weighted per sample by -Z pi(a)
@@ -147,10 +161,10 @@ def test_normalizer_matches_vecnormalize_semantics(module):
         scaled = norm.reward(reward, dones)
         ret[dones] = 0.0
         np.testing.assert_allclose(norm.ret_rms.var, np.concatenate(returns_seen).var(), rtol=1e-3)
-        np.testing.assert_allclose(scaled, reward / np.sqrt(norm.ret_rms.var + 1e-8))   # scaled, not centred
+        np.testing.assert_allclose(scaled, reward / np.sqrt(norm.ret_rms.var + 1e-8))  # scaled, not centred
     np.testing.assert_array_equal(norm.returns, ret)
     frozen = norm.state_dict()
-    norm.obs(rng.normal(size=(2, 2)))                                      # update=False: statistics frozen
+    norm.obs(rng.normal(size=(2, 2)))  # update=False: statistics frozen
     assert norm.obs_rms.count == frozen["obs_rms"]["count"]
     clone = module.Normalizer((2,), 2, args)
     clone.load_state_dict(frozen)
@@ -226,7 +240,10 @@ def test_evaluate_gives_torch_distributions_values_and_gradients(module, bins):
 def test_gae_equals_the_torch_recursion(module):
     g = torch.Generator().manual_seed(0)
     T, n, gamma, lam = 37, 3, 0.99, 0.95
-    rewards, values = torch.randn(T, n, generator=g, dtype=torch.float32), torch.randn(T, n, generator=g, dtype=torch.float32)
+    rewards, values = (
+        torch.randn(T, n, generator=g, dtype=torch.float32),
+        torch.randn(T, n, generator=g, dtype=torch.float32),
+    )
     dones = (torch.rand(T, n, generator=g) < 0.1).float()
     next_value, next_done = torch.randn(n, generator=g, dtype=torch.float32), torch.tensor([0.0, 1.0, 0.0])
     expected = torch.zeros_like(rewards)  # the recursion in torch, as CleanRL writes it
@@ -248,7 +265,7 @@ def test_running_statistics_use_numpys_mean_and_var(module):
         rms.mean, rms.var, rms.count = rng.normal(size=shape[1:]), rng.random(shape[1:]), 7.0
         batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
         delta, total = batch_mean - rms.mean, rms.count + n
-        m2 = rms.var * rms.count + batch_var * n + delta ** 2 * rms.count * n / total
+        m2 = rms.var * rms.count + batch_var * n + delta**2 * rms.count * n / total
         expected = (rms.mean + delta * n / total, m2 / total, total)
         rms.update(x)
         for got, want in zip((rms.mean, rms.var, rms.count), expected):
@@ -264,7 +281,7 @@ def test_cloned_state_is_a_deep_copy(module):
     state = {"model": agent.state_dict(), "optimizer": optimizer.state_dict(), "ev": np.zeros(3), "n": [1, {"a": 2.0}]}
     copied = module.cloned(state)
     before = copy.deepcopy(state)
-    optimizer.step()                                                         # in place: parameters and moments
+    optimizer.step()  # in place: parameters and moments
     state["ev"] += 1.0
     state["n"][1]["a"] = 5.0
     for k, v in before["model"].items():

@@ -1,6 +1,7 @@
 """sppo_continuous_discrete.py and sa2c_continuous_discrete.py on real MuJoCo and Box2D envs: end-to-end runs in
 both action modes, where the reward noise goes, checkpoint -> resume -> evaluation, determinism, the NaN guard,
 SIGTERM, and every bad input's one-line error."""
+
 import glob
 import os
 import signal
@@ -24,15 +25,31 @@ GEOMETRY = {
     "sppo_continuous_discrete": ["--num-steps", "128", "--num-minibatches", "2", "--update-epochs", "2"],
     "sa2c_continuous_discrete": ["--num-envs", "2", "--num-steps", "8", "--log-every", "4"],
 }
-COMMON_TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
-               "charts/adv_sign_change_rate", "losses/policy_loss", "losses/actor_loss", "losses/value_loss",
-               "losses/entropy", "losses/explained_variance", "eval/episodic_return", "eval/episodic_return_std"}
+COMMON_TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/learning_rate",
+    "charts/adv_sign_change_rate",
+    "losses/policy_loss",
+    "losses/actor_loss",
+    "losses/value_loss",
+    "losses/entropy",
+    "losses/explained_variance",
+    "eval/episodic_return",
+    "eval/episodic_return_std",
+}
 
 
 def run(script, *argv, check=True):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *argv], capture_output=True, text=True,
-                       env=env, timeout=300)
+    p = subprocess.run(
+        [sys.executable, os.path.join(ROOT, f"{script}.py"), *argv],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     if check and p.returncode != 0:
         raise AssertionError(f"exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
     return p
@@ -49,33 +66,56 @@ def only_run(parent):
     return path
 
 
-CASES = [(s, e, a) for s in MODULES for e in ("InvertedDoublePendulum", "LunarLanderContinuous") for a in ("discrete", "gaussian")]
+CASES = [
+    (s, e, a)
+    for s in MODULES
+    for e in ("InvertedDoublePendulum", "LunarLanderContinuous")
+    for a in ("discrete", "gaussian")
+]
 
 
 @pytest.mark.parametrize("script,env_id,actions", CASES, ids=["-".join(c) for c in CASES])
 def test_end_to_end_both_scripts_mujoco_and_box2d_both_action_modes(script, env_id, actions, tmp_path):
     steps = "512"  # random LunarLander games end within 256 steps per env
     beta = ["--beta", "0"] if actions == "gaussian" else []
-    p = run(script, "--env-id", env_id, "--actions", actions, *beta, *GEOMETRY[script], "--total-timesteps", steps,
-            "--eval-episodes", "2", "--run-dir", str(tmp_path), "--save-model", "--reward-noise-std", "0.05")
+    p = run(
+        script,
+        "--env-id",
+        env_id,
+        "--actions",
+        actions,
+        *beta,
+        *GEOMETRY[script],
+        "--total-timesteps",
+        steps,
+        "--eval-episodes",
+        "2",
+        "--run-dir",
+        str(tmp_path),
+        "--save-model",
+        "--reward-noise-std",
+        "0.05",
+    )
     assert "eval at step" in p.stdout
     logged = scalars(only_run(tmp_path))
     expected = COMMON_TAGS | ({"losses/reverse_loss"} if actions == "discrete" else {"charts/action_std"})
     assert expected <= set(logged), expected - set(logged)
-    assert ("losses/reverse_loss" in logged) == (actions == "discrete")    # a Gaussian has no probabilities
+    assert ("losses/reverse_loss" in logged) == (actions == "discrete")  # a Gaussian has no probabilities
     if script.startswith("sppo"):
         assert {"losses/approx_kl", "losses/clipfrac"} <= set(logged)
-    (final_eval,) = logged["eval/episodic_return"]                          # eval_every 25k: only the final one
+    (final_eval,) = logged["eval/episodic_return"]  # eval_every 25k: only the final one
     assert final_eval[0] == int(steps)
 
     # the saved model (weights + normalisation statistics) evaluates exactly as the run's final evaluation did
     module = MODULES[script]
     model_path = os.path.join(only_run(tmp_path), "model.pt")
-    saved = torch.load(model_path, weights_only=False)                      # portable: a plain torch file
+    saved = torch.load(model_path, weights_only=False)  # portable: a plain torch file
     assert saved["kind"] == "model" and "optimizer" not in saved
     args, _ = module.parse_args(["--env-id", env_id, "--actions", actions, *beta])
     envs = module.make_env(args.env_id)()
-    agent = module.Agent(envs.observation_space.shape[0], envs.action_space.shape[0], 11 if actions == "discrete" else None)
+    agent = module.Agent(
+        envs.observation_space.shape[0], envs.action_space.shape[0], 11 if actions == "discrete" else None
+    )
     agent.load_state_dict(saved["model"])
     normalizer = module.Normalizer(envs.observation_space.shape, 1, args)
     normalizer.load_state_dict(saved["normalizer"])
@@ -97,19 +137,35 @@ def test_reward_noise_after_normalisation_statistics_and_logged_returns_clean(sc
     seen = []
     real_gae = module.gae
     monkeypatch.setattr(module, "gae", lambda rewards, *a: (seen.append(rewards.clone()), real_gae(rewards, *a))[1])
-    geometry = ["--num-envs", "1", "--num-steps", "400", "--num-minibatches", "1"] if script.startswith("sppo") else \
-        ["--num-envs", "1", "--num-steps", "400"]
+    geometry = (
+        ["--num-envs", "1", "--num-steps", "400", "--num-minibatches", "1"]
+        if script.startswith("sppo")
+        else ["--num-envs", "1", "--num-steps", "400"]
+    )
     out = {}
     for sigma in ("0", "0.3"):
         seen.clear()
-        args, _ = module.parse_args(["--env-id", "InvertedDoublePendulum", *geometry, "--total-timesteps", "400",
-                                     "--eval-episodes", "1", "--reward-noise-std", sigma, "--run-dir", str(tmp_path / sigma)])
+        args, _ = module.parse_args(
+            [
+                "--env-id",
+                "InvertedDoublePendulum",
+                *geometry,
+                "--total-timesteps",
+                "400",
+                "--eval-episodes",
+                "1",
+                "--reward-noise-std",
+                sigma,
+                "--run-dir",
+                str(tmp_path / sigma),
+            ]
+        )
         run_dir = module.main(args)
         ckpt = sppo.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
         out[sigma] = (seen[0].squeeze(1).numpy().astype(np.float64), ckpt["normalizer"], scalars(run_dir))
     clean, noisy = out["0"][0], out["0.3"][0]
     noise = noisy - clean
-    assert abs(noise.mean()) < 0.06 and 0.26 < noise.std() < 0.34          # N(0, 0.3^2) on the buffer's reward
+    assert abs(noise.mean()) < 0.06 and 0.26 < noise.std() < 0.34  # N(0, 0.3^2) on the buffer's reward
     # the clean buffer holds *normalised* rewards (clipped to 10): IDP pays ~9 per step raw, far above these
     assert np.abs(clean).max() <= 10.0 and np.median(clean) < 2.0
     # statistics from clean rewards and observations only: identical with and without noise
@@ -126,10 +182,24 @@ def test_reward_noise_after_normalisation_statistics_and_logged_returns_clean(sc
 @pytest.mark.parametrize("script", MODULES)
 def test_checkpoint_resume_and_evaluation_give_the_same_score(script, tmp_path):
     module = MODULES[script]
-    geometry = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2"] if script.startswith("sppo") else \
-        ["--num-envs", "2", "--num-steps", "16", "--log-every", "4"]
-    flags = ["--env-id", "InvertedDoublePendulum", *geometry, "--total-timesteps", "1024", "--eval-every", "512",
-             "--eval-episodes", "3", "--run-dir", str(tmp_path)]
+    geometry = (
+        ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2"]
+        if script.startswith("sppo")
+        else ["--num-envs", "2", "--num-steps", "16", "--log-every", "4"]
+    )
+    flags = [
+        "--env-id",
+        "InvertedDoublePendulum",
+        *geometry,
+        "--total-timesteps",
+        "1024",
+        "--eval-every",
+        "512",
+        "--eval-episodes",
+        "3",
+        "--run-dir",
+        str(tmp_path),
+    ]
     p = run(script, *flags, "--stop-after-updates", str(512 // (256 if script.startswith("sppo") else 32)))
     assert "stopped after" in p.stdout
     run_dir = only_run(tmp_path)
@@ -158,7 +228,13 @@ def test_same_seed_same_losses(script, tmp_path):
     run(script, *flags, "--run-dir", str(tmp_path / "a"))
     run(script, *flags, "--run-dir", str(tmp_path / "b"))
     a, b = scalars(only_run(tmp_path / "a")), scalars(only_run(tmp_path / "b"))
-    for tag in ("losses/policy_loss", "losses/reverse_loss", "losses/value_loss", "losses/entropy", "eval/episodic_return"):
+    for tag in (
+        "losses/policy_loss",
+        "losses/reverse_loss",
+        "losses/value_loss",
+        "losses/entropy",
+        "eval/episodic_return",
+    ):
         assert a[tag] == b[tag], tag
 
 
@@ -199,17 +275,25 @@ FIRST_UPDATES = {
         "explained_variance": [-0.0851826519, -0.991023302, 0.192783341],
     },
 }
-ARMS = {"dsppo": ("sppo_continuous_discrete", []), "dsa2c": ("sa2c_continuous_discrete", []),
-        "gaussian_ppo": ("sppo_continuous_discrete", ["--actions", "gaussian", "--alpha", "1", "--beta", "0"]),
-        "gaussian_a2c": ("sa2c_continuous_discrete", ["--actions", "gaussian", "--alpha", "1", "--beta", "0"])}
+ARMS = {
+    "dsppo": ("sppo_continuous_discrete", []),
+    "dsa2c": ("sa2c_continuous_discrete", []),
+    "gaussian_ppo": ("sppo_continuous_discrete", ["--actions", "gaussian", "--alpha", "1", "--beta", "0"]),
+    "gaussian_a2c": ("sa2c_continuous_discrete", ["--actions", "gaussian", "--alpha", "1", "--beta", "0"]),
+}
 
 
 @pytest.mark.parametrize("arm", FIRST_UPDATES)
 def test_first_updates_match_the_values_recorded_before_the_speedups(arm, tmp_path):
     script, flags = ARMS[arm]
-    geometry = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2", "--total-timesteps", "512"] \
-        if script.startswith("sppo") else ["--num-envs", "2", "--num-steps", "8", "--log-every", "1", "--total-timesteps", "48"]
-    args, _ = MODULES[script].parse_args(["--env-id", "Hopper", *geometry, *flags, "--eval-episodes", "1", "--run-dir", str(tmp_path)])
+    geometry = (
+        ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2", "--total-timesteps", "512"]
+        if script.startswith("sppo")
+        else ["--num-envs", "2", "--num-steps", "8", "--log-every", "1", "--total-timesteps", "48"]
+    )
+    args, _ = MODULES[script].parse_args(
+        ["--env-id", "Hopper", *geometry, *flags, "--eval-episodes", "1", "--run-dir", str(tmp_path)]
+    )
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -233,8 +317,19 @@ def test_non_finite_loss_saves_a_checkpoint_and_stops(script, tmp_path, monkeypa
         return (loss * float("nan") if calls["n"] > per_update else loss), stats
 
     monkeypatch.setattr(module, name, poisoned)
-    args, _ = module.parse_args(["--env-id", "InvertedDoublePendulum", *GEOMETRY[script], "--total-timesteps", "512",
-                                 "--run-dir", str(tmp_path), "--checkpoint-every", "0"])
+    args, _ = module.parse_args(
+        [
+            "--env-id",
+            "InvertedDoublePendulum",
+            *GEOMETRY[script],
+            "--total-timesteps",
+            "512",
+            "--run-dir",
+            str(tmp_path),
+            "--checkpoint-every",
+            "0",
+        ]
+    )
     with pytest.raises(SystemExit) as exit_info:
         module.main(args)
     assert exit_info.value.code == 3
@@ -246,9 +341,25 @@ def test_non_finite_loss_saves_a_checkpoint_and_stops(script, tmp_path, monkeypa
 @pytest.mark.parametrize("script", MODULES)
 def test_sigterm_saves_a_checkpoint(script, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, f"{script}.py"), "--env-id", "InvertedDoublePendulum",
-                             *GEOMETRY[script], "--total-timesteps", "100000", "--run-dir", str(tmp_path),
-                             "--checkpoint-every", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            os.path.join(ROOT, f"{script}.py"),
+            "--env-id",
+            "InvertedDoublePendulum",
+            *GEOMETRY[script],
+            "--total-timesteps",
+            "100000",
+            "--run-dir",
+            str(tmp_path),
+            "--checkpoint-every",
+            "0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     updates = 0
     for line in proc.stdout:  # the second progress line: update 1's state is complete by then
         updates += line.startswith("update ")
@@ -265,8 +376,18 @@ def trained(tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpt")
     (d / "garbage.pt").write_text("not a checkpoint")
     for script in MODULES:
-        run(script, "--env-id", "InvertedDoublePendulum", *GEOMETRY[script], "--total-timesteps", "256",
-            "--eval-episodes", "1", "--run-dir", str(d / script))
+        run(
+            script,
+            "--env-id",
+            "InvertedDoublePendulum",
+            *GEOMETRY[script],
+            "--total-timesteps",
+            "256",
+            "--eval-episodes",
+            "1",
+            "--run-dir",
+            str(d / script),
+        )
     return d
 
 
@@ -291,10 +412,19 @@ BAD = [
     (["--resume", "{other}"], "--resume", "checkpoint, not a"),
     (["--resume", "{run}", "--bins", "7"], "--bins", "checkpoint was trained with 11"),
 ]
-SPPO_BAD = [(["--num-minibatches", "3"], "--num-minibatches", "does not divide"), (["--clip-coef", "0"], "--clip-coef", "> 0")]
-SA2C_BAD = [(["--optimizer", "sgd"], "--optimizer", "sgd"), (["--log-every", "0"], "--log-every", ">= 1"),
-            (["--rmsprop-decay", "1"], "--rmsprop-decay", "in [0, 1)"), (["--num-minibatches", "4"], "--num-minibatches", "Unrecognized")]
-BAD_CASES = [("sppo_continuous_discrete", *b) for b in BAD + SPPO_BAD] + [("sa2c_continuous_discrete", *b) for b in BAD + SA2C_BAD]
+SPPO_BAD = [
+    (["--num-minibatches", "3"], "--num-minibatches", "does not divide"),
+    (["--clip-coef", "0"], "--clip-coef", "> 0"),
+]
+SA2C_BAD = [
+    (["--optimizer", "sgd"], "--optimizer", "sgd"),
+    (["--log-every", "0"], "--log-every", ">= 1"),
+    (["--rmsprop-decay", "1"], "--rmsprop-decay", "in [0, 1)"),
+    (["--num-minibatches", "4"], "--num-minibatches", "Unrecognized"),
+]
+BAD_CASES = [("sppo_continuous_discrete", *b) for b in BAD + SPPO_BAD] + [
+    ("sa2c_continuous_discrete", *b) for b in BAD + SA2C_BAD
+]
 
 
 @pytest.mark.parametrize("script,argv,flag,message", BAD_CASES, ids=[f"{c[0][:4]} {' '.join(c[1])}" for c in BAD_CASES])
@@ -309,11 +439,13 @@ def test_bad_input_one_line_error_exit_2(script, argv, flag, message, trained, c
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
     assert lines[0].startswith(f"{script}.py: error: {flag}") and message in lines[0], lines[0]
-    assert out == ""                                                        # nothing started
+    assert out == ""  # nothing started
 
 
 def test_bad_input_from_the_command_line():
     p = run("sppo_continuous_discrete", "--actions", "gaussian", check=False)
     assert p.returncode == 2 and p.stdout == ""
-    assert p.stderr.strip() == ("sppo_continuous_discrete.py: error: --beta: must be 0 with --actions gaussian: the "
-                                "reverse loss needs action probabilities, a Gaussian has densities (got 20.0)")
+    assert p.stderr.strip() == (
+        "sppo_continuous_discrete.py: error: --beta: must be 0 with --actions gaussian: the "
+        "reverse loss needs action probabilities, a Gaussian has densities (got 20.0)"
+    )

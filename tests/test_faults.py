@@ -3,6 +3,7 @@ file or read-only, a disk that fills during a checkpoint or a log write, non-fin
 foreign-revision checkpoints, a second signal during the checkpoint, path-escaping names, a sweep job killed
 before its first checkpoint and rerun. Each asserts the exit status, the one-line message and that nothing was lost.
 Tiny runs: seconds each."""
+
 import ast
 import dataclasses
 import errno
@@ -30,37 +31,124 @@ from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
-MODULES = {m.SCRIPT: m for m in (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete,
-                                  sppo_rlhf_imdb, sppo_rlhf_tldr)}
+MODULES = {
+    m.SCRIPT: m
+    for m in (
+        sppo_atari,
+        sa2c_atari,
+        sppo_continuous_discrete,
+        sa2c_continuous_discrete,
+        sppo_rlhf_imdb,
+        sppo_rlhf_tldr,
+    )
+}
 CONTROL = ["sppo_atari", "sa2c_atari", "sppo_continuous_discrete", "sa2c_continuous_discrete"]
 # a few seconds of training per control script
 TINY = {
-    "sppo_atari": ["--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1",
-                   "--total-timesteps", "256", "--env-threads", "1"],
-    "sa2c_atari": ["--num-envs", "2", "--num-steps", "8", "--total-timesteps", "64", "--env-threads", "1", "--log-every", "1"],
-    "sppo_continuous_discrete": ["--env-id", "InvertedDoublePendulum", "--num-steps", "32", "--num-minibatches", "1",
-                                 "--update-epochs", "1", "--total-timesteps", "128", "--eval-every", "0", "--eval-episodes", "1"],
-    "sa2c_continuous_discrete": ["--env-id", "InvertedDoublePendulum", "--num-steps", "8", "--total-timesteps", "128",
-                                 "--eval-every", "0", "--eval-episodes", "1", "--log-every", "1"],
+    "sppo_atari": [
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "32",
+        "--num-minibatches",
+        "2",
+        "--update-epochs",
+        "1",
+        "--total-timesteps",
+        "256",
+        "--env-threads",
+        "1",
+    ],
+    "sa2c_atari": [
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "8",
+        "--total-timesteps",
+        "64",
+        "--env-threads",
+        "1",
+        "--log-every",
+        "1",
+    ],
+    "sppo_continuous_discrete": [
+        "--env-id",
+        "InvertedDoublePendulum",
+        "--num-steps",
+        "32",
+        "--num-minibatches",
+        "1",
+        "--update-epochs",
+        "1",
+        "--total-timesteps",
+        "128",
+        "--eval-every",
+        "0",
+        "--eval-episodes",
+        "1",
+    ],
+    "sa2c_continuous_discrete": [
+        "--env-id",
+        "InvertedDoublePendulum",
+        "--num-steps",
+        "8",
+        "--total-timesteps",
+        "128",
+        "--eval-every",
+        "0",
+        "--eval-episodes",
+        "1",
+        "--log-every",
+        "1",
+    ],
 }
-STEP = {"sppo_atari": 64, "sa2c_atari": 16, "sppo_continuous_discrete": 32, "sa2c_continuous_discrete": 32}  # per update
+STEP = {
+    "sppo_atari": 64,
+    "sa2c_atari": 16,
+    "sppo_continuous_discrete": 32,
+    "sa2c_continuous_discrete": 32,
+}  # per update
 UPDATES = 4  # of each TINY run
-SHARED = ["CHECKPOINT_HEADER", "EXIT_NON_FINITE", "WriteError", "check_flags", "args_from_checkpoint", "lock_run_dir",
-          "start_fresh", "save_checkpoint", "load_checkpoint", "StopRequest", "quiet_writer_thread", "first_non_finite"]
+SHARED = [
+    "CHECKPOINT_HEADER",
+    "EXIT_NON_FINITE",
+    "WriteError",
+    "check_flags",
+    "args_from_checkpoint",
+    "lock_run_dir",
+    "start_fresh",
+    "save_checkpoint",
+    "load_checkpoint",
+    "StopRequest",
+    "quiet_writer_thread",
+    "first_non_finite",
+]
 
 
 def cli(script, *argv, timeout=300, env=None):
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", **(env or {}))
-    return subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *argv], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, f"{script}.py"), *argv],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
 
 
 def driver(script, code, *argv, timeout=300):
     """Run `script`'s main() in a child process after `code` (which sees the module as `m`) has patched it."""
-    program = f"import sys; sys.path.insert(0, {ROOT!r}); import {script} as m\n{textwrap.dedent(code)}\n" \
-              f"m.main(*m.parse_args(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", program, *argv], capture_output=True, text=True, timeout=timeout,
-                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+    program = (
+        f"import sys; sys.path.insert(0, {ROOT!r}); import {script} as m\n{textwrap.dedent(code)}\n"
+        f"m.main(*m.parse_args(sys.argv[1:]))"
+    )
+    return subprocess.run(
+        [sys.executable, "-c", program, *argv],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
 
 
 def one_line(p, code, *words):
@@ -93,9 +181,15 @@ def test_the_run_directory_code_is_the_same_text_in_all_six_scripts():
         source = open(os.path.join(ROOT, f"{name}.py")).read()
         nodes = {}
         for node in ast.parse(source).body:
-            names = [t.id for t in node.targets] if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name) \
-                else [t.id for t in node.targets[0].elts] if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple) \
-                else [node.name] if isinstance(node, (ast.FunctionDef, ast.ClassDef)) else []
+            names = (
+                [t.id for t in node.targets]
+                if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name)
+                else [t.id for t in node.targets[0].elts]
+                if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple)
+                else [node.name]
+                if isinstance(node, (ast.FunctionDef, ast.ClassDef))
+                else []
+            )
             for n in names:
                 nodes[n] = ast.get_source_segment(source, node)
         texts[name] = [nodes[n] for n in SHARED]
@@ -122,7 +216,7 @@ def test_a_second_writer_is_refused_naming_the_holder(script, tmp_path):
     finally:
         os.close(fd)
     one_line(p, 2, "--run-dir", "in use by pid 4242 on somewhere", "one writer per run directory")
-    assert os.listdir(tmp_path / "x") == [".lock"]                   # refused before any work
+    assert os.listdir(tmp_path / "x") == [".lock"]  # refused before any work
 
 
 def test_two_resumes_of_one_run_at_once_one_is_refused(tmp_path):
@@ -130,34 +224,57 @@ def test_two_resumes_of_one_run_at_once_one_is_refused(tmp_path):
     cli(script, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--stop-after-updates", "1")
     run = str(tmp_path / "r")
     # every checkpoint of the first takes 6 s: it holds the run for longer than the second needs to start
-    slow = 'import time; real = m.save_checkpoint\ndef slow(*a):\n    time.sleep(6.0); real(*a)\nm.save_checkpoint = slow\n'
-    first = subprocess.Popen([sys.executable, "-c", f"import sys; sys.path.insert(0, {ROOT!r}); import {script} as m\n{slow}"
-                              "m.main(*m.parse_args(sys.argv[1:]))", "--resume", run,
-                              "--stop-after-updates", "100", "--checkpoint-every", "1"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    slow = "import time; real = m.save_checkpoint\ndef slow(*a):\n    time.sleep(6.0); real(*a)\nm.save_checkpoint = slow\n"
+    first = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            f"import sys; sys.path.insert(0, {ROOT!r}); import {script} as m\n{slow}"
+            "m.main(*m.parse_args(sys.argv[1:]))",
+            "--resume",
+            run,
+            "--stop-after-updates",
+            "100",
+            "--checkpoint-every",
+            "1",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 60
-    while "pid " not in open(os.path.join(run, ".lock")).read() or open(os.path.join(run, ".lock")).read().split()[1] != str(first.pid):
+    while "pid " not in open(os.path.join(run, ".lock")).read() or open(os.path.join(run, ".lock")).read().split()[
+        1
+    ] != str(first.pid):
         assert time.time() < deadline and first.poll() is None
         time.sleep(0.05)
     second = cli(script, "--resume", run)
     one_line(second, 2, "--resume", f"in use by pid {first.pid}")
     out, err = first.communicate(timeout=120)
     assert first.returncode == 0, err
-    assert steps(run) == [32 * i for i in range(1, UPDATES + 1)]   # the tensorboard view is whole
+    assert steps(run) == [32 * i for i in range(1, UPDATES + 1)]  # the tensorboard view is whole
 
 
 def test_a_stale_lock_after_sigkill_never_blocks(tmp_path):
     run = str(tmp_path / "r")
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import fcntl, os, sys, time
         os.makedirs({run!r}, exist_ok=True)
         fd = os.open(os.path.join({run!r}, ".lock"), os.O_RDWR | os.O_CREAT)
         fcntl.flock(fd, fcntl.LOCK_EX)
         os.pwrite(fd, b"pid %d on here\\n" % os.getpid(), 0)
         print("locked", flush=True)
-        time.sleep(600)""")], stdout=subprocess.PIPE, text=True)
+        time.sleep(600)"""),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert holder.stdout.readline().strip() == "locked"
-    holder.kill()                                                      # kill -9: no chance to clean up
+    holder.kill()  # kill -9: no chance to clean up
     holder.wait()
     assert f"pid {holder.pid}" in open(os.path.join(run, ".lock")).read()
     script = "sppo_continuous_discrete"
@@ -177,7 +294,9 @@ def test_a_run_dir_that_is_a_file_is_one_line_before_any_work(script, tmp_path):
 @pytest.mark.parametrize("script", ["sppo_atari", "sppo_continuous_discrete", "sppo_rlhf_imdb"])
 def test_a_read_only_run_dir_is_one_line_before_any_work(script, tmp_path):
     # a read-only mount (EROFS), injected: root writes through a chmod, so a chmod alone proves nothing here
-    p = driver(script, """
+    p = driver(
+        script,
+        """
         import errno, os
         real = os.open
         def read_only(path, *a, **k):
@@ -185,12 +304,18 @@ def test_a_read_only_run_dir_is_one_line_before_any_work(script, tmp_path):
                 raise OSError(errno.EROFS, os.strerror(errno.EROFS), path)
             return real(path, *a, **k)
         os.open = read_only
-        """, "--run-dir", str(tmp_path), *TINY.get(script, []))
+        """,
+        "--run-dir",
+        str(tmp_path),
+        *TINY.get(script, []),
+    )
     one_line(p, 2, "--run-dir", "Read-only file system")
     if os.geteuid() != 0:  # and the real thing, where permissions bind
         os.chmod(tmp_path, 0o555)
         try:
-            one_line(cli(script, "--run-dir", str(tmp_path), *TINY.get(script, [])), 2, "--run-dir", "Permission denied")
+            one_line(
+                cli(script, "--run-dir", str(tmp_path), *TINY.get(script, [])), 2, "--run-dir", "Permission denied"
+            )
         finally:
             os.chmod(tmp_path, 0o755)
 
@@ -198,7 +323,9 @@ def test_a_read_only_run_dir_is_one_line_before_any_work(script, tmp_path):
 @pytest.mark.parametrize("script", CONTROL)
 def test_a_disk_that_fills_during_a_checkpoint_keeps_the_last_one(script, tmp_path):
     # the second checkpoint's write fails with ENOSPC (at the fsync, where a full or failing disk reports it)
-    p = driver(script, """
+    p = driver(
+        script,
+        """
         import errno, os
         real, calls = os.fsync, []
         def fsync(fd):
@@ -207,20 +334,30 @@ def test_a_disk_that_fills_during_a_checkpoint_keeps_the_last_one(script, tmp_pa
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
             return real(fd)
         m.os.fsync = fsync
-        """, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--checkpoint-every", "1")
+        """,
+        *TINY[script],
+        "--run-dir",
+        str(tmp_path),
+        "--run-name",
+        "r",
+        "--checkpoint-every",
+        "1",
+    )
     one_line(p, 74, "error: cannot write checkpoint", "No space left on device", "previous checkpoint is unchanged")
     run = str(tmp_path / "r")
     assert sorted(os.listdir(run))[:2] == [".lock", "checkpoint.pt"] and not glob.glob(os.path.join(run, "*.tmp*"))
     module = MODULES[script]
-    assert module.load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"] == 1    # intact, loads
-    done = cli(script, "--resume", run)                                # and the run goes on from it
+    assert module.load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"] == 1  # intact, loads
+    done = cli(script, "--resume", run)  # and the run goes on from it
     assert done.returncode == 0, done.stderr
     assert steps(run) == [STEP[script] * i for i in range(1, UPDATES + 1)]
 
 
 @pytest.mark.parametrize("script", ["sppo_atari", "sa2c_continuous_discrete"])
 def test_a_log_write_failing_mid_run_is_one_line(script, tmp_path):
-    p = driver(script, """
+    p = driver(
+        script,
+        """
         import errno
         import tensorboard.summary.writer.record_writer as rw
         real, calls = rw.RecordWriter.write, []
@@ -230,8 +367,17 @@ def test_a_log_write_failing_mid_run_is_one_line(script, tmp_path):
                 raise OSError(errno.EIO, "Input/output error")
             return real(self, data)
         rw.RecordWriter.write = write
-        """, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--checkpoint-every", "1",
-        "--total-timesteps", "1024" if script == "sppo_atari" else "400")
+        """,
+        *TINY[script],
+        "--run-dir",
+        str(tmp_path),
+        "--run-name",
+        "r",
+        "--checkpoint-every",
+        "1",
+        "--total-timesteps",
+        "1024" if script == "sppo_atari" else "400",
+    )
     one_line(p, 74, "cannot write to", "Input/output error")
     assert MODULES[script].load_checkpoint(str(tmp_path / "r" / "checkpoint.pt"))["iteration"] >= 1
 
@@ -278,7 +424,9 @@ def test_a_learning_rate_beyond_one_is_refused(script, capsys):
 def test_weights_that_become_non_finite_stop_the_run_with_a_finite_checkpoint(script, tmp_path):
     # a step that leaves a finite loss and gradient but an infinite weight (what a huge learning rate does)
     optimizer = "m.RMSpropTF" if "sa2c" in script else "m.torch.optim.Adam"
-    p = driver(script, f"""
+    p = driver(
+        script,
+        f"""
         import torch
         cls = {optimizer}
         real, calls = cls.step, []
@@ -291,7 +439,15 @@ def test_weights_that_become_non_finite_stop_the_run_with_a_finite_checkpoint(sc
                     p[(0,) * p.dim()] = float("inf")
             return out
         cls.step = step
-        """, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--checkpoint-every", "1")
+        """,
+        *TINY[script],
+        "--run-dir",
+        str(tmp_path),
+        "--run-name",
+        "r",
+        "--checkpoint-every",
+        "1",
+    )
     line = one_line(p, 3, "non-finite weight", "at update 2")
     run = str(tmp_path / "r")
     ckpt = MODULES[script].load_checkpoint(os.path.join(run, "checkpoint.pt"))
@@ -318,13 +474,13 @@ def test_damaged_bytes_are_refused_in_one_line(script, tmp_path, capsys):
     path = str(tmp_path / "checkpoint.pt")
     write_checkpoint(module, path)
     data = bytearray(open(path, "rb").read())
-    for offset in (len(data) // 2, len(data) - 30, 40):               # payload middle, payload end, the digest
+    for offset in (len(data) // 2, len(data) - 30, 40):  # payload middle, payload end, the digest
         damaged = bytearray(data)
         damaged[offset] ^= 0xFF
         open(path, "wb").write(damaged)
         line = parse_fails(module, ["--resume", path], capsys)
         assert f"{script}.py: error: --resume: cannot read checkpoint" in line and "damaged" in line, line
-    open(path, "wb").write(data[: len(data) // 3])                     # a truncated copy
+    open(path, "wb").write(data[: len(data) // 3])  # a truncated copy
     assert "damaged" in parse_fails(module, ["--resume", path], capsys)
 
 
@@ -342,7 +498,7 @@ def test_a_checkpoint_that_predates_a_defaulted_field_loads_with_a_note(script, 
     module = MODULES[script]
     path = str(tmp_path / "checkpoint.pt")
     default = module.Args().ent_coef
-    write_checkpoint(module, path, ent_coef=None, run_name=None)    # run_name: bookkeeping, no note
+    write_checkpoint(module, path, ent_coef=None, run_name=None)  # run_name: bookkeeping, no note
     args, checkpoint = module.parse_args(["--resume", path])
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"note: {path!r} predates --ent-coef; resuming with the default {default!r}"], err
@@ -353,8 +509,10 @@ def test_a_checkpoint_from_before_checksums_loads_with_a_note(tmp_path, capsys):
     path = str(tmp_path / "checkpoint.pt")
     args = dataclasses.asdict(sppo_continuous_discrete.Args())
     args["env_id"] = sppo_continuous_discrete.resolve_env_id(args["env_id"])
-    torch.save({"script": "sppo_continuous_discrete", "version": sppo_continuous_discrete.CHECKPOINT_VERSION,
-                "args": args}, path)
+    torch.save(
+        {"script": "sppo_continuous_discrete", "version": sppo_continuous_discrete.CHECKPOINT_VERSION, "args": args},
+        path,
+    )
     sppo_continuous_discrete.parse_args(["--resume", path])
     assert "predates checkpoint checksums" in capsys.readouterr().err
 
@@ -374,15 +532,32 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
             real(state, path)
         m.save_checkpoint = slow
         m.main(*m.parse_args(sys.argv[1:]))""")
-    proc = subprocess.Popen([sys.executable, "-c", program, *TINY[script], "--total-timesteps", "100000",
-                             "--checkpoint-every", "0", "--run-dir", str(tmp_path), "--run-name", "r"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            program,
+            *TINY[script],
+            "--total-timesteps",
+            "100000",
+            "--checkpoint-every",
+            "0",
+            "--run-dir",
+            str(tmp_path),
+            "--run-name",
+            "r",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     for line in proc.stdout:
         if line.startswith("update 2/"):
-            proc.send_signal(signal.SIGTERM)                             # a preemption
+            proc.send_signal(signal.SIGTERM)  # a preemption
         if line.startswith("writing"):
             time.sleep(0.3)
-            proc.send_signal(signal.SIGTERM)                             # and again, inside the write
+            proc.send_signal(signal.SIGTERM)  # and again, inside the write
             proc.send_signal(signal.SIGINT)
             break
     _, err = proc.communicate(timeout=120)
@@ -397,8 +572,16 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
 
 # ---- 6. sweeps count each job once; names that would escape the run directory ---------------------------------
 @pytest.mark.parametrize("script", MODULES)
-@pytest.mark.parametrize("flag,value", [("--exp-name", "../../x"), ("--exp-name", "a/b"), ("--run-name", ".."),
-                                        ("--run-name", "up/../../x"), ("--exp-name", "")])
+@pytest.mark.parametrize(
+    "flag,value",
+    [
+        ("--exp-name", "../../x"),
+        ("--exp-name", "a/b"),
+        ("--run-name", ".."),
+        ("--run-name", "up/../../x"),
+        ("--exp-name", ""),
+    ],
+)
 def test_names_that_would_escape_the_run_directory_are_refused(script, flag, value, capsys):
     line = parse_fails(MODULES[script], [flag, value], capsys)
     assert line.startswith(f"{script}.py: error: {flag}: ") and "plain name" in line, line
@@ -413,35 +596,67 @@ def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(script, tmp_pa
 
 def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path):
     sweep = str(tmp_path / "sweep")
-    argv = ["bash", os.path.join(ROOT, "benchmark", "run.sh"), "--script", "sppo_continuous_discrete", "--envs",
-            "InvertedDoublePendulum", "--methods", "DPPO=1:0", "--sweep-dir", sweep, "--",
-            "--num-steps", "64", "--num-minibatches", "1", "--update-epochs", "1", "--total-timesteps", "12800",
-            "--checkpoint-every", "0", "--eval-every", "0", "--eval-episodes", "1"]
+    argv = [
+        "bash",
+        os.path.join(ROOT, "benchmark", "run.sh"),
+        "--script",
+        "sppo_continuous_discrete",
+        "--envs",
+        "InvertedDoublePendulum",
+        "--methods",
+        "DPPO=1:0",
+        "--sweep-dir",
+        sweep,
+        "--",
+        "--num-steps",
+        "64",
+        "--num-minibatches",
+        "1",
+        "--update-epochs",
+        "1",
+        "--total-timesteps",
+        "12800",
+        "--checkpoint-every",
+        "0",
+        "--eval-every",
+        "0",
+        "--eval-episodes",
+        "1",
+    ]
     env = dict(os.environ, PYTHON=sys.executable)
-    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
     log = os.path.join(sweep, "logs", "DPPO__InvertedDoublePendulum__n0__s1.log")
     deadline = time.time() + 120
     while not (os.path.exists(log) and "update 3/" in open(log).read()):
         assert time.time() < deadline and proc.poll() is None, "the job did not start"
         time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGKILL)                                # no checkpoint yet: --checkpoint-every 0
+    os.killpg(proc.pid, signal.SIGKILL)  # no checkpoint yet: --checkpoint-every 0
     proc.wait()
     run = os.path.join(sweep, "jobs", "DPPO__InvertedDoublePendulum__n0__s1")
     assert not os.path.exists(os.path.join(run, "checkpoint.pt")) and glob.glob(os.path.join(run, "events.*"))
     p = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert "1 done (0 resumed)" in p.stdout, p.stdout + p.stderr
-    assert glob.glob(os.path.join(sweep, "jobs", "*")) == [run]        # the rerun reused the job's directory
-    assert steps(run) == [64 * i for i in range(1, 201)]               # each update once
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
-                       capture_output=True, text=True, timeout=300)
+    assert glob.glob(os.path.join(sweep, "jobs", "*")) == [run]  # the rerun reused the job's directory
+    assert steps(run) == [64 * i for i in range(1, 201)]  # each update once
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
     assert "(1) |" in open(os.path.join(sweep, "report", "report.md")).read()
     # a copy of the run (another folder, same job) is counted once too: the newer one, the other named
     os.makedirs(os.path.join(sweep, "copies"))
     subprocess.run(["cp", "-r", run, os.path.join(sweep, "copies", "again")], check=True)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     report = open(os.path.join(sweep, "report", "report.md")).read()
     assert "(1) |" in report and "(2) |" not in report and "Runs left out as duplicates" in report
     assert "warning:" in r.stderr and "another run of InvertedDoublePendulum-v4 DPPO noise 0 seed 1" in r.stderr
@@ -456,9 +671,12 @@ def test_run_sh_help_lists_every_flag_one_line_each():
     assert lines[0].startswith("usage: benchmark/run.sh")
     described = [line.split()[0].rstrip(",") for line in lines[1:]]
     source = open(run_sh).read()
-    parsed = set(__import__("re").findall(r"^\s+(--[a-z-]+)\)", source, flags=__import__("re").M)) | {"--summary", "--run-job"}
+    parsed = set(__import__("re").findall(r"^\s+(--[a-z-]+)\)", source, flags=__import__("re").M)) | {
+        "--summary",
+        "--run-job",
+    }
     assert parsed - {"--"} <= set(described), parsed - set(described)
-    assert all(len(line.split(None, 1)) == 2 for line in lines[1:])    # a flag and its description, nothing else
+    assert all(len(line.split(None, 1)) == 2 for line in lines[1:])  # a flag and its description, nothing else
     assert "needs a value" in subprocess.run(["bash", run_sh, "--preset"], capture_output=True, text=True).stderr
 
 
@@ -468,7 +686,13 @@ def test_a_run_writes_nothing_outside_its_run_directory(script, tmp_path):
     scratch = tmp_path / "cwd"
     scratch.mkdir()
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--run-dir", str(tmp_path / "runs")],
-                       cwd=scratch, capture_output=True, text=True, timeout=300, env=env)
+    p = subprocess.run(
+        [sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--run-dir", str(tmp_path / "runs")],
+        cwd=scratch,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert p.returncode == 0, p.stderr
     assert os.listdir(scratch) == []

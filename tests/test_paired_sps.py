@@ -1,5 +1,6 @@
 """benchmark/paired_sps.py's cheap parts: the ratio/median table on synthetic numbers, the interleaved plan of
 --dry-run, the SPS-from-logs arithmetic, bad input as one line, and a tiny --profile run (no side venv is built)."""
+
 import os
 import sys
 import time
@@ -23,8 +24,12 @@ def test_ratio_is_the_median_of_per_round_ratios_not_the_ratio_of_medians():
 
 def test_table_on_synthetic_numbers():
     rows = [("ours A", True), ("ours B", True), ("peer X", False), ("peer Y", False)]
-    results = {"ours A": [100.0, 110.0, 90.0], "ours B": [200.0, 220.0, 180.0],
-               "peer X": [100.0, 100.0, 100.0], "peer Y": [50.0, None, 45.0]}
+    results = {
+        "ours A": [100.0, 110.0, 90.0],
+        "ours B": [200.0, 220.0, 180.0],
+        "peer X": [100.0, 100.0, 100.0],
+        "peer Y": [50.0, None, 45.0],
+    }
     lines = paired_sps.table("atari-ppo", rows, results).splitlines()
     assert lines[0] == "| implementation | SPS, median (min–max) | ours / peer X | ours / peer Y |"
     assert lines[2] == "| ours A | 100 (90–110) | 1.00 (0.90–1.10) | 2.00 (2.00–2.00) |"
@@ -48,14 +53,17 @@ def test_sps_between_first_and_last_logged_update():
 def test_dry_run_interleaves_rounds_a_b_c_a_b_c(tmp_path, capsys, monkeypatch):
     # a script's --help decides its flags; a stand-in help text keeps this test free of subprocesses
     monkeypatch.setitem(paired_sps._HELP, "sppo_atari", "--env-backend {ale-vector,gymnasium}  --env-threads INT")
-    assert paired_sps.main(["--dry-run", "--only", "atari-ppo,hopper-ppo", "--rounds", "3", "--cache-dir", str(tmp_path)]) == 0
+    assert (
+        paired_sps.main(["--dry-run", "--only", "atari-ppo,hopper-ppo", "--rounds", "3", "--cache-dir", str(tmp_path)])
+        == 0
+    )
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[round")]
     order = [tuple(part.strip() for part in line.split("|")[:2]) for line in lines]
     per_round = len(order) // 3
     assert per_round >= 2 * 4  # our two variants (x backends) + CleanRL + SB3, for two settings
     first = [impl for _, impl in order[:per_round]]
     for r in range(3):
-        chunk = order[r * per_round:(r + 1) * per_round]
+        chunk = order[r * per_round : (r + 1) * per_round]
         assert all(tag.startswith(f"[round {r + 1}]") for tag, _ in chunk)
         assert [impl for _, impl in chunk] == first  # A B C ... A B C ...: the same order every round
     settings = [line.split("|")[0].split("]")[1].strip() for line in lines[:per_round]]
@@ -77,14 +85,17 @@ def test_no_env_backend_flag_where_the_script_has_none(tmp_path, capsys, monkeyp
     assert not os.listdir(tmp_path)  # a dry run builds nothing
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--rounds", "2"], "--rounds must be >= 3"),
-    (["--only", "atari-ppo,breakout"], "--only: unknown setting 'breakout'"),
-    (["--steps", "atari-ppo=1000"], "--steps: atari-ppo needs at least 3072"),
-    (["--steps", "many"], "--steps: 'many' is not an integer"),
-    (["--profile", "ppo_atari"], "--profile 'ppo_atari': choose from"),
-    (["--bogus"], "unrecognized arguments: --bogus"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--rounds", "2"], "--rounds must be >= 3"),
+        (["--only", "atari-ppo,breakout"], "--only: unknown setting 'breakout'"),
+        (["--steps", "atari-ppo=1000"], "--steps: atari-ppo needs at least 3072"),
+        (["--steps", "many"], "--steps: 'many' is not an integer"),
+        (["--profile", "ppo_atari"], "--profile 'ppo_atari': choose from"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
 def test_bad_input_is_one_line(argv, message, capsys):
     assert paired_sps.main([*argv, "--dry-run"]) == 2
     err = capsys.readouterr().err.strip()
@@ -98,11 +109,23 @@ def test_profile_categories_sum_to_the_wall_time():
     import gymnasium as gym
     import torch
     from torch.utils.tensorboard import SummaryWriter
-    patched = [(torch.Tensor, "backward"), (torch.optim.Adam, "step"), (torch.optim.Optimizer, "zero_grad"),
-               (SummaryWriter, "add_scalar"), (gym.vector.SyncVectorEnv, "step")]
-    before = [owner.__dict__[name] for owner, name in patched] + [copy.deepcopy, torch.save, torch.nn.utils.clip_grad_norm_]
+
+    patched = [
+        (torch.Tensor, "backward"),
+        (torch.optim.Adam, "step"),
+        (torch.optim.Optimizer, "zero_grad"),
+        (SummaryWriter, "add_scalar"),
+        (gym.vector.SyncVectorEnv, "step"),
+    ]
+    before = [owner.__dict__[name] for owner, name in patched] + [
+        copy.deepcopy,
+        torch.save,
+        torch.nn.utils.clip_grad_norm_,
+    ]
     start = time.perf_counter()
-    res = paired_sps.profile("sppo_atari", ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "64"], threads=1)
+    res = paired_sps.profile(
+        "sppo_atari", ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "64"], threads=1
+    )
     outside = time.perf_counter() - start
     cats = res["categories"]
     assert res["updates"] == 2 and res["steps"] == 64
@@ -112,13 +135,23 @@ def test_profile_categories_sum_to_the_wall_time():
     assert sum(cats.values()) == pytest.approx(res["window"])
     assert res["setup"] + res["window"] == pytest.approx(res["wall"], abs=1e-6)
     assert res["wall"] <= outside
-    for c in ("env step", "rollout forward (no grad)", "training forward (network + loss)", "training backward",
-              "optimizer (zero_grad, grad clip, step)", "logging (SummaryWriter)", "checkpoint (state copies, torch.save)"):
+    for c in (
+        "env step",
+        "rollout forward (no grad)",
+        "training forward (network + loss)",
+        "training backward",
+        "optimizer (zero_grad, grad clip, step)",
+        "logging (SummaryWriter)",
+        "checkpoint (state copies, torch.save)",
+    ):
         assert cats[c] > 0, c  # each part of an update was seen, rollout and training forwards told apart
     assert cats.get("evaluation", 0.0) == 0.0  # the Atari scripts evaluate only under --eval-only, never in training
     text = paired_sps.profile_table(res)
     assert "| total |" in text and "2 updates, 64 steps" in text
     # every timer is gone afterwards
-    after = [owner.__dict__[name] for owner, name in patched] + [copy.deepcopy, torch.save, torch.nn.utils.clip_grad_norm_]
+    after = [owner.__dict__[name] for owner, name in patched] + [
+        copy.deepcopy,
+        torch.save,
+        torch.nn.utils.clip_grad_norm_,
+    ]
     assert all(a is b for a, b in zip(before, after))
-

@@ -1,5 +1,6 @@
 """benchmark/report.py on synthetic tensorboard logs: known means, standard errors, wins and improvements come
 out exactly; an empty or corrupt run is reported, not fatal."""
+
 import csv
 import os
 import subprocess
@@ -41,10 +42,10 @@ def sweep(tmp_path):
     for seed, value in ((1, 100.0), (2, 300.0)):
         fake_run(root, "Pong", "PPO", seed, finals=[value] * 10)
         fake_run(root, "Pong", "SPPO", seed, finals=[value - 50.0] * 10)
-    fake_run(root, "Alien", "PPO", 1, finals=[5.0] * 10, noise=0.1)              # another noise level
-    fake_run(root, "Alien", "SPPO", 1, finals=[500.0] * 10, noise=0.1)           # +9900 %: an outlier
+    fake_run(root, "Alien", "PPO", 1, finals=[5.0] * 10, noise=0.1)  # another noise level
+    fake_run(root, "Alien", "SPPO", 1, finals=[500.0] * 10, noise=0.1)  # +9900 %: an outlier
     fake_run(root, "Pong", "PPO", 1, finals=[10.0] * 10, noise=0.1)
-    fake_run(root, "Pong", "SPPO", 1, finals=[11.0] * 10, noise=0.1)             # +10 %
+    fake_run(root, "Pong", "SPPO", 1, finals=[11.0] * 10, noise=0.1)  # +10 %
     # continuous-like: final = last evaluation, not the training episodes
     fake_run(root, "Hopper-v4", "DPPO", 1, finals=[5.0] * 10, evals=[100.0, 2000.0], noise_flag="reward_noise_std")
     fake_run(root, "Hopper-v4", "DSPPO", 1, finals=[5.0] * 10, evals=[100.0, 2500.0], noise_flag="reward_noise_std")
@@ -55,7 +56,7 @@ def sweep(tmp_path):
     os.makedirs(corrupt)
     with open(os.path.join(corrupt, "events.out.tfevents.123.host"), "wb") as f:
         f.write(b"\x00garbage" * 10)
-    fake_run(root, "Alien", "SPPO", 9)                                            # no episode finished
+    fake_run(root, "Alien", "SPPO", 9)  # no episode finished
     return root
 
 
@@ -65,23 +66,23 @@ def test_report_numbers_wins_improvements_and_broken_runs(sweep):
         rows = {(r["env"], r["noise"], r["method"]): r for r in csv.DictReader(f)}
     alien = rows[("Alien", "0.0", "PPO")]
     assert int(alien["n"]) == 3 and float(alien["mean"]) == pytest.approx(20.0)
-    assert float(alien["se"]) == pytest.approx(10.0 / np.sqrt(3))                # std(10, 20, 30) = 10
+    assert float(alien["se"]) == pytest.approx(10.0 / np.sqrt(3))  # std(10, 20, 30) = 10
     assert float(rows[("Alien", "0.0", "SPPO")]["mean"]) == pytest.approx(50.0)
-    assert float(rows[("Pong", "0.0", "PPO")]["se"]) == pytest.approx(100.0)       # std(100, 300) / sqrt(2)
+    assert float(rows[("Pong", "0.0", "PPO")]["se"]) == pytest.approx(100.0)  # std(100, 300) / sqrt(2)
     hopper = rows[("Hopper-v4", "0.0", "DSPPO")]
     assert float(hopper["mean"]) == 2500.0 and hopper["score"] == "last evaluation"
     assert alien["score"] == "mean of the last 10 training episodes"
 
     md = open(os.path.join(sweep, "report", "report.md")).read()
     noise0 = md.split("## Noise 0.1")[0]
-    assert "SPPO beats PPO on **1 / 2** environments" in noise0                   # Alien yes, Pong no
+    assert "SPPO beats PPO on **1 / 2** environments" in noise0  # Alien yes, Pong no
     assert "DSPPO beats DPPO on **1 / 1** environments" in noise0
     # Alien +150 %, Pong (250 - 200) / 200 = -25 %: mean +62.5 %
     assert "| SPPO | +62.50 % | 2 of 2 |" in noise0
-    assert "% improvement over DPPO" in noise0 and "| DSPPO | +25.00 % | 1 of 1 |" in noise0   # 2500 vs 2000
+    assert "% improvement over DPPO" in noise0 and "| DSPPO | +25.00 % | 1 of 1 |" in noise0  # 2500 vs 2000
     noise1 = md.split("## Noise 0.1")[1]
     assert "SPPO beats PPO on **2 / 2** environments" in noise1
-    assert "| SPPO | +4955.00 % | 2 of 2 |" in noise1                             # (9900 + 10) / 2
+    assert "| SPPO | +4955.00 % | 2 of 2 |" in noise1  # (9900 + 10) / 2
     assert "20.0 ± 5.8 (3)" in noise0
     # the broken runs are named with their reasons, and did not stop the report
     assert "empty_job`: no event file" in md
@@ -93,15 +94,16 @@ def test_outlier_exclusion_and_plots(sweep, tmp_path):
     out = str(tmp_path / "out")
     assert report.main([sweep, "--exclude-above", "1000", "--out", out]) == 0
     md = open(os.path.join(out, "report.md")).read()
-    assert "| SPPO | +10.00 % | 1 of 2 |" in md.split("## Noise 0.1")[1]         # the +9900 % left out
+    assert "| SPPO | +10.00 % | 1 of 2 |" in md.split("## Noise 0.1")[1]  # the +9900 % left out
     pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
     assert "curves_Alien_0.png" in pngs and "sign_change_Alien_0.png" in pngs and "curves_Hopper-v4_0.png" in pngs
     assert all(os.path.getsize(os.path.join(out, f)) > 5000 for f in pngs)
 
 
 def test_report_command_line_on_a_missing_folder():
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "report.py"), "/nonexistent"],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmark", "report.py"), "/nonexistent"], capture_output=True, text=True
+    )
     assert p.returncode == 2 and "is not a directory" in p.stderr
 
 
@@ -112,7 +114,9 @@ def attribution_sweep(root):
         low, high = report.stats.ATARI_RANDOM[game], report.stats.ATARI_HUMAN[game]
         for method, level in levels.items():
             for seed in (1, 2, 3):
-                fake_run(root, f"{game}NoFrameskip-v4", method, seed, finals=[low + level * (high - low)] * 10, noise=0.1)
+                fake_run(
+                    root, f"{game}NoFrameskip-v4", method, seed, finals=[low + level * (high - low)] * 10, noise=0.1
+                )
     for method, value in (("DPPO", 1000.0), ("DPPO_scaled", 1500.0), ("DSPPO", 1200.0)):
         for seed in (1, 2):
             fake_run(root, "Hopper-v4", method, seed, evals=[value], noise_flag="reward_noise_std", noise=0.1)
@@ -129,13 +133,18 @@ def test_attribution_splits_the_gap_into_three_steps_that_add_up(tmp_path):
     assert "| actor-loss scale | PPO_scaled − PPO | 0.100 [0.100, 0.100] |" in atari
     assert "| the rest (value/entropy balance, grad-norm clip) | SPPO − PPO_scaled | 0.300 [0.300, 0.300] |" in atari
     assert "| total | SPPO − PPO_authors | 0.600 [0.600, 0.600] |" in atari
-    assert "| SPPO | 0.700 [0.700, 0.700] | 0.700 [0.700, 0.700] | 0.300 [0.300, 0.300] | 1.000 [1.000, 1.000] |" in atari
+    assert (
+        "| SPPO | 0.700 [0.700, 0.700] | 0.700 [0.700, 0.700] | 0.300 [0.300, 0.300] | 1.000 [1.000, 1.000] |" in atari
+    )
     assert "| PPO_authors | 0.100 [0.100, 0.100] |" in atari and "| 0.000 [0.000, 0.000] |" in atari  # P(> PPO) = 0
     # continuous: scores / |mean DPPO|; the normalisation step is zero by construction
     assert "divided by |mean of DPPO| per env" in continuous
     assert "| advantage normalisation | zero by construction" in continuous
     assert "| actor-loss scale | DPPO_scaled − DPPO | 0.500 [0.500, 0.500] |" in continuous
-    assert "| the rest (value/entropy balance, grad-norm clip) | DSPPO − DPPO_scaled | -0.300 [-0.300, -0.300] |" in continuous
+    assert (
+        "| the rest (value/entropy balance, grad-norm clip) | DSPPO − DPPO_scaled | -0.300 [-0.300, -0.300] |"
+        in continuous
+    )
     with open(os.path.join(root, "report", "robust.csv")) as f:
         rows = [r for r in csv.DictReader(f) if r["method"] == "SPPO" and r["statistic"] == "IQM"]
     assert len(rows) == 1 and float(rows[0]["point"]) == pytest.approx(0.7)

@@ -1,12 +1,12 @@
 """The token-level mathematics of sppo_rlhf_imdb.py: reverse loss vs the paper's closed form, the Z = -1
 identity with the clipped surrogate, padding contributing nothing, masked advantage normalisation (also
 split over processes), KL-shaped rewards and GAE over tokens by hand, the response mask, the data splits."""
+
 import numpy as np
 import pytest
 import torch
 
 import sppo_rlhf_imdb as m
-
 
 
 @pytest.fixture(autouse=True)
@@ -66,8 +66,10 @@ def test_reverse_loss_gradient_matches_closed_form():
 
 def test_reverse_gradient_equals_clipped_surrogate_gradient_when_z_is_minus_one():
     logits, tokens, old, adv, mask = batch(seed=1)
-    g_rev = (grads(logits, tokens, old, adv, mask, alpha=1.0, beta=1.0, z=-1.0, clip_coef=0.2)[0]
-             - grads(logits, tokens, old, adv, mask, alpha=1.0, beta=0.0, z=-1.0, clip_coef=0.2)[0])
+    g_rev = (
+        grads(logits, tokens, old, adv, mask, alpha=1.0, beta=1.0, z=-1.0, clip_coef=0.2)[0]
+        - grads(logits, tokens, old, adv, mask, alpha=1.0, beta=0.0, z=-1.0, clip_coef=0.2)[0]
+    )
     g_clip = grads(logits, tokens, old, adv, mask, alpha=1.0, beta=0.0, z=-1.0, clip_coef=0.2)[0]
     assert torch.allclose(g_rev, g_clip, atol=1e-12)  # token by token, clipped tokens 0 in both
     # so SPPO(alpha, beta) with Z = -1 steps like PPO with its actor term scaled by alpha + beta
@@ -107,8 +109,14 @@ def test_padding_contributes_nothing_to_any_term():
     base = everything(logits, old, adv, values, old_values, returns)
     # garbage (large, not NaN) in every padded position of every input
     junk = lambda x, scale: torch.where(pad.unsqueeze(-1) if x.dim() == 3 else pad, x * 0 + scale, x)
-    other = everything(junk(logits, 50.0), junk(old, -30.0), junk(adv, 1e3), junk(values, 1e3), junk(old_values, -1e3),
-                       junk(returns, 7e2))
+    other = everything(
+        junk(logits, 50.0),
+        junk(old, -30.0),
+        junk(adv, 1e3),
+        junk(values, 1e3),
+        junk(old_values, -1e3),
+        junk(returns, 7e2),
+    )
     for a, b in zip(base[:2], other[:2]):
         assert torch.allclose(a, b, atol=1e-10)
     for k in base[2]:

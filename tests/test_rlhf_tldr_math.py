@@ -2,6 +2,7 @@
 label-noise flipping, the preference pairs, ROUGE-L on known strings, win-rate aggregation with ties and
 randomised A/B order, the judge client against a local HTTP server, the prompt and summary encodings, and
 the token-level losses (the same code as the IMDB script's, whose tests cover it; re-checked here)."""
+
 import http.server
 import inspect
 import json
@@ -61,16 +62,19 @@ def test_preference_pairs_take_another_summary_of_the_same_topic():
 
 
 # ---- ROUGE-L and win rates ----
-@pytest.mark.parametrize("candidate,reference,expected", [
-    ("the cat sat on the mat", "the cat sat on the mat", 1.0),
-    ("the cat on the mat", "the cat sat on the mat", 10 / 11),  # LCS 5: P 1, R 5/6
-    ("police killed the gunman", "police kill the gunman", 0.75),  # Lin (2004)'s example: LCS 3 of 4 and 4
-    ("the gunman kill police", "police killed the gunman", 0.5),  # LCS "the gunman"
-    ("Dollar GAINS, on Greenspan's speech!", "dollar gains on greenspan s speech", 1.0),  # case and punctuation
-    ("totally different words", "nothing in common", 0.0),
-    ("", "a reference", 0.0),
-    ("a b c d", "d c b a", 0.25),  # LCS 1 of 4 and 4: 2 x 1 / 8
-])
+@pytest.mark.parametrize(
+    "candidate,reference,expected",
+    [
+        ("the cat sat on the mat", "the cat sat on the mat", 1.0),
+        ("the cat on the mat", "the cat sat on the mat", 10 / 11),  # LCS 5: P 1, R 5/6
+        ("police killed the gunman", "police kill the gunman", 0.75),  # Lin (2004)'s example: LCS 3 of 4 and 4
+        ("the gunman kill police", "police killed the gunman", 0.5),  # LCS "the gunman"
+        ("Dollar GAINS, on Greenspan's speech!", "dollar gains on greenspan s speech", 1.0),  # case and punctuation
+        ("totally different words", "nothing in common", 0.0),
+        ("", "a reference", 0.0),
+        ("a b c d", "d c b a", 0.25),  # LCS 1 of 4 and 4: 2 x 1 / 8
+    ],
+)
 def test_rouge_l_on_known_strings(candidate, reference, expected):
     assert m.rouge_l(candidate, reference) == pytest.approx(expected)
 
@@ -83,8 +87,12 @@ def test_rouge_l_matches_a_brute_force_lcs():
         a = " ".join(rng.choice(list("abcd"), rng.integers(1, 7)))
         b = " ".join(rng.choice(list("abcd"), rng.integers(1, 7)))
         wa, wb = a.split(), b.split()
-        lcs = max(k for k in range(len(wa) + 1) for sub in itertools.combinations(wa, k)
-                  if any(list(sub) == list(t) for t in itertools.combinations(wb, k)))
+        lcs = max(
+            k
+            for k in range(len(wa) + 1)
+            for sub in itertools.combinations(wa, k)
+            if any(list(sub) == list(t) for t in itertools.combinations(wb, k))
+        )
         assert m.rouge_l(a, b) == pytest.approx(2 * lcs / (len(wa) + len(wb)))
 
 
@@ -92,7 +100,13 @@ def test_win_rate_counts_ties_as_half_and_undoes_the_random_order():
     assert m.win_rate([1.0, 0.0, 0.5, 0.5]) == 0.5
     assert m.win_rate([1.0, 1.0, 0.5]) == pytest.approx(2.5 / 3)
     assert np.isnan(m.win_rate([]))
-    assert [m.outcome(c, a) for c, a in [("A", True), ("A", False), ("B", True), ("B", False), ("tie", True)]] == [1, 0, 0, 1, 0.5]
+    assert [m.outcome(c, a) for c, a in [("A", True), ("A", False), ("B", True), ("B", False), ("tie", True)]] == [
+        1,
+        0,
+        0,
+        1,
+        0.5,
+    ]
     rng = np.random.default_rng(3)
     policy_is_a = rng.random(200) < 0.5
     # a judge that always prefers the policy's summary, whichever slot it is in: the win rate is 1, not ~0.5
@@ -102,26 +116,35 @@ def test_win_rate_counts_ties_as_half_and_undoes_the_random_order():
 
 
 # ---- the judge client ----
-@pytest.mark.parametrize("reply,expected", [
-    ("Comparison: A is more precise.\nPreferred: A", "A"),
-    ("Comparison: B covers the point.\nPreferred: \"B\"", "B"),
-    ("Comparison: ... Preferred: A is shorter, but\nPreferred: B", "B"),  # the last one counts
-    ("comparison: equal.\npreferred: tie", "tie"),
-    ("**Preferred:** <A>", "A"),
-])
+@pytest.mark.parametrize(
+    "reply,expected",
+    [
+        ("Comparison: A is more precise.\nPreferred: A", "A"),
+        ('Comparison: B covers the point.\nPreferred: "B"', "B"),
+        ("Comparison: ... Preferred: A is shorter, but\nPreferred: B", "B"),  # the last one counts
+        ("comparison: equal.\npreferred: tie", "tie"),
+        ("**Preferred:** <A>", "A"),
+    ],
+)
 def test_parse_judgement(reply, expected):
     assert m.parse_judgement(reply) == expected
 
 
 class FakeJudge(http.server.BaseHTTPRequestHandler):
     """Answers like an OpenAI chat-completions endpoint: the content and status set by the test, the request kept."""
+
     reply, status, requests = None, 200, []
 
     def do_POST(self):
         body = self.rfile.read(int(self.headers["Content-Length"]))
-        type(self).requests.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": json.loads(body)})
-        out = self.reply if isinstance(self.reply, bytes) else json.dumps(
-            {"choices": [{"message": {"role": "assistant", "content": self.reply}}]}).encode()
+        type(self).requests.append(
+            {"path": self.path, "auth": self.headers.get("Authorization"), "body": json.loads(body)}
+        )
+        out = (
+            self.reply
+            if isinstance(self.reply, bytes)
+            else json.dumps({"choices": [{"message": {"role": "assistant", "content": self.reply}}]}).encode()
+        )
         self.send_response(self.status)
         self.send_header("Content-Type", "application/json")
         self.send_header("Content-Length", str(len(out)))
@@ -143,7 +166,9 @@ def judge_server():
 
 def test_judge_client_request_and_reply(judge_server):
     FakeJudge.reply = "Comparison: Summary B names the company.\nPreferred: B"
-    assert m.judge_pair(judge_server, "judge-1", "sk-test", "Some article.", "first summary", "second summary", 5) == "B"
+    assert (
+        m.judge_pair(judge_server, "judge-1", "sk-test", "Some article.", "first summary", "second summary", 5) == "B"
+    )
     (req,) = FakeJudge.requests
     assert req["path"] == "/v1/chat/completions" and req["auth"] == "Bearer sk-test"
     body = req["body"]
@@ -157,13 +182,16 @@ def test_judge_client_request_and_reply(judge_server):
     assert FakeJudge.requests[-1]["auth"] is None and FakeJudge.requests[-1]["path"] == "/v1/chat/completions"
 
 
-@pytest.mark.parametrize("reply,status,message", [
-    ("I cannot decide.", 200, "no 'Preferred: A' or 'Preferred: B' line"),
-    (b"<html>not json</html>", 200, "has no choices[0].message.content"),
-    (b'{"choices": []}', 200, "has no choices[0].message.content"),
-    (b'{"error": {"message": "bad key"}}', 401, "answered HTTP 401"),
-    (b'{"choices": [{"message": {"content": null}}]}', 200, "has no text content"),
-])
+@pytest.mark.parametrize(
+    "reply,status,message",
+    [
+        ("I cannot decide.", 200, "no 'Preferred: A' or 'Preferred: B' line"),
+        (b"<html>not json</html>", 200, "has no choices[0].message.content"),
+        (b'{"choices": []}', 200, "has no choices[0].message.content"),
+        (b'{"error": {"message": "bad key"}}', 401, "answered HTTP 401"),
+        (b'{"choices": [{"message": {"content": null}}]}', 200, "has no text content"),
+    ],
+)
 def test_a_malformed_judge_reply_is_a_clear_error(judge_server, reply, status, message):
     FakeJudge.reply, FakeJudge.status = reply, status
     with pytest.raises(m.JudgeError, match=message.replace("[", r"\[").replace("]", r"\]")):
@@ -230,7 +258,9 @@ def gpt2_tokenizer(tmp_path_factory):
 
     import rlhf_fixtures
 
-    return m.prepare_tokenizer(GPT2Tokenizer.from_pretrained(rlhf_fixtures.gpt2_tokenizer_dir(str(tmp_path_factory.mktemp("tok")))))
+    return m.prepare_tokenizer(
+        GPT2Tokenizer.from_pretrained(rlhf_fixtures.gpt2_tokenizer_dir(str(tmp_path_factory.mktemp("tok"))))
+    )
 
 
 def test_prompts_keep_the_suffix_and_the_start_of_the_document(gpt2_tokenizer):
@@ -241,13 +271,15 @@ def test_prompts_keep_the_suffix_and_the_start_of_the_document(gpt2_tokenizer):
     text0 = tok.decode(ids[0])
     assert text0.startswith("The first sentence matters most.") and text0.endswith("\nTL;DR:")
     assert tok.decode(ids[1][mask[1].bool()]) == "Short one.\nTL;DR:"
-    assert (mask[1][:-mask[1].sum()] == 0).all()  # left padding
+    assert (mask[1][: -mask[1].sum()] == 0).all()  # left padding
 
 
 def test_appended_summaries_end_with_end_of_text_and_are_cut_to_the_width(gpt2_tokenizer):
     tok = gpt2_tokenizer
     ids, mask = m.encode_prompts(tok, ["A document.", "Another document here."], 12, "cpu")
-    full, full_mask, targets, target_mask = m.append_summaries(tok, ids, mask, ["Short headline", "a b c d e f g h i j"], 6)
+    full, full_mask, targets, target_mask = m.append_summaries(
+        tok, ids, mask, ["Short headline", "a b c d e f g h i j"], 6
+    )
     assert full.shape == (2, 18) and torch.equal(full[:, 12:], targets)
     n = int(target_mask[0].sum())
     assert tok.decode(targets[0][:n]) == " Short headline<|endoftext|>" and target_mask[0, n:].sum() == 0
@@ -256,8 +288,22 @@ def test_appended_summaries_end_with_end_of_text_and_are_cut_to_the_width(gpt2_t
 
 
 # ---- the token-level losses: the IMDB script's, to the byte ----
-@pytest.mark.parametrize("name", ["PolicyWithValue", "token_logprobs", "response_mask", "masked_moments", "normalize_advantages",
-                                  "sppo_token_loss", "value_loss", "token_rewards", "token_gae", "ppo_update", "reference_logprobs"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "PolicyWithValue",
+        "token_logprobs",
+        "response_mask",
+        "masked_moments",
+        "normalize_advantages",
+        "sppo_token_loss",
+        "value_loss",
+        "token_rewards",
+        "token_gae",
+        "ppo_update",
+        "reference_logprobs",
+    ],
+)
 def test_the_rl_mathematics_is_the_imdb_scripts(name):
     assert inspect.getsource(getattr(m, name)) == inspect.getsource(getattr(sppo_rlhf_imdb, name))
 
@@ -265,14 +311,18 @@ def test_the_rl_mathematics_is_the_imdb_scripts(name):
 def test_reverse_loss_gradient_matches_closed_form(float64):
     g = torch.Generator().manual_seed(0)
     logits, tokens = torch.randn(3, 4, 7, generator=g), torch.randint(0, 7, (3, 4), generator=g)
-    old = torch.log_softmax(logits, -1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1) + 0.3 * torch.randn(3, 4, generator=g)
+    old = torch.log_softmax(logits, -1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1) + 0.3 * torch.randn(
+        3, 4, generator=g
+    )
     adv, mask = torch.randn(3, 4, generator=g), torch.ones(3, 4)
     mask[0, -2:] = 0
     Z, eps, n = -0.7, 0.2, mask.sum()
 
     def grad(beta):
         z = logits.clone().requires_grad_(True)
-        loss, _ = m.sppo_token_loss(m.token_logprobs(z, tokens)[0], old, adv, mask, n, alpha=1.0, beta=beta, z=Z, clip_coef=eps)
+        loss, _ = m.sppo_token_loss(
+            m.token_logprobs(z, tokens)[0], old, adv, mask, n, alpha=1.0, beta=beta, z=Z, clip_coef=eps
+        )
         loss.backward()
         return z.grad
 
@@ -280,8 +330,10 @@ def test_reverse_loss_gradient_matches_closed_form(float64):
     pi = torch.softmax(logits, -1)
     pi_i, pi_old = pi.gather(-1, tokens.unsqueeze(-1)), old.exp().unsqueeze(-1)
     ratio = pi_i.squeeze(-1) / old.exp()
-    passes = ((((ratio >= 1 - eps) & (ratio <= 1 + eps)) | (-adv * ratio >= -adv * ratio.clamp(1 - eps, 1 + eps))).double()
-              * mask).unsqueeze(-1)
+    passes = (
+        (((ratio >= 1 - eps) & (ratio <= 1 + eps)) | (-adv * ratio >= -adv * ratio.clamp(1 - eps, 1 + eps))).double()
+        * mask
+    ).unsqueeze(-1)
     A = adv.unsqueeze(-1)
     onehot = torch.nn.functional.one_hot(tokens, 7).bool()
     closed = torch.where(onehot, -A * Z * pi_i * (pi_i - 1) / pi_old, -A * Z * pi * pi_i / pi_old)

@@ -2,6 +2,7 @@
 on 40 real BBC News articles: supervised warm start -> pairwise reward model -> two PPO updates -> evaluation
 JSON, with a local OpenAI-compatible judge; resume == uninterrupted, determinism, micro-batching == one batch,
 a 2-process `accelerate launch`, the NaN guard, SIGTERM, label noise, and bad inputs."""
+
 import glob
 import http.server
 import json
@@ -23,24 +24,77 @@ from conftest import ROOT
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
 SCRIPT = os.path.join(ROOT, "sppo_rlhf_tldr.py")
-GEOMETRY = ["--val-size", "8", "--test-size", "8", "--trajectories-per-update", "8", "--minibatch-size", "4",
-            "--micro-batch-size", "2", "--update-epochs", "2", "--prompt-len", "32", "--gen-len", "8", "--eval-prompts", "4",
-            "--test-prompts", "4", "--eval-batch-size", "4", "--sft-steps", "3", "--sft-batch-size", "4", "--rm-max-len", "48",
-            "--learning-rate", "1e-3"]
+GEOMETRY = [
+    "--val-size",
+    "8",
+    "--test-size",
+    "8",
+    "--trajectories-per-update",
+    "8",
+    "--minibatch-size",
+    "4",
+    "--micro-batch-size",
+    "2",
+    "--update-epochs",
+    "2",
+    "--prompt-len",
+    "32",
+    "--gen-len",
+    "8",
+    "--eval-prompts",
+    "4",
+    "--test-prompts",
+    "4",
+    "--eval-batch-size",
+    "4",
+    "--sft-steps",
+    "3",
+    "--sft-batch-size",
+    "4",
+    "--rm-max-len",
+    "48",
+    "--learning-rate",
+    "1e-3",
+]
 TAGS = {
-    "charts/reward", "charts/kl", "charts/adv_sign_change_rate", "charts/learning_rate", "charts/generated_tokens_per_s",
-    "charts/update_tokens_per_s", "charts/response_length", "losses/policy_loss", "losses/reverse_loss",
-    "losses/actor_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
-    "losses/value_clipfrac", "losses/explained_variance",
-    *(f"{split}/{k}" for split in ("eval", "test") for k in ("rm_score", "rm_win_rate", "rouge_l", "ref_perplexity",
-                                                             "gen_perplexity_ref", "response_length")),
-    "test/judge_win_rate", "test/judge_pairs", "test/judge_failures",
+    "charts/reward",
+    "charts/kl",
+    "charts/adv_sign_change_rate",
+    "charts/learning_rate",
+    "charts/generated_tokens_per_s",
+    "charts/update_tokens_per_s",
+    "charts/response_length",
+    "losses/policy_loss",
+    "losses/reverse_loss",
+    "losses/actor_loss",
+    "losses/value_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/clipfrac",
+    "losses/value_clipfrac",
+    "losses/explained_variance",
+    *(
+        f"{split}/{k}"
+        for split in ("eval", "test")
+        for k in ("rm_score", "rm_win_rate", "rouge_l", "ref_perplexity", "gen_perplexity_ref", "response_length")
+    ),
+    "test/judge_win_rate",
+    "test/judge_pairs",
+    "test/judge_failures",
 }
-COMPARED = ("charts/reward", "losses/actor_loss", "losses/reverse_loss", "losses/value_loss", "eval/rm_score", "test/rouge_l")
+COMPARED = (
+    "charts/reward",
+    "losses/actor_loss",
+    "losses/reverse_loss",
+    "losses/value_loss",
+    "eval/rm_score",
+    "test/rouge_l",
+)
 
 
 class Judge(http.server.BaseHTTPRequestHandler):
     """A local OpenAI-compatible judge that prefers the shorter summary (a fixed, checkable rule)."""
+
     seen = []
 
     def do_POST(self):
@@ -72,8 +126,21 @@ def judge():
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tldr")
     policy, rm_base, data = rlhf_fixtures.build_tldr(str(root))
-    return {"root": str(root), "cache": str(root / "cache"),
-            "flags": ["--policy", policy, "--rm-base", rm_base, "--dataset", data, "--cache-dir", str(root / "cache"), *GEOMETRY]}
+    return {
+        "root": str(root),
+        "cache": str(root / "cache"),
+        "flags": [
+            "--policy",
+            policy,
+            "--rm-base",
+            rm_base,
+            "--dataset",
+            data,
+            "--cache-dir",
+            str(root / "cache"),
+            *GEOMETRY,
+        ],
+    }
 
 
 def run(*argv, check=True, launcher=None, timeout=300):
@@ -126,14 +193,21 @@ def test_sft_then_reward_model_then_two_updates_then_the_evaluation_json(tiny, t
     assert summary["initial"]["update"] == 0 and summary["final"]["update"] == 2 and len(summary["evaluations"]) == 2
     for key in ("test_initial", "test_final"):
         r = summary[key]
-        assert 0 <= r["rouge_l"] <= 1 and 0 <= r["rm_win_rate"] <= 1 and r["ref_perplexity"] > 1 and r["gen_perplexity_ref"] >= 1
+        assert (
+            0 <= r["rouge_l"] <= 1
+            and 0 <= r["rm_win_rate"] <= 1
+            and r["ref_perplexity"] > 1
+            and r["gen_perplexity_ref"] >= 1
+        )
         assert r["judge_pairs"] == 4 and r["judge_failures"] == 0 and 0 <= r["judge_win_rate"] <= 1
         assert 0 < r["response_length"] <= 8
     assert summary["sft"]["steps"] == 3 and summary["reward_model"]["train_pairs"] == 24
     assert "test (4 documents): RM score" in p.stdout and "judge win rate" in p.stdout
     # the judge saw 1 preflight pair + 4 test pairs before and 4 after; the reference was in A and in B
     assert len(seen) == 9
-    assert os.path.isfile(os.path.join(path, "model", "value_head.pt")) and os.path.isfile(os.path.join(path, "model", "adapter_config.json"))
+    assert os.path.isfile(os.path.join(path, "model", "value_head.pt")) and os.path.isfile(
+        os.path.join(path, "model", "adapter_config.json")
+    )
 
 
 def test_the_judge_win_rate_is_recomputed_from_the_judges_choices(tiny, two_updates):
@@ -145,7 +219,9 @@ def test_the_judge_win_rate_is_recomputed_from_the_judges_choices(tiny, two_upda
     for pairs, key in ((seen[1:5], "test_initial"), (seen[5:9], "test_final")):
         wins = []
         for a, b in pairs:
-            assert (a in refs) != (b in refs)  # one reference and one generation (a tiny random model's: never a headline)
+            assert (a in refs) != (
+                b in refs
+            )  # one reference and one generation (a tiny random model's: never a headline)
             policy, ref = (b, a) if a in refs else (a, b)
             wins.append(1.0 if len(policy) < len(ref) else 0.0 if len(ref) < len(policy) else 0.5)
         assert summary[key]["judge_win_rate"] == pytest.approx(sum(wins) / len(wins)), key
@@ -153,7 +229,11 @@ def test_the_judge_win_rate_is_recomputed_from_the_judges_choices(tiny, two_upda
 
 def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny):
     runs = {}
-    for name, extra in (("a", ["--micro-batch-size", "2"]), ("b", ["--micro-batch-size", "2"]), ("whole", ["--micro-batch-size", "0"])):
+    for name, extra in (
+        ("a", ["--micro-batch-size", "2"]),
+        ("b", ["--micro-batch-size", "2"]),
+        ("whole", ["--micro-batch-size", "0"]),
+    ):
         parent = os.path.join(tiny["root"], f"nodrop-{name}")
         run(*tiny["flags"], "--num-updates", "2", "--lora-dropout", "0", *extra, "--run-dir", parent)
         runs[name] = scalars(only_run(parent))
@@ -166,8 +246,18 @@ def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny):
 def test_resume_continues_exactly(tiny, two_updates, judge):
     a = scalars(two_updates[0])
     parent = os.path.join(tiny["root"], "resumed")
-    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--stop-after-updates", "1", "--save-model",
-            "--judge-url", judge)
+    p = run(
+        *tiny["flags"],
+        "--num-updates",
+        "2",
+        "--run-dir",
+        parent,
+        "--stop-after-updates",
+        "1",
+        "--save-model",
+        "--judge-url",
+        judge,
+    )
     assert "stopped after 1 updates" in p.stdout
     path = only_run(parent)
     assert not os.path.exists(os.path.join(path, "summary.json"))
@@ -206,7 +296,9 @@ def test_the_reward_model_reads_a_summary_longer_than_its_window(tiny):
     model = AutoModelForSequenceClassification.from_pretrained(base, num_labels=1).eval()
     tok = AutoTokenizer.from_pretrained(base)
     long = "word " * 300  # longer than the 48-token window by itself
-    scores = sppo_rlhf_tldr.rm_score(model, tok, [long, "a headline"], ["a document " * 50, "a document " * 50], 48, "cpu")
+    scores = sppo_rlhf_tldr.rm_score(
+        model, tok, [long, "a headline"], ["a document " * 50, "a document " * 50], 48, "cpu"
+    )
     assert scores.shape == (2,) and torch.isfinite(scores).all()
     # a short summary is read whole, the document cut: as only_second would (what the reward model was trained on)
     a = tok(["a headline"], ["a document " * 50], truncation="longest_first", max_length=48).input_ids
@@ -216,9 +308,25 @@ def test_the_reward_model_reads_a_summary_longer_than_its_window(tiny):
 
 def test_two_process_accelerate_launch(tiny, judge):
     parent = os.path.join(tiny["root"], "ddp")
-    launcher = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
-                "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29527"]
-    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--judge-url", judge, launcher=launcher, timeout=400)
+    launcher = [
+        sys.executable,
+        "-m",
+        "accelerate.commands.launch",
+        "--multi_gpu",
+        "--num_processes",
+        "2",
+        "--num_machines",
+        "1",
+        "--mixed_precision",
+        "no",
+        "--dynamo_backend",
+        "no",
+        "--main_process_port",
+        "29527",
+    ]
+    p = run(
+        *tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--judge-url", judge, launcher=launcher, timeout=400
+    )
     path = only_run(parent)  # one run directory for both processes
     summary = json.load(open(os.path.join(path, "summary.json")))
     assert summary["processes"] == 2 and summary["test_final"]["update"] == 2
@@ -226,7 +334,9 @@ def test_two_process_accelerate_launch(tiny, judge):
     for key in ("test_initial", "test_final"):
         r = summary[key]
         assert r["judge_pairs"] == 4 and r["judge_failures"] == 0
-        assert r["rm_win_rate"] * 4 == pytest.approx(round(r["rm_win_rate"] * 8) / 2)  # a mean of 4 outcomes in {0, ½, 1}
+        assert r["rm_win_rate"] * 4 == pytest.approx(
+            round(r["rm_win_rate"] * 8) / 2
+        )  # a mean of 4 outcomes in {0, ½, 1}
     assert "2 process(es)" in p.stdout and p.stdout.count("update 2/2") == 1  # only the main process prints
     assert [step for step, _ in scalars(path)["losses/actor_loss"]] == [1, 2]
 
@@ -251,8 +361,13 @@ def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
 def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     parent = os.path.join(tiny["root"], "term")
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
-    proc = subprocess.Popen([sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     seen = 0
     for line in proc.stdout:
         seen += line.startswith("update ")
@@ -278,7 +393,10 @@ BAD = [
     (["--policy", "./no/such/model"], "--policy: no such file or folder"),
     (["--dataset", "./missing.csv"], "--dataset: no such file or folder"),
     (["--rm-base", "/no/such/encoder"], "--rm-base: no such file or folder"),
-    (["--reward-model", "/tmp", "--rm-label-noise", "0.1"], "applies to the offline reward model only, not to --reward-model"),
+    (
+        ["--reward-model", "/tmp", "--rm-label-noise", "0.1"],
+        "applies to the offline reward model only, not to --reward-model",
+    ),
     (["--rm-label-noise", "0.6"], "--rm-label-noise: must be in [0, 0.5]"),
     (["--beta", "-0.1"], "--beta: must be >= 0"),
     (["--alpha", "0"], "--alpha: must be > 0"),
@@ -313,21 +431,23 @@ def test_inputs_found_wrong_on_loading_fail_in_one_line_before_any_training(tiny
     garbage = tmp_path / "garbage.pt"
     garbage.write_text("not a checkpoint")
     two_scores = os.path.join(tiny["root"], "tiny-rm")  # the IMDB fixtures' 2-class classifier
-    for extra, message in ((["--policy", str(empty)], "--policy: cannot load"),
-                           (["--policy", str(empty), "--sft-steps", "0"], "--policy: cannot load"),
-                           (["--reward-model", str(empty)], "--reward-model: cannot load"),
-                           (["--reward-model", two_scores], "has 2 outputs; a reward model has one score"),
-                           (["--dataset", str(columnless)], "needs a document column"),
-                           (["--resume", str(garbage)], "--resume: cannot read checkpoint"),
-                           (["--judge-url", f"http://127.0.0.1:{free_port()}/v1"], "--judge-url: the judge does not answer: cannot reach"),
-                           (["--prompt-len", "250"], "is more than the policy's 256 positions"),
-                           (["--prompt-len", "5", "--sft-steps", "0"], "leaves no room for the document"),
-                           # hub ids without the hub (the tests run with HF_HUB_OFFLINE=1)
-                           (["--dataset", "CarperAI/openai_summarize_tldr"], "--dataset: cannot use 'CarperAI/openai_summarize_tldr'")):
+    for extra, message in (
+        (["--policy", str(empty)], "--policy: cannot load"),
+        (["--policy", str(empty), "--sft-steps", "0"], "--policy: cannot load"),
+        (["--reward-model", str(empty)], "--reward-model: cannot load"),
+        (["--reward-model", two_scores], "has 2 outputs; a reward model has one score"),
+        (["--dataset", str(columnless)], "needs a document column"),
+        (["--resume", str(garbage)], "--resume: cannot read checkpoint"),
+        (["--judge-url", f"http://127.0.0.1:{free_port()}/v1"], "--judge-url: the judge does not answer: cannot reach"),
+        (["--prompt-len", "250"], "is more than the policy's 256 positions"),
+        (["--prompt-len", "5", "--sft-steps", "0"], "leaves no room for the document"),
+        # hub ids without the hub (the tests run with HF_HUB_OFFLINE=1)
+        (["--dataset", "CarperAI/openai_summarize_tldr"], "--dataset: cannot use 'CarperAI/openai_summarize_tldr'"),
+    ):
         flags = tiny["flags"]
         if "--reward-model" in extra:  # --rm-base is refused with a reward model from elsewhere
             i = flags.index("--rm-base")
-            flags = flags[:i] + flags[i + 2:]
+            flags = flags[:i] + flags[i + 2 :]
         p = run(*flags, *extra, "--run-dir", str(tmp_path / "runs"), check=False)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])

@@ -1,5 +1,6 @@
 """The mathematics of sa2c_atari.py: the symmetric A2C loss against the paper's closed forms (Appendix A, B),
 the plain-A2C path, advantage normalisation, the TensorFlow-style RMSprop, and n-step returns."""
+
 import numpy as np
 import pytest
 import torch
@@ -69,7 +70,7 @@ def test_reverse_gradient_is_a2c_direction_weighted_by_pi_a_appendix_b(k, z):
     g_a2c, _ = loss_grad(logits, actions, advantages, alpha=1.0, beta=0.0)
     g_rev, _ = loss_grad(logits, actions, advantages, alpha=0.0, beta=1.0, z=z)
     assert (g_a2c != 0).all()
-    assert torch.equal(torch.sign(g_a2c), torch.sign(g_rev))                 # every logit, both signs of A
+    assert torch.equal(torch.sign(g_a2c), torch.sign(g_rev))  # every logit, both signs of A
     pi_i = torch.softmax(logits, -1).gather(1, actions[:, None])
     torch.testing.assert_close(g_rev, -z * pi_i * g_a2c, rtol=1e-10, atol=1e-12)
     # and it is not a rescaled A2C gradient: the per-sample weight pi(a) varies
@@ -97,8 +98,9 @@ def test_alpha_one_beta_zero_is_plain_a2c():
     for name in ("ours", "ref"):
         lg, v = logits.clone().requires_grad_(True), values.clone().requires_grad_(True)
         if name == "ours":
-            loss, _ = sa2c_loss(lg, actions, advantages, v, returns, alpha=1.0, beta=0.0, z=-1.0, ent_coef=0.01,
-                                vf_coef=0.25)
+            loss, _ = sa2c_loss(
+                lg, actions, advantages, v, returns, alpha=1.0, beta=0.0, z=-1.0, ent_coef=0.01, vf_coef=0.25
+            )
         else:
             loss = reference_a2c_loss(lg, actions, advantages, v, returns, 0.01, 0.25)
         loss.backward()
@@ -112,7 +114,7 @@ def test_beta_zero_keeps_the_reverse_term_out_of_the_graph_but_logs_it():
     _, stats0 = loss_grad(logits, actions, advantages, alpha=1.0, beta=0.0)
     _, stats1 = loss_grad(logits, actions, advantages, alpha=1.0, beta=1.0)
     pi_a = torch.softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
-    expected = (advantages * (1 - pi_a)).mean()                              # -A * Z * (1 - pi(a)), Z = -1
+    expected = (advantages * (1 - pi_a)).mean()  # -A * Z * (1 - pi(a)), Z = -1
     torch.testing.assert_close(stats0["reverse_loss"], expected)
     assert stats0["reverse_loss"] == stats1["reverse_loss"] != 0
     torch.testing.assert_close(stats1["actor_loss"], stats1["policy_loss"] + stats1["reverse_loss"])
@@ -148,17 +150,17 @@ def test_rmsprop_tf_one_and_two_steps_by_hand_and_not_torchs():
 
     (ours1, ours2), opt = run(lambda ps: RMSpropTF(ps, lr=lr, rho=rho, eps=eps), [g1, g2])
     # by hand: v starts at 1, eps inside the square root
-    v1 = rho * 1.0 + (1 - rho) * g1 ** 2
+    v1 = rho * 1.0 + (1 - rho) * g1**2
     hand1 = p0 - lr * g1 / torch.sqrt(v1 + eps)
-    v2 = rho * v1 + (1 - rho) * g2 ** 2
+    v2 = rho * v1 + (1 - rho) * g2**2
     hand2 = hand1 - lr * g2 / torch.sqrt(v2 + eps)
     torch.testing.assert_close(ours1, hand1, rtol=1e-12, atol=1e-15)
     torch.testing.assert_close(ours2, hand2, rtol=1e-12, atol=1e-15)
-    assert torch.equal(ours1[2], p0[2])                                      # a zero gradient does not move it
+    assert torch.equal(ours1[2], p0[2])  # a zero gradient does not move it
 
     # torch's RMSprop (v starts at 0, eps outside): its first step is ~ lr / sqrt(1 - rho) = 10 lr per weight
     (torch1, _), _ = run(lambda ps: torch.optim.RMSprop(ps, lr=lr, alpha=rho, eps=eps), [g1, g2])
-    torch.testing.assert_close(torch1, p0 - lr * g1 / (torch.sqrt((1 - rho) * g1 ** 2) + eps))
+    torch.testing.assert_close(torch1, p0 - lr * g1 / (torch.sqrt((1 - rho) * g1**2) + eps))
     step_ours, step_torch = (p0 - ours1).abs(), (p0 - torch1).abs()
     assert not torch.allclose(ours1, torch1)
     np.testing.assert_allclose(step_torch[[0, 1]].numpy(), 10 * lr, rtol=1e-3)
@@ -168,7 +170,7 @@ def test_rmsprop_tf_one_and_two_steps_by_hand_and_not_torchs():
     p = torch.nn.Parameter(ours1.clone())
     reloaded = RMSpropTF([p], lr=lr, rho=rho, eps=eps)
     state = opt.state_dict()
-    state["state"][0]["square_avg"] = v1.clone()                             # the state after step 1
+    state["state"][0]["square_avg"] = v1.clone()  # the state after step 1
     reloaded.load_state_dict(state)
     p.grad = g2.clone()
     reloaded.step()
@@ -179,29 +181,40 @@ def test_n_step_returns_with_a_termination_and_a_truncation():
     """lambda = 1: R_t = r_t + gamma R_{t+1} inside an episode; the rollout's end bootstraps from V(next_obs);
     a termination cuts the sum; a truncation cuts it too but its reward carries gamma V(final_obs)."""
     gamma, T = 0.9, 5
-    raw = torch.tensor([[1.0, 0.0], [0.0, 2.0], [1.0, 0.0], [0.0, 1.0], [2.0, 1.0]])   # (T, envs)
+    raw = torch.tensor([[1.0, 0.0], [0.0, 2.0], [1.0, 0.0], [0.0, 1.0], [2.0, 1.0]])  # (T, envs)
     values = torch.tensor([[0.3, 0.1], [0.2, 0.4], [0.5, 0.6], [0.1, 0.2], [0.4, 0.3]])
     # env 0 terminates on step 2 (obs[3] starts a new episode); env 1 is truncated on step 1 (obs[2] is new)
     terminated = {(2, 0)}
     truncated = {(1, 1)}
-    v_final = 7.0                                        # V(final_obs) of env 1's cut episode
+    v_final = 7.0  # V(final_obs) of env 1's cut episode
     rewards = raw.clone()
     for t in range(T):
         term = np.array([(t, e) in terminated for e in range(2)])
         trunc = np.array([(t, e) in truncated for e in range(2)])
         final_obs = np.array([np.zeros(1) if trunc[e] or term[e] else None for e in range(2)], dtype=object)
-        rewards[t] = torch.as_tensor(bootstrap_truncated(raw[t].numpy(), term, trunc, final_obs,
-                                                         lambda x: np.full(len(x), v_final), gamma))
+        rewards[t] = torch.as_tensor(
+            bootstrap_truncated(raw[t].numpy(), term, trunc, final_obs, lambda x: np.full(len(x), v_final), gamma)
+        )
     dones = torch.zeros(T, 2)
     dones[3, 0] = dones[2, 1] = 1.0
     next_value, next_done = torch.tensor([0.8, 0.9]), torch.tensor([0.0, 0.0])
     adv, ret = gae(rewards, values, dones, next_value, next_done, gamma, 1.0)
 
     g = gamma
-    env0 = [1 + g * (0 + g * 1), 0 + g * 1, 1,                        # episode 1: steps 0-2, ends by termination
-            0 + g * (2 + g * 0.8), 2 + g * 0.8]                       # episode 2: bootstrapped at the rollout's end
-    env1 = [0 + g * (2 + g * v_final), 2 + g * v_final,               # episode 1: cut by the time limit
-            0 + g * (1 + g * (1 + g * 0.9)), 1 + g * (1 + g * 0.9), 1 + g * 0.9]
+    env0 = [
+        1 + g * (0 + g * 1),
+        0 + g * 1,
+        1,  # episode 1: steps 0-2, ends by termination
+        0 + g * (2 + g * 0.8),
+        2 + g * 0.8,
+    ]  # episode 2: bootstrapped at the rollout's end
+    env1 = [
+        0 + g * (2 + g * v_final),
+        2 + g * v_final,  # episode 1: cut by the time limit
+        0 + g * (1 + g * (1 + g * 0.9)),
+        1 + g * (1 + g * 0.9),
+        1 + g * 0.9,
+    ]
     expected = torch.tensor([env0, env1]).T
     torch.testing.assert_close(ret, expected, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(adv, expected - values, rtol=1e-12, atol=1e-12)
@@ -212,4 +225,5 @@ def test_the_a2c_scripts_share_the_optimizer():
 
     import sa2c_atari
     import sa2c_continuous_discrete
+
     assert inspect.getsource(sa2c_atari.RMSpropTF) == inspect.getsource(sa2c_continuous_discrete.RMSpropTF)

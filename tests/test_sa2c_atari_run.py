@@ -1,6 +1,7 @@
 """sa2c_atari.py on a real ALE game: an end-to-end run (tags, checkpoint -> resume with no gap or duplicate,
 even from mid-way through a logging window, determinism), the Adam option, the NaN guard, and bad inputs.
 (The environment pipeline is the one of sppo_atari.py; tests/test_sppo_atari_run.py checks its semantics.)"""
+
 import glob
 import os
 import shutil
@@ -21,14 +22,34 @@ pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the q
 SCRIPT = os.path.join(ROOT, "sa2c_atari.py")
 # 60 updates of 4 envs x 5 steps (300 steps per env: random Breakout games end, so episodic_return is logged),
 # scalars every 10 updates
-GEOMETRY = ["--env-id", "Breakout", "--num-envs", "4", "--num-steps", "5", "--log-every", "10",
-            "--checkpoint-every", "10", "--no-cuda"]
+GEOMETRY = [
+    "--env-id",
+    "Breakout",
+    "--num-envs",
+    "4",
+    "--num-steps",
+    "5",
+    "--log-every",
+    "10",
+    "--checkpoint-every",
+    "10",
+    "--no-cuda",
+]
 TINY = [*GEOMETRY, "--total-timesteps", "1200"]
 STEPS = [200, 400, 600, 800, 1000, 1200]
 TAGS = {
-    "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
-    "charts/adv_sign_change_rate", "charts/bsc_flip_rate", "losses/policy_loss", "losses/reverse_loss",
-    "losses/actor_loss", "losses/value_loss", "losses/entropy", "losses/explained_variance",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/learning_rate",
+    "charts/adv_sign_change_rate",
+    "charts/bsc_flip_rate",
+    "losses/policy_loss",
+    "losses/reverse_loss",
+    "losses/actor_loss",
+    "losses/value_loss",
+    "losses/entropy",
+    "losses/explained_variance",
 }
 
 
@@ -61,7 +82,7 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
     assert [s for s, _ in full_scalars["losses/value_loss"]] == STEPS
     assert 0.04 < np.mean([v for _, v in full_scalars["charts/bsc_flip_rate"]]) < 0.16
-    assert all(v > 0 for _, v in full_scalars["charts/adv_sign_change_rate"])   # --norm-adv moves signs
+    assert all(v > 0 for _, v in full_scalars["charts/adv_sign_change_rate"])  # --norm-adv moves signs
 
     # the same run in two processes, stopped mid-way through a logging window (update 15 of 10-update windows)
     part = run(*TINY, "--run-dir", str(tmp_path / "part"), *noisy, "--stop-after-updates", "15")
@@ -69,7 +90,7 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     run_dir = only_run(tmp_path / "part")
     ckpt = sa2c_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["iteration"] == 15 and ckpt["global_step"] == 300 and ckpt["window"]["updates"] == 5
-    assert set(ckpt["optimizer"]["state"][0]) == {"square_avg"}                  # the TF-style RMSprop's state
+    assert set(ckpt["optimizer"]["state"][0]) == {"square_avg"}  # the TF-style RMSprop's state
     shutil.copy(os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "at15.pt"))
     # the checkpoint's arguments are the defaults; only bookkeeping flags may change (this one would stay 15)
     resumed = run("--resume", run_dir, "--stop-after-updates", "100")
@@ -77,9 +98,16 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     assert "update 60/60" in resumed.stdout
 
     part_scalars, _ = scalars(run_dir)
-    for tag in ("losses/value_loss", "losses/policy_loss", "losses/reverse_loss", "charts/adv_sign_change_rate",
-                "charts/bsc_flip_rate", "losses/entropy", "losses/explained_variance"):
-        assert [s for s, _ in part_scalars[tag]] == STEPS, tag                   # no gap, no duplicate
+    for tag in (
+        "losses/value_loss",
+        "losses/policy_loss",
+        "losses/reverse_loss",
+        "charts/adv_sign_change_rate",
+        "charts/bsc_flip_rate",
+        "losses/entropy",
+        "losses/explained_variance",
+    ):
+        assert [s for s, _ in part_scalars[tag]] == STEPS, tag  # no gap, no duplicate
         # the environments, noise, RNGs and the half-filled window continue exactly
         np.testing.assert_allclose([v for _, v in part_scalars[tag]], [v for _, v in full_scalars[tag]], rtol=1e-5)
     assert part_scalars["charts/episodic_return"] == full_scalars["charts/episodic_return"]
@@ -88,11 +116,13 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     run("--resume", os.path.join(run_dir, "at15.pt"), "--stop-after-updates", "100")
     again, _ = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == STEPS
-    np.testing.assert_allclose([v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5)
+    np.testing.assert_allclose(
+        [v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5
+    )
 
 
 def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_path):
-    run(*TINY, "--run-dir", str(tmp_path), "--stop-after-updates", "15")   # the default backend: ale-vector
+    run(*TINY, "--run-dir", str(tmp_path), "--stop-after-updates", "15")  # the default backend: ale-vector
     run_dir = only_run(tmp_path)
     ckpt = sa2c_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["window"]["updates"] == 5
@@ -100,7 +130,7 @@ def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_pa
     assert "resuming" in resumed.stdout and "update 60/60" in resumed.stdout
     after, _ = scalars(run_dir)
     for tag in ("losses/value_loss", "losses/reverse_loss", "charts/SPS", "charts/bsc_flip_rate"):
-        assert [s for s, _ in after[tag]] == STEPS, tag                      # no gap, no duplicate
+        assert [s for s, _ in after[tag]] == STEPS, tag  # no gap, no duplicate
     returns = after["charts/episodic_return"]
     assert [s for s, _ in returns] == sorted(s for s, _ in returns) and returns[-1][0] > 300  # games after the resume
 
@@ -112,12 +142,12 @@ def test_same_seed_same_losses_plain_a2c_path_and_adam(tmp_path):
     a, b = scalars(only_run(tmp_path / "a"))[0], scalars(only_run(tmp_path / "b"))[0]
     for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/reverse_loss"):
         assert a[tag] == b[tag]
-    assert a["losses/actor_loss"] == a["losses/policy_loss"]                    # plain A2C: -A log pi alone
-    assert all(v == 0 for _, v in a["charts/adv_sign_change_rate"])              # raw advantages: no sign change
+    assert a["losses/actor_loss"] == a["losses/policy_loss"]  # plain A2C: -A log pi alone
+    assert all(v == 0 for _, v in a["charts/adv_sign_change_rate"])  # raw advantages: no sign change
 
     run(*args, "--run-dir", str(tmp_path / "adam"), "--optimizer", "adam")
     adam = scalars(only_run(tmp_path / "adam"))[0]
-    assert adam["losses/value_loss"] != a["losses/value_loss"]                  # another optimiser, other steps
+    assert adam["losses/value_loss"] != a["losses/value_loss"]  # another optimiser, other steps
     ckpt = sa2c_atari.load_checkpoint(os.path.join(only_run(tmp_path / "adam"), "checkpoint.pt"))
     assert "exp_avg" in ckpt["optimizer"]["state"][0]
 
@@ -135,7 +165,9 @@ def test_non_finite_loss_or_gradient_saves_a_checkpoint_and_stops(poison, tmp_pa
         return loss, stats
 
     monkeypatch.setattr(sa2c_atari, "sa2c_loss", poisoned)
-    args, _ = sa2c_atari.parse_args([*GEOMETRY, "--total-timesteps", "400", "--run-dir", str(tmp_path), "--checkpoint-every", "0"])
+    args, _ = sa2c_atari.parse_args(
+        [*GEOMETRY, "--total-timesteps", "400", "--run-dir", str(tmp_path), "--checkpoint-every", "0"]
+    )
     with pytest.raises(SystemExit) as exit_info:
         sa2c_atari.main(args)
     assert exit_info.value.code == 3
@@ -160,7 +192,7 @@ BAD = [
     (["--num-envs", "abc"], "--num-envs", "invalid literal"),
     (["--bogus", "1"], "--bogus", "Unrecognized options"),
     (["--optimizer", "sgd"], "--optimizer", "sgd"),
-    (["--num-minibatches", "4"], "--num-minibatches", "Unrecognized options"),   # a PPO flag: not an A2C one
+    (["--num-minibatches", "4"], "--num-minibatches", "Unrecognized options"),  # a PPO flag: not an A2C one
     (["--gamma", "2"], "--gamma", "in (0, 1]"),
     (["--learning-rate", "0"], "--learning-rate", "in (0, 1]"),
     (["--rmsprop-decay", "1"], "--rmsprop-decay", "in [0, 1)"),
@@ -189,14 +221,19 @@ def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoint
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1, p.stderr
     assert lines[0].startswith("sa2c_atari.py: error: " + flag) and message in lines[0], lines[0]
-    assert "A.L.E" not in p.stdout + p.stderr        # refused before any environment was made
+    assert "A.L.E" not in p.stdout + p.stderr  # refused before any environment was made
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    for line in proc.stdout:                     # a cluster's time limit arrives mid-run
+    proc = subprocess.Popen(
+        [sys.executable, SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    for line in proc.stdout:  # a cluster's time limit arrives mid-run
         if line.startswith("update 20/60"):
             proc.send_signal(signal.SIGTERM)
             break
@@ -205,7 +242,7 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_p
     assert "interrupted; saved the state after update" in err
     run_dir = only_run(tmp_path)
     done = sa2c_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
-    assert 1 <= done < 60                        # the last update whose state was complete
+    assert 1 <= done < 60  # the last update whose state was complete
     run("--resume", run_dir)
     assert [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]] == STEPS
 

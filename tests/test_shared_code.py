@@ -1,6 +1,7 @@
 """Sibling scripts share code on purpose (single-file scripts, no utility module): every function or class that two
 siblings both define must be the same text, or be named here with the reason it differs. A new copy that drifts
 fails here. (The run-directory block, shared by all six, is pinned in tests/test_faults.py as well.)"""
+
 import ast
 import os
 
@@ -8,16 +9,26 @@ import pytest
 
 from conftest import ROOT
 
-ALGORITHM = {"Args": "each algorithm's flags and defaults", "parse_args": "each algorithm's checks of them",
-             "main": "the update: PPO's epochs of minibatches, A2C's one step"}
+ALGORITHM = {
+    "Args": "each algorithm's flags and defaults",
+    "parse_args": "each algorithm's checks of them",
+    "main": "the update: PPO's epochs of minibatches, A2C's one step",
+}
 SIBLINGS = {
     ("sppo_atari", "sa2c_atari"): {**ALGORITHM, "gae": "docstring only: A2C's n-step reading of lambda = 1"},
-    ("sppo_continuous_discrete", "sa2c_continuous_discrete"): {**ALGORITHM, "gae": "docstring only: A2C's n-step reading"},
+    ("sppo_continuous_discrete", "sa2c_continuous_discrete"): {
+        **ALGORITHM,
+        "gae": "docstring only: A2C's n-step reading",
+    },
     ("sppo_rlhf_imdb", "sppo_rlhf_tldr"): {
-        "Args": "the tasks' data, models and evaluation flags", "parse_args": "their checks", "main": "the tasks' pipelines",
+        "Args": "the tasks' data, models and evaluation flags",
+        "parse_args": "their checks",
+        "main": "the tasks' pipelines",
         "encode_prompts": "TL;DR prompts end with a fixed suffix that is never cut",
         "generate": "IMDB samples exactly --gen-len tokens; TL;DR stops at end-of-text and decodes greedily to evaluate",
-        "offline_policy": "each task's offline base model", "offline_reward_model": "a classifier (IMDB), a pairwise model (TL;DR)"},
+        "offline_policy": "each task's offline base model",
+        "offline_reward_model": "a classifier (IMDB), a pairwise model (TL;DR)",
+    },
 }
 
 
@@ -44,6 +55,7 @@ def test_siblings_share_their_common_code_verbatim(pair):
             if allowed[name].startswith("docstring only"):
                 assert without_docstring(a[name]) == without_docstring(b[name]), name
             continue
-        assert ast.get_source_segment(a_source, a[name]) == ast.get_source_segment(b_source, b[name]), \
+        assert ast.get_source_segment(a_source, a[name]) == ast.get_source_segment(b_source, b[name]), (
             f"{name} differs between {pair[0]}.py and {pair[1]}.py: make them one text, or say here why not"
-    assert set(allowed) <= set(common), set(allowed) - set(common)    # no stale entry
+        )
+    assert set(allowed) <= set(common), set(allowed) - set(common)  # no stale entry

@@ -1,5 +1,6 @@
 """The mathematics of sppo_atari.py: the symmetric loss against the paper's closed forms (Appendix A, B),
 the Z = -1 identity, the plain-PPO path, advantage sign changes, GAE, truncation bootstrap and BSC noise."""
+
 import numpy as np
 import pytest
 import torch
@@ -33,8 +34,9 @@ def loss_grad(logits, actions, old_logprobs, advantages, **kw):
     values = torch.zeros(len(actions), requires_grad=True)
     opts = dict(alpha=1.0, beta=0.0, z=-1.0, clip_coef=0.2, ent_coef=0.0, vf_coef=0.0, norm_adv=False)
     opts.update(kw)
-    loss, stats = sppo_loss(logits, actions, old_logprobs, advantages, values, torch.zeros_like(values),
-                            torch.zeros_like(values), **opts)
+    loss, stats = sppo_loss(
+        logits, actions, old_logprobs, advantages, values, torch.zeros_like(values), torch.zeros_like(values), **opts
+    )
     loss.backward()
     return logits.grad, stats
 
@@ -48,7 +50,7 @@ def test_reverse_gradient_matches_appendix_a_closed_form(k, z):
     # alpha = 0, beta = 1 isolates beta * L_rppo; a huge clip range keeps every sample masked in
     grad, _ = loss_grad(logits, actions, old_logprobs, advantages, alpha=0.0, beta=1.0, z=z, clip_coef=1e9)
     pi = torch.softmax(logits, -1)
-    pi_i = pi.gather(1, actions[:, None])                       # (n, 1)
+    pi_i = pi.gather(1, actions[:, None])  # (n, 1)
     pi_old = old_logprobs.exp()[:, None]
     A = advantages[:, None]
     onehot = torch.nn.functional.one_hot(actions, k).bool()
@@ -108,8 +110,22 @@ def test_alpha_one_beta_zero_is_plain_ppo():
     for name in ("ours", "ref"):
         lg, v = logits.clone().requires_grad_(True), values.clone().requires_grad_(True)
         if name == "ours":
-            loss, _ = sppo_loss(lg, actions, old_logprobs, advantages, v, returns, torch.zeros(256), alpha=1.0,
-                                beta=0.0, z=-1.0, clip_coef=0.1, ent_coef=0.01, vf_coef=0.5, norm_adv=True)
+            loss, _ = sppo_loss(
+                lg,
+                actions,
+                old_logprobs,
+                advantages,
+                v,
+                returns,
+                torch.zeros(256),
+                alpha=1.0,
+                beta=0.0,
+                z=-1.0,
+                clip_coef=0.1,
+                ent_coef=0.01,
+                vf_coef=0.5,
+                norm_adv=True,
+            )
         else:
             loss = reference_ppo_loss(lg, actions, old_logprobs, advantages, v, returns, 0.1, 0.01, 0.5)
         loss.backward()
@@ -140,10 +156,10 @@ def test_gae_by_hand():
     gamma, lam = 0.9, 0.5
     rewards = torch.tensor([[1.0], [0.0], [2.0]])
     values = torch.tensor([[0.5], [0.2], [0.1]])
-    dones = torch.tensor([[0.0], [0.0], [1.0]])   # the episode ended after step 1; obs[2] starts a new one
+    dones = torch.tensor([[0.0], [0.0], [1.0]])  # the episode ended after step 1; obs[2] starts a new one
     adv, ret = gae(rewards, values, dones, torch.tensor([0.3]), torch.tensor([0.0]), gamma, lam)
     d2 = 2.0 + gamma * 0.3 - 0.1
-    d1 = 0.0 - 0.2                                   # no bootstrap across the episode boundary
+    d1 = 0.0 - 0.2  # no bootstrap across the episode boundary
     d0 = 1.0 + gamma * 0.2 - 0.5
     expected = torch.tensor([[d0 + gamma * lam * d1], [d1], [d2]])
     torch.testing.assert_close(adv, expected)
@@ -153,7 +169,7 @@ def test_gae_by_hand():
 def test_truncation_is_bootstrapped_and_termination_is_not():
     reward = np.array([1.0, 1.0, 1.0, 1.0])
     terminations = np.array([False, True, False, True])
-    truncations = np.array([False, False, True, True])   # env 3: both (a real end on the last frame)
+    truncations = np.array([False, False, True, True])  # env 3: both (a real end on the last frame)
     final_obs = np.array([None, np.full(2, 1.0), np.full(2, 2.0), np.full(2, 3.0)], dtype=object)
     out = bootstrap_truncated(reward, terminations, truncations, final_obs, lambda x: 10 * x[:, 0], 0.5)
     np.testing.assert_array_equal(out, [1.0, 1.0, 1.0 + 0.5 * 20.0, 1.0])
@@ -164,9 +180,9 @@ def test_bsc_flip_rate_mapping_and_seeding():
     p, n = 0.1, 200_000
     rewards = np.random.default_rng(0).choice([0.0, 1.0], size=(n // 8, 8))
     noisy, flips = bsc(rewards, p, np.random.default_rng(123))
-    tol = 5 * np.sqrt(p * (1 - p) / n)                      # 5 binomial standard errors
+    tol = 5 * np.sqrt(p * (1 - p) / n)  # 5 binomial standard errors
     assert abs(flips.mean() - p) < tol
-    assert set(np.unique(noisy[flips] + rewards[flips])) == {1.0}   # 0 -> 1 and 1 -> 0
+    assert set(np.unique(noisy[flips] + rewards[flips])) == {1.0}  # 0 -> 1 and 1 -> 0
     np.testing.assert_array_equal(noisy[~flips], rewards[~flips])
     again, _ = bsc(rewards, p, np.random.default_rng(123))
     np.testing.assert_array_equal(noisy, again)

@@ -1,5 +1,6 @@
 """sppo_atari.py on a real ALE game: env-id resolution, episodic-life/score semantics, an end-to-end run
 (tags, checkpoint -> resume with no gap or duplicate, determinism), the NaN guard, and bad inputs."""
+
 import glob
 import os
 import shutil
@@ -19,14 +20,39 @@ pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the q
 
 SCRIPT = os.path.join(ROOT, "sppo_atari.py")
 # 4 updates of 4 envs x 64 steps: long enough for random Breakout games to end (episodic_return is logged)
-GEOMETRY = ["--env-id", "Breakout", "--num-envs", "4", "--num-steps", "64", "--num-minibatches", "2",
-            "--update-epochs", "2", "--checkpoint-every", "1", "--no-cuda"]
+GEOMETRY = [
+    "--env-id",
+    "Breakout",
+    "--num-envs",
+    "4",
+    "--num-steps",
+    "64",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "2",
+    "--checkpoint-every",
+    "1",
+    "--no-cuda",
+]
 TINY = [*GEOMETRY, "--total-timesteps", "1024"]
 TAGS = {
-    "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate", "charts/clip_coef",
-    "charts/adv_sign_change_rate", "charts/bsc_flip_rate", "losses/policy_loss", "losses/reverse_loss",
-    "losses/actor_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/old_approx_kl",
-    "losses/clipfrac", "losses/explained_variance",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/learning_rate",
+    "charts/clip_coef",
+    "charts/adv_sign_change_rate",
+    "charts/bsc_flip_rate",
+    "losses/policy_loss",
+    "losses/reverse_loss",
+    "losses/actor_loss",
+    "losses/value_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/old_approx_kl",
+    "losses/clipfrac",
+    "losses/explained_variance",
 }
 
 
@@ -84,10 +110,10 @@ def test_episodic_life_and_raw_score_on_breakout():
     else:
         pytest.fail("no game over in 20k steps")
     assert ale.game_over() and ale.lives() == 0
-    assert life_ends == 4                       # Breakout: 5 lives, 4 life-loss ends, then the game over
+    assert life_ends == 4  # Breakout: 5 lives, 4 life-loss ends, then the game over
     assert info["episode"]["r"] == raw_sum > 0  # the full-game score: raw, unclipped (bricks are worth 1/4/7)
     assert info["episode"]["l"] >= 4 * len(frames_at_life_end)
-    env.reset()                                 # only now does the game restart
+    env.reset()  # only now does the game restart
     assert ale.lives() == 5 and ale.getEpisodeFrameNumber() < 200
     env.close()
 
@@ -112,14 +138,20 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     ckpt = sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["iteration"] == 2 and ckpt["global_step"] == 512
     shutil.copy(os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "at2.pt"))
-    resumed = run("--resume", run_dir)         # no other flags: the checkpoint's arguments are the defaults
+    resumed = run("--resume", run_dir)  # no other flags: the checkpoint's arguments are the defaults
     assert "resuming" in resumed.stdout and "update 3/4" in resumed.stdout and "update 2/4" not in resumed.stdout
 
     part_scalars, _ = scalars(run_dir)
-    for tag in ("losses/value_loss", "losses/policy_loss", "losses/reverse_loss", "charts/adv_sign_change_rate",
-                "charts/bsc_flip_rate", "losses/entropy"):
+    for tag in (
+        "losses/value_loss",
+        "losses/policy_loss",
+        "losses/reverse_loss",
+        "charts/adv_sign_change_rate",
+        "charts/bsc_flip_rate",
+        "losses/entropy",
+    ):
         got_steps = [s for s, _ in part_scalars[tag]]
-        assert got_steps == steps, (tag, got_steps)              # no gap, no duplicate
+        assert got_steps == steps, (tag, got_steps)  # no gap, no duplicate
         # the environments, noise and RNGs continue exactly: the resumed run is the uninterrupted one
         np.testing.assert_allclose([v for _, v in part_scalars[tag]], [v for _, v in full_scalars[tag]], rtol=1e-5)
     assert part_scalars["charts/episodic_return"] == full_scalars["charts/episodic_return"]
@@ -134,23 +166,27 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     run("--resume", os.path.join(run_dir, "at2.pt"))
     again, _ = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == steps
-    np.testing.assert_allclose([v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5)
+    np.testing.assert_allclose(
+        [v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5
+    )
 
 
 def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_path):
     # 6 updates, stopped after 2: the games restarted by the resume last long enough to end (a random game ~175 steps)
     six = [*GEOMETRY, "--total-timesteps", "1536", "--run-dir", str(tmp_path)]
-    run(*six, "--stop-after-updates", "2")                                   # the default backend: ale-vector
+    run(*six, "--stop-after-updates", "2")  # the default backend: ale-vector
     run_dir = only_run(tmp_path)
     ckpt = sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["iteration"] == 2
     before, _ = scalars(run_dir)
-    resumed = run("--resume", run_dir, "--env-threads", "1", "--stop-after-updates", "100")  # bookkeeping flags: may change
+    resumed = run(
+        "--resume", run_dir, "--env-threads", "1", "--stop-after-updates", "100"
+    )  # bookkeeping flags: may change
     assert "resuming" in resumed.stdout and "update 3/6" in resumed.stdout and "update 6/6" in resumed.stdout
     after, _ = scalars(run_dir)
     for tag in ("losses/value_loss", "losses/reverse_loss", "charts/SPS", "charts/adv_sign_change_rate"):
-        assert [s for s, _ in after[tag]] == [256 * i for i in range(1, 7)], tag   # no gap, no duplicate
-        assert after[tag][:2] == before[tag][:2]                              # the first process's logs kept
+        assert [s for s, _ in after[tag]] == [256 * i for i in range(1, 7)], tag  # no gap, no duplicate
+        assert after[tag][:2] == before[tag][:2]  # the first process's logs kept
     returns = after["charts/episodic_return"]
     assert [s for s, _ in returns] == sorted(s for s, _ in returns) and returns[-1][0] > 512  # games after the resume
     assert sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["global_step"] == 1536
@@ -186,7 +222,9 @@ def test_non_finite_loss_or_gradient_saves_a_checkpoint_and_stops(poison, tmp_pa
         return loss, stats
 
     monkeypatch.setattr(sppo_atari, "sppo_loss", poisoned)
-    args, _ = sppo_atari.parse_args([*GEOMETRY, "--total-timesteps", "1024", "--run-dir", str(tmp_path), "--checkpoint-every", "0"])
+    args, _ = sppo_atari.parse_args(
+        [*GEOMETRY, "--total-timesteps", "1024", "--run-dir", str(tmp_path), "--checkpoint-every", "0"]
+    )
     with pytest.raises(SystemExit) as exit_info:
         sppo_atari.main(args)
     assert exit_info.value.code == 3
@@ -242,14 +280,19 @@ def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoint
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1, p.stderr
     assert lines[0].startswith("sppo_atari.py: error: " + flag) and message in lines[0], lines[0]
-    assert "A.L.E" not in p.stdout + p.stderr        # refused before any environment was made
+    assert "A.L.E" not in p.stdout + p.stderr  # refused before any environment was made
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    for line in proc.stdout:                     # a cluster's time limit arrives mid-run
+    proc = subprocess.Popen(
+        [sys.executable, SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    for line in proc.stdout:  # a cluster's time limit arrives mid-run
         if line.startswith("update 2/4"):
             proc.send_signal(signal.SIGTERM)
             break
@@ -272,17 +315,17 @@ def test_eval_only_plays_full_games_logs_them_and_never_trains(foreign_checkpoin
     first, second = run(*argv), run(*argv)
     line = [x for x in first.stdout.splitlines() if x.startswith("eval of ")]
     assert line and "(step 256, sampled actions)" in line[0] and "over 3 full games" in line[0], first.stdout
-    assert line[0] in second.stdout                                            # seeded: the same games again
+    assert line[0] in second.stdout  # seeded: the same games again
     assert (open(ckpt, "rb").read(), sorted(os.listdir(run_dir))) == (before[0], sorted(before[1] + ["eval"]))
     evals = scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]
     assert [s for s, _ in evals] == [256, 256] and evals[0][1] == evals[1][1]
-    assert "update " not in first.stdout                                       # no training
+    assert "update " not in first.stdout  # no training
 
 
 def test_save_model_then_evaluate_it_with_a_video(tmp_path):
     run(*GEOMETRY, "--total-timesteps", "256", "--run-dir", str(tmp_path), "--run-name", "r", "--save-model")
     model = str(tmp_path / "r" / "model.pt")
-    saved = torch.load(model, weights_only=False)                               # portable: a plain torch file
+    saved = torch.load(model, weights_only=False)  # portable: a plain torch file
     assert saved["kind"] == "model" and "optimizer" not in saved and saved["global_step"] == 256
     p = run("--resume", model, "--eval-only", "--eval-episodes", "2", "--eval-sample", "--capture-video")
     assert "eval of " in p.stdout and "(step 256, sampled actions)" in p.stdout and "over 2 full games" in p.stdout

@@ -1,6 +1,7 @@
 """benchmark/stats.py against answers known in closed form: the IQM of a known set, the probability of improvement
 of two normals, the optimality gap, human normalisation, and the bootstrap interval's coverage over many
 simulated studies (rliable's definitions: Agarwal et al., NeurIPS 2021)."""
+
 import math
 import os
 import sys
@@ -16,10 +17,10 @@ import stats  # noqa: E402
 
 
 def test_iqm_is_the_mean_of_the_middle_half():
-    x = np.arange(1.0, 9.0).reshape(2, 4)                  # 1..8: the middle half is 3, 4, 5, 6
+    x = np.arange(1.0, 9.0).reshape(2, 4)  # 1..8: the middle half is 3, 4, 5, 6
     assert stats.iqm(x) == 4.5
     outliers = np.array([[0.0, 1.0, 1.0, 1e9], [1.0, 1.0, -1e9, 1.0]])
-    assert stats.iqm(outliers) == 1.0                       # the tails do not move it
+    assert stats.iqm(outliers) == 1.0  # the tails do not move it
     rng = np.random.default_rng(0)
     y = rng.normal(size=(5, 22))
     assert stats.iqm(y) == pytest.approx(scipy.stats.trim_mean(y, 0.25, axis=None))  # rliable's aggregate_iqm
@@ -30,20 +31,24 @@ def test_iqm_is_the_mean_of_the_middle_half():
 def test_mean_and_optimality_gap():
     x = np.array([[0.5, 2.0], [1.0, 0.0]])
     assert stats.mean(x) == 0.875
-    assert stats.optimality_gap(x) == pytest.approx(1 - (0.5 + 1.0 + 1.0 + 0.0) / 4)   # 2.0 counts as 1
+    assert stats.optimality_gap(x) == pytest.approx(1 - (0.5 + 1.0 + 1.0 + 0.0) / 4)  # 2.0 counts as 1
 
 
 def test_probability_of_improvement_matches_mann_whitney_and_the_normal_closed_form():
     rng = np.random.default_rng(1)
     x, y = rng.normal(1.0, 1.0, size=(5, 3)), rng.normal(0.0, 1.0, size=(4, 3))
-    expected = np.mean([scipy.stats.mannwhitneyu(x[:, t], y[:, t], alternative="greater").statistic / 20 for t in range(3)])
+    expected = np.mean(
+        [scipy.stats.mannwhitneyu(x[:, t], y[:, t], alternative="greater").statistic / 20 for t in range(3)]
+    )
     assert stats.probability_of_improvement(x, y) == pytest.approx(expected)
     assert stats.probability_of_improvement(y, x) == pytest.approx(1 - expected)
     ties = np.ones((3, 2))
     assert stats.probability_of_improvement(ties, ties) == 0.5
     # X ~ N(1, 1), Y ~ N(0, 1): P(X > Y) = Phi(1 / sqrt 2) = 0.7602
     big_x, big_y = rng.normal(1.0, 1.0, size=(2000, 2)), rng.normal(0.0, 1.0, size=(2000, 2))
-    assert stats.probability_of_improvement(big_x, big_y) == pytest.approx(scipy.stats.norm.cdf(1 / math.sqrt(2)), abs=0.01)
+    assert stats.probability_of_improvement(big_x, big_y) == pytest.approx(
+        scipy.stats.norm.cdf(1 / math.sqrt(2)), abs=0.01
+    )
 
 
 def test_human_normalisation_and_game_names():
@@ -51,10 +56,12 @@ def test_human_normalisation_and_game_names():
     assert stats.atari_game("Hopper-v4") is None
     assert stats.human_normalized(1.7, "Breakout") == 0.0 and stats.human_normalized(30.5, "Breakout") == 1.0
     assert set(stats.ATARI_RANDOM) == set(stats.ATARI_HUMAN) and len(stats.ATARI_HUMAN) == 55
-    paper = ("Alien Assault Asterix BeamRider Centipede CrazyClimber DemonAttack Frostbite Gopher Gravitar Krull "
-             "MsPacman NameThisGame Qbert Riverraid RoadRunner Seaquest StarGunner TimePilot UpNDown VideoPinball "
-             "WizardOfWor Breakout Pong").split()
-    assert all(stats.ATARI_HUMAN[g] > stats.ATARI_RANDOM[g] for g in paper)   # the paper's 22 games, and the smoke's
+    paper = (
+        "Alien Assault Asterix BeamRider Centipede CrazyClimber DemonAttack Frostbite Gopher Gravitar Krull "
+        "MsPacman NameThisGame Qbert Riverraid RoadRunner Seaquest StarGunner TimePilot UpNDown VideoPinball "
+        "WizardOfWor Breakout Pong"
+    ).split()
+    assert all(stats.ATARI_HUMAN[g] > stats.ATARI_RANDOM[g] for g in paper)  # the paper's 22 games, and the smoke's
 
 
 def test_stratified_resampling_keeps_each_task_s_runs_in_their_column():
@@ -83,8 +90,10 @@ def test_intervals_of_differences_are_consistent_and_the_steps_add_up():
     rng = np.random.default_rng(3)
     a, b, c = (rng.normal(m, 1.0, size=(5, 4)) for m in (0.0, 0.5, 1.0))
     total = stats.interval(lambda x, z: stats.iqm(z) - stats.iqm(x), a, c, seed=4)
-    steps = [stats.interval(lambda x, y, z: stats.iqm(y) - stats.iqm(x), a, b, c, seed=4),
-             stats.interval(lambda x, y, z: stats.iqm(z) - stats.iqm(y), a, b, c, seed=4)]
+    steps = [
+        stats.interval(lambda x, y, z: stats.iqm(y) - stats.iqm(x), a, b, c, seed=4),
+        stats.interval(lambda x, y, z: stats.iqm(z) - stats.iqm(y), a, b, c, seed=4),
+    ]
     assert steps[0][0] + steps[1][0] == pytest.approx(total[0])
     assert all(lo <= point <= hi for point, lo, hi in (total, *steps))
 

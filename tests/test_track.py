@@ -1,5 +1,6 @@
 """--track: a tiny run writes an offline W&B run (WANDB_MODE=offline) whose history holds our tags and whose config
 is the Args; a resume continues the same W&B run; without wandb installed, --track is one line before any work."""
+
 import glob
 import os
 import struct
@@ -16,8 +17,26 @@ from wandb.proto import wandb_internal_pb2  # noqa: E402
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
-TINY = ["--env-id", "InvertedDoublePendulum", "--num-steps", "32", "--num-minibatches", "1", "--update-epochs", "1",
-        "--total-timesteps", "128", "--eval-every", "0", "--eval-episodes", "1", "--beta", "20", "--alpha", "0.5"]
+TINY = [
+    "--env-id",
+    "InvertedDoublePendulum",
+    "--num-steps",
+    "32",
+    "--num-minibatches",
+    "1",
+    "--update-epochs",
+    "1",
+    "--total-timesteps",
+    "128",
+    "--eval-every",
+    "0",
+    "--eval-episodes",
+    "1",
+    "--beta",
+    "20",
+    "--alpha",
+    "0.5",
+]
 
 
 def records(path):
@@ -30,8 +49,8 @@ def records(path):
         if block - pos % block < 7:  # a block's tail too short for a header is padding
             pos += block - pos % block
             continue
-        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
-        pending += data[pos + 7:pos + 7 + length]
+        _, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
+        pending += data[pos + 7 : pos + 7 + length]
         pos += 7 + length
         if kind in (1, 4):
             record = wandb_internal_pb2.Record()
@@ -46,8 +65,13 @@ def offline_runs(run_dir):
 
 def run(*argv):
     env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="offline", WANDB_SILENT="true")
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "sppo_continuous_discrete.py"), *argv], capture_output=True,
-                       text=True, env=env, timeout=300)
+    p = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "sppo_continuous_discrete.py"), *argv],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     return p
 
@@ -69,7 +93,7 @@ def test_track_writes_an_offline_wandb_run_with_our_tags_and_a_resume_continues_
     assert not glob.glob(os.path.join(run_dir, "wandb", "**", "events.out.tfevents.*"), recursive=True)  # not copied
     run("--resume", run_dir, "--stop-after-updates", "100")
     second = [p for p in offline_runs(run_dir) if p != first]
-    assert len(second) == 1 and os.path.basename(second[0]) == os.path.basename(first)   # the same W&B run id
+    assert len(second) == 1 and os.path.basename(second[0]) == os.path.basename(first)  # the same W&B run id
     steps = set()
     for r in records(second[0]):
         if r.WhichOneof("record_type") == "history":
@@ -79,12 +103,18 @@ def test_track_writes_an_offline_wandb_run_with_our_tags_and_a_resume_continues_
 
 def test_track_without_wandb_is_one_line_before_any_work(monkeypatch, capsys):
     real = sppo_continuous_discrete.importlib.util.find_spec
-    monkeypatch.setattr(sppo_continuous_discrete.importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    monkeypatch.setattr(
+        sppo_continuous_discrete.importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "wandb" else real(name, *a),
+    )
     with pytest.raises(SystemExit) as e:
         sppo_continuous_discrete.parse_args(["--track"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and err == ["sppo_continuous_discrete.py: error: --track: needs wandb, which is not installed: "
-                                         "pip install -r requirements-track.txt"]
+    assert e.value.code == 2 and err == [
+        "sppo_continuous_discrete.py: error: --track: needs wandb, which is not installed: "
+        "pip install -r requirements-track.txt"
+    ]
 
 
 def test_the_six_scripts_track_with_one_function():
@@ -96,5 +126,12 @@ def test_the_six_scripts_track_with_one_function():
     import sppo_rlhf_imdb
     import sppo_rlhf_tldr
 
-    modules = (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete, sppo_rlhf_imdb, sppo_rlhf_tldr)
+    modules = (
+        sppo_atari,
+        sa2c_atari,
+        sppo_continuous_discrete,
+        sa2c_continuous_discrete,
+        sppo_rlhf_imdb,
+        sppo_rlhf_tldr,
+    )
     assert len({inspect.getsource(m.start_tracking) for m in modules}) == 1

@@ -1,5 +1,6 @@
 """--capture-video: the first environment's episodes become decodable MP4s under <run>/videos at CleanRL's schedule,
 on each script's default backend, and the training is the same with and without it (same seed, same losses)."""
+
 import glob
 import inspect
 import os
@@ -19,16 +20,51 @@ from conftest import ROOT
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
 CASES = {
-    "sppo_atari": (["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
-                    "--total-timesteps", "512", "--env-threads", "1"], (84, 84)),
-    "sa2c_continuous_discrete": (["--env-id", "LunarLanderContinuous", "--num-steps", "8", "--total-timesteps", "320",
-                                  "--log-every", "5", "--eval-every", "0", "--eval-episodes", "1"], (400, 600)),
+    "sppo_atari": (
+        [
+            "--num-envs",
+            "2",
+            "--num-steps",
+            "64",
+            "--num-minibatches",
+            "2",
+            "--update-epochs",
+            "1",
+            "--total-timesteps",
+            "512",
+            "--env-threads",
+            "1",
+        ],
+        (84, 84),
+    ),
+    "sa2c_continuous_discrete": (
+        [
+            "--env-id",
+            "LunarLanderContinuous",
+            "--num-steps",
+            "8",
+            "--total-timesteps",
+            "320",
+            "--log-every",
+            "5",
+            "--eval-every",
+            "0",
+            "--eval-episodes",
+            "1",
+        ],
+        (400, 600),
+    ),
 }
 
 
 def run(script, *argv):
-    p = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *argv], capture_output=True, text=True,
-                       timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    p = subprocess.run(
+        [sys.executable, os.path.join(ROOT, f"{script}.py"), *argv],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
 
 
@@ -50,7 +86,7 @@ def test_capture_video_writes_decodable_episodes_and_changes_no_transition(scrip
     ok, frame = capture.read()
     assert ok and frame.shape == (height, width, 3) and int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) > 10
     assert not os.path.exists(tmp_path / "plain" / "videos")
-    assert losses(str(tmp_path / "video")) == losses(str(tmp_path / "plain"))   # bit for bit
+    assert losses(str(tmp_path / "video")) == losses(str(tmp_path / "plain"))  # bit for bit
 
 
 def test_the_schedule_is_cleanrl_s():
@@ -60,23 +96,55 @@ def test_the_schedule_is_cleanrl_s():
         recorder.episode = episode
         if recorder.recording():
             scheduled.append(episode)
-    assert scheduled == [k ** 3 for k in range(10)] + [1000, 2000, 3000]       # gymnasium's capped_cubic_video_schedule
+    assert scheduled == [k**3 for k in range(10)] + [1000, 2000, 3000]  # gymnasium's capped_cubic_video_schedule
 
 
 def test_mujoco_renders_for_a_video_where_it_can(tmp_path):
-    probe = subprocess.run([sys.executable, "-c", "import sppo_continuous_discrete, gymnasium as gym; "
-                            "e = gym.make('InvertedDoublePendulum-v4', render_mode='rgb_array'); e.reset(seed=0); e.render()"],
-                           capture_output=True, text=True, cwd=ROOT)
+    probe = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sppo_continuous_discrete, gymnasium as gym; "
+            "e = gym.make('InvertedDoublePendulum-v4', render_mode='rgb_array'); e.reset(seed=0); e.render()",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     if probe.returncode != 0:
-        pytest.skip(f"MuJoCo cannot render here (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): "
-                    f"{(probe.stderr.strip().splitlines() or ['?'])[-1]}")
-    run("sppo_continuous_discrete", "--env-id", "InvertedDoublePendulum", "--num-steps", "64", "--num-minibatches", "1",
-        "--update-epochs", "1", "--total-timesteps", "128", "--eval-every", "0", "--eval-episodes", "1",
-        "--run-dir", str(tmp_path), "--run-name", "r", "--capture-video")
+        pytest.skip(
+            f"MuJoCo cannot render here (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): "
+            f"{(probe.stderr.strip().splitlines() or ['?'])[-1]}"
+        )
+    run(
+        "sppo_continuous_discrete",
+        "--env-id",
+        "InvertedDoublePendulum",
+        "--num-steps",
+        "64",
+        "--num-minibatches",
+        "1",
+        "--update-epochs",
+        "1",
+        "--total-timesteps",
+        "128",
+        "--eval-every",
+        "0",
+        "--eval-episodes",
+        "1",
+        "--run-dir",
+        str(tmp_path),
+        "--run-name",
+        "r",
+        "--capture-video",
+    )
     ok, frame = cv2.VideoCapture(str(tmp_path / "r" / "videos" / "episode-0.mp4")).read()
     assert ok and frame.shape == (480, 480, 3)
 
 
 def test_the_four_control_scripts_record_with_one_class():
-    texts = {inspect.getsource(m.VideoRecorder) for m in (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete)}
+    texts = {
+        inspect.getsource(m.VideoRecorder)
+        for m in (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete)
+    }
     assert len(texts) == 1
