@@ -27,7 +27,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, fields
-from typing import Literal, Optional
+from typing import Literal
 
 if sys.platform.startswith("linux") and "DISPLAY" not in os.environ:  # headless: MuJoCo renders (--capture-video)
     os.environ.setdefault("MUJOCO_GL", "egl")  # through EGL, unless told otherwise
@@ -71,19 +71,19 @@ class Args:
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
     wandb_project_name: str = "symmetric-rl"
     """the wandb's project name"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
     """whether to capture videos of the agent performances (the first environment's episodes, in `<run>/videos`)"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
     run_name: str = ""
-    """this run's directory under `--run-dir` (default: `{task}__{exp_name}__{seed}__{unix time}`, as CleanRL names runs); a fixed name lets a rerun find its run"""
+    """this run's directory under `--run-dir` (default: CleanRL's `{task}__{exp_name}__{seed}__{unix time}`); a fixed name lets a rerun find it"""
     checkpoint_every: int = 1000
     """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
-    stop_after_updates: Optional[int] = None
+    stop_after_updates: int | None = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
     """if toggled, save the final agent to `model.pt` in the run directory (weights and Args, no optimizer: `--eval-only --resume` evaluates it)"""
@@ -948,7 +948,7 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     return returns
 
 
-def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
     the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
@@ -968,7 +968,7 @@ def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     return run.id
 
 
-def main(args: Args, checkpoint: Optional[dict] = None):
+def main(args: Args, checkpoint: dict | None = None):
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
     bins = args.bins if args.actions == "discrete" else None
@@ -1050,9 +1050,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
     writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
         table = {**vars(args), "batch_size": batch_size, "num_iterations": num_iterations}
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items())
-        )
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items()))
     recorder = (
         VideoRecorder(
             os.path.join(run_path, "videos"),

@@ -25,7 +25,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, fields
-from typing import Literal, Optional
+from typing import Literal
 
 import ale_py
 import cv2
@@ -58,19 +58,19 @@ class Args:
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
     wandb_project_name: str = "symmetric-rl"
     """the wandb's project name"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
     """whether to capture videos of the agent performances (the first environment's episodes, in `<run>/videos`)"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, saved models)"""
     run_name: str = ""
-    """this run's directory under `--run-dir` (default: CleanRL's `{env}__{exp_name}__{seed}__{unix time}`); a fixed name lets a rerun find its run"""
+    """this run's directory under `--run-dir` (default: CleanRL's `{env}__{exp_name}__{seed}__{unix time}`); a fixed name lets a rerun find it"""
     checkpoint_every: int = 50
     """write a resumable checkpoint every this many updates (and always at the end); 0 disables the periodic ones"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
-    stop_after_updates: Optional[int] = None
+    stop_after_updates: int | None = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
     """if toggled, save the final agent to `model.pt` in the run directory (weights and Args, no optimizer: `--eval-only --resume` evaluates it)"""
@@ -81,7 +81,7 @@ class Args:
     eval_sample: bool = False
     """if toggled, an evaluation samples the policy's actions instead of taking the most probable one"""
     env_backend: Literal["ale-vector", "gymnasium"] = "ale-vector"
-    """`ale-vector`: ale-py's C++ vector env, a thread pool (fast); `gymnasium`: the pipeline as Python wrappers, step for step SB3's (the reference). docs/usage.md says where they differ"""
+    """`ale-vector`: ale-py's C++ vector env, threaded (fast); `gymnasium`: Python wrappers, SB3's step for step (the reference; docs/usage.md)"""
     env_threads: int = 0
     """threads of the `ale-vector` backend's pool (0: one per available core)"""
     bf16: bool = False
@@ -1052,7 +1052,7 @@ class VideoRecorder:
             self.video = None
 
 
-def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
     the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
@@ -1072,7 +1072,7 @@ def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     return run.id
 
 
-def main(args: Args, checkpoint: Optional[dict] = None):
+def main(args: Args, checkpoint: dict | None = None):
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = args.total_timesteps // batch_size
@@ -1143,9 +1143,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
             "minibatch_size": minibatch_size,
             "num_iterations": num_iterations,
         }
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items())
-        )
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items()))
     recorder = (
         VideoRecorder(os.path.join(run_path, "videos"), 15, checkpoint.get("video_episode", 0) if checkpoint else 0)
         if args.capture_video

@@ -36,7 +36,6 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, fields
-from typing import Optional
 
 import numpy as np
 import torch
@@ -63,19 +62,19 @@ class Args:
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
     wandb_project_name: str = "symmetric-rl"
     """the wandb's project name"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, summary.json)"""
     run_name: str = ""
-    """this run's directory under `--run-dir` (default: `{task}__{exp_name}__{seed}__{unix time}`, as CleanRL names runs); a fixed name lets a rerun find its run"""
+    """this run's directory under `--run-dir` (default: CleanRL's `{task}__{exp_name}__{seed}__{unix time}`); a fixed name lets a rerun find it"""
     cache_dir: str = "~/.cache/symmetric_rl"
     """where the converted offline policy and the offline reward model are built once and kept"""
     checkpoint_every: int = 1
     """write a resumable checkpoint every this many updates (and always at the end); 0: only at the end"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
-    stop_after_updates: Optional[int] = None
+    stop_after_updates: int | None = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
     """if toggled, save the final policy (HF folder, or the LoRA adapter), tokenizer and value head to `model/`"""
@@ -1045,7 +1044,7 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
     return sums, sign_changes, nonzero
 
 
-def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
     the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
@@ -1065,7 +1064,7 @@ def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     return run.id
 
 
-def main(args: Args, checkpoint: Optional[dict] = None):
+def main(args: Args, checkpoint: dict | None = None):
     from accelerate import Accelerator
     from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
     from transformers.utils import logging as hf_logging
@@ -1256,7 +1255,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 "train_prompts": len(splits["train"]),
             }
             writer.add_text(
-                "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items())
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items())
             )
         print(
             f"{run_path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "

@@ -51,7 +51,6 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from dataclasses import asdict, dataclass, fields
-from typing import Optional
 
 import numpy as np
 import torch
@@ -80,19 +79,19 @@ class Args:
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install -r requirements-track.txt`)"""
     wandb_project_name: str = "symmetric-rl"
     """the wandb's project name"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     run_dir: str = "runs"
     """parent folder of the run directories (tensorboard events, checkpoints, summary.json)"""
     run_name: str = ""
-    """this run's directory under `--run-dir` (default: `{task}__{exp_name}__{seed}__{unix time}`, as CleanRL names runs); a fixed name lets a rerun find its run"""
+    """this run's directory under `--run-dir` (default: CleanRL's `{task}__{exp_name}__{seed}__{unix time}`); a fixed name lets a rerun find it"""
     cache_dir: str = "~/.cache/symmetric_rl"
     """where the converted offline policy, the supervised warm start and the offline reward model are built once and kept"""
     checkpoint_every: int = 1
     """write a resumable checkpoint every this many updates (and always at the end); 0: only at the end"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """checkpoint file (or run directory holding `checkpoint.pt`) to continue; the run goes on in that run directory"""
-    stop_after_updates: Optional[int] = None
+    stop_after_updates: int | None = None
     """stop cleanly, with a checkpoint, after this many updates in this process (time-limited cluster jobs)"""
     save_model: bool = False
     """if toggled, save the final policy (the LoRA adapter, or the HF folder), tokenizer and value head to `model/`"""
@@ -195,7 +194,7 @@ class Args:
     """test documents evaluated before the first update and after the last (the first of the test split)"""
     eval_batch_size: int = 16
     """prompts per generation batch in evaluation and in the rollout (fixed on resume: it orders the sampling)"""
-    judge_url: Optional[str] = None
+    judge_url: str | None = None
     """an OpenAI-compatible endpoint (e.g. https://api.openai.com/v1) judging the test summaries against the
     references, pairwise, A/B order randomised per pair; unset: no judge"""
     judge_model: str = "gpt-4-turbo-2024-04-09"
@@ -1385,7 +1384,7 @@ Summary B:
 
 FIRST provide a one-sentence comparison of the two summaries, explaining which you prefer and why. SECOND, on a new line, state only "A" or "B" to indicate your choice. Your response should use the format:
 Comparison: <one-sentence comparison and explanation>
-Preferred: <"A" or "B">"""
+Preferred: <"A" or "B">"""  # noqa: E501 (the prompt verbatim, its lines unbroken)
 
 
 class JudgeError(Exception):
@@ -1401,7 +1400,7 @@ def parse_judgement(text: str) -> str:
 
 
 def judge_pair(
-    url: str, model: str, api_key: Optional[str], document: str, a: str, b: str, timeout: float, retries: int = 2
+    url: str, model: str, api_key: str | None, document: str, a: str, b: str, timeout: float, retries: int = 2
 ) -> str:
     """One pairwise judgement from an OpenAI-compatible chat-completions endpoint: 'A', 'B' or 'tie'.
 
@@ -1448,7 +1447,7 @@ def judge_pair(
     return parse_judgement(content)
 
 
-def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
+def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
     """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
     saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
     the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
@@ -1468,7 +1467,7 @@ def start_tracking(args: Args, run_path: str, wandb_id: Optional[str]) -> str:
     return run.id
 
 
-def main(args: Args, checkpoint: Optional[dict] = None):
+def main(args: Args, checkpoint: dict | None = None):
     from datetime import timedelta
 
     from accelerate import Accelerator, InitProcessGroupKwargs
@@ -1723,7 +1722,7 @@ def main(args: Args, checkpoint: Optional[dict] = None):
                 "train_prompts": len(splits["train"]),
             }
             writer.add_text(
-                "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in table.items())
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items())
             )
         print(
             f"{run_path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "

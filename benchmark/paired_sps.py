@@ -893,7 +893,7 @@ def machine_meta(args, cleanrl_how, versions, load_start=float("nan")):
     ours = commit + (f" + uncommitted changes to {', '.join(dirty)}" if dirty else "")
     load = f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "?"
     return {
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": f"{os.cpu_count()} CPUs ({cpu or platform.processor() or '?'}), {platform.system()} {platform.release()}; "
         f"1-min load average {load_start:.2f} at the start, {load} at the end",
         "threads": f"{args.threads} per process (OMP_NUM_THREADS, MKL_NUM_THREADS, torch threads, our --env-threads); "
@@ -1131,7 +1131,7 @@ def profile(script, argv, threads, cuda=False):
         try:
             parsed = module.parse_args(full)
         except SystemExit as e:
-            raise BenchError(f"--profile-args rejected by {script}.py (exit {e.code}): see its message above")
+            raise BenchError(f"--profile-args rejected by {script}.py (exit {e.code}): see its message above") from None
         args = parsed[0]
         updates = args.total_timesteps // (args.num_envs * args.num_steps)
         try:
@@ -1196,7 +1196,7 @@ def parse_steps(text):
         try:
             n = int(value)
         except ValueError:
-            raise BenchError(f"--steps: {value!r} is not an integer")
+            raise BenchError(f"--steps: {value!r} is not an integer") from None
         if n < 1:
             raise BenchError(f"--steps: must be >= 1 (got {n})")
         for s in [name] if name else SETTINGS:

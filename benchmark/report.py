@@ -243,10 +243,10 @@ def attribution_section(cells, noise, methods, reps):
             continue
         first = authors or normalised
         order = [first, normalised, scaled, symmetric]
-        idx = {a: arms.index(a) for a in arms}
 
-        def step(a, b):  # IQM(b) - IQM(a), over the same bootstrap replicate of every arm
-            return lambda *m: stats.iqm(m[idx[b]]) - stats.iqm(m[idx[a]])
+        def step(a, b, arms=arms):  # IQM(b) - IQM(a), over the same bootstrap replicate of every arm
+            i, j = arms.index(a), arms.index(b)
+            return lambda *m: stats.iqm(m[j]) - stats.iqm(m[i])
 
         mats = [matrices[a] for a in arms]
         lines += [
@@ -443,7 +443,7 @@ def main(argv=None):
                 table.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
             if table:
                 rule = (
-                    "; improvements above %g %% left out" % args.exclude_above if args.exclude_above is not None else ""
+                    f"; improvements above {args.exclude_above:g} % left out" if args.exclude_above is not None else ""
                 )
                 lines += [
                     "",

@@ -24,9 +24,9 @@ def gpt2_tokenizer_dir(path):
 
 def build(root):
     from transformers import (
+        AutoTokenizer,
         BertConfig,
         BertForSequenceClassification,
-        AutoTokenizer,
         GPT2Config,
         GPT2LMHeadModel,
         GPT2Tokenizer,

@@ -11,11 +11,11 @@ import sys
 import numpy as np
 import pytest
 import torch
+from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sa2c_continuous_discrete as sa2c
 import sppo_continuous_discrete as sppo
-from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -176,7 +176,7 @@ def test_reward_noise_after_normalisation_statistics_and_logged_returns_clean(sc
     returns0, returns1 = out["0"][2]["charts/episodic_return"], out["0.3"][2]["charts/episodic_return"]
     lengths = [v for _, v in out["0"][2]["charts/episodic_length"]]
     assert returns0 == returns1 and len(returns0) >= 3
-    assert all(8.0 * l < r <= 9.4 * l for (_, r), l in zip(returns0, lengths))
+    assert all(8.0 * n < r <= 9.4 * n for (_, r), n in zip(returns0, lengths))
 
 
 @pytest.mark.parametrize("script", MODULES)

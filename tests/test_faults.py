@@ -19,6 +19,7 @@ import typing
 
 import pytest
 import torch
+from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sa2c_atari
@@ -27,7 +28,6 @@ import sppo_atari
 import sppo_continuous_discrete
 import sppo_rlhf_imdb
 import sppo_rlhf_tldr
-from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -399,7 +399,7 @@ def test_save_checkpoint_failure_removes_the_temporary_file_and_keeps_the_old(tm
 # ---- 3. float flags finite and in range; the weights checked after each update --------------------------------
 def float_flags(module):
     hints = typing.get_type_hints(module.Args)
-    return [f.name for f in dataclasses.fields(module.Args) if hints[f.name] in (float, typing.Optional[float])]
+    return [f.name for f in dataclasses.fields(module.Args) if hints[f.name] in (float, float | None)]
 
 
 @pytest.mark.parametrize("script", MODULES)

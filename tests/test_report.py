@@ -8,9 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-from torch.utils.tensorboard import SummaryWriter
-
 from conftest import ROOT
+from torch.utils.tensorboard import SummaryWriter
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import report  # noqa: E402

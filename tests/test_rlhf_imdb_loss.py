@@ -107,8 +107,11 @@ def test_padding_contributes_nothing_to_any_term():
         return total.detach(), vl.detach(), stats, z.grad, v.grad
 
     base = everything(logits, old, adv, values, old_values, returns)
+
     # garbage (large, not NaN) in every padded position of every input
-    junk = lambda x, scale: torch.where(pad.unsqueeze(-1) if x.dim() == 3 else pad, x * 0 + scale, x)
+    def junk(x, scale):
+        return torch.where(pad.unsqueeze(-1) if x.dim() == 3 else pad, x * 0 + scale, x)
+
     other = everything(
         junk(logits, 50.0),
         junk(old, -30.0),

@@ -13,12 +13,12 @@ import subprocess
 import sys
 
 import pytest
+import rlhf_fixtures
 import torch
+from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import rlhf_fixtures
 import sppo_rlhf_imdb
-from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 

@@ -254,9 +254,8 @@ def test_a_build_finished_twice_keeps_the_first(tmp_path):
 # ---- prompts and summaries ----
 @pytest.fixture(scope="module")
 def gpt2_tokenizer(tmp_path_factory):
-    from transformers import GPT2Tokenizer
-
     import rlhf_fixtures
+    from transformers import GPT2Tokenizer
 
     return m.prepare_tokenizer(
         GPT2Tokenizer.from_pretrained(rlhf_fixtures.gpt2_tokenizer_dir(str(tmp_path_factory.mktemp("tok"))))

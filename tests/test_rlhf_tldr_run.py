@@ -14,12 +14,12 @@ import sys
 import threading
 
 import pytest
+import rlhf_fixtures
 import torch
+from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import rlhf_fixtures
 import sppo_rlhf_tldr
-from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 

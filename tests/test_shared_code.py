@@ -6,7 +6,6 @@ import ast
 import os
 
 import pytest
-
 from conftest import ROOT
 
 ALGORITHM = {

@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 import scipy.stats
-
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))

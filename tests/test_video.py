@@ -9,13 +9,13 @@ import sys
 
 import cv2
 import pytest
+from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sa2c_atari
 import sa2c_continuous_discrete
 import sppo_atari
 import sppo_continuous_discrete
-from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
