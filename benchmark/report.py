@@ -326,13 +326,13 @@ def main(argv=None):
     parser.add_argument(
         "--baseline",
         default=None,
-        help="method the % improvements are computed against (default: each of PPO, A2C, DPPO, DA2C present)",
+        help="method the %% improvements are computed against (default: each of PPO, A2C, DPPO, DA2C present)",
     )
     parser.add_argument(
         "--exclude-above",
         type=float,
         default=None,
-        help="leave improvements above this many % out of the averages (the paper's outlier rule)",
+        help="leave improvements above this many %% out of the averages (the paper's outlier rule)",
     )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument(

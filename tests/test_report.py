@@ -161,3 +161,11 @@ def test_robust_statistics_have_intervals_that_contain_their_points_and_a_profil
     assert report.main([sweep, "--no-plots", "--attribution", "--out", out, "--reps", "200"]) == 0
     md = open(os.path.join(out, "report.md")).read()
     assert f"arms missing at this noise level: {', '.join(missing)}" in md
+
+
+def test_help_prints_every_flag():  # argparse expands % in help strings: a bare one crashed --help
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmark", "report.py"), "--help"], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert "--baseline" in out.stdout and "--exclude-above" in out.stdout and "--attribution" in out.stdout
