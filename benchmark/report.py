@@ -8,7 +8,16 @@ Each run is identified from the arguments it logged (the `hyperparameters` text)
 (`--exp-name`, which benchmark/run.sh sets to the preset's method name), the noise (`--bsc` or
 `--reward-noise-std`) and the seed. Its final score is its last evaluation (`eval/episodic_return`, the
 continuous scripts) or else the mean of its last 10 training episodes (`charts/episodic_return`); every table
-says which. Writes, into `--out` (default `<sweep>/report`):
+says which.
+
+RLHF runs (sppo_rlhf_imdb.py, sppo_rlhf_tldr.py) go into the same tables: their "environment" is the task and
+the policy (`imdb:gpt2`, `tldr:Qwen2-0.5B`, `imdb:smollm2` offline), their noise the TL;DR reward model's
+`--rm-label-noise` (0 for IMDB), their final score the last evaluation of the reward (`eval/reward`, IMDB) or
+the reward-model score (`eval/rm_score`, TL;DR) on the validation prompts, against the update number. Each RLHF
+environment also gets a table of every evaluation metric the script logs (reward, perplexities, win rates,
+ROUGE-L, the test split's at the end; `RLHF_METRICS`) with the value before the first update, and the
+probability of improvement over the baseline on each; its robust statistics are its own (one task), scores
+divided by |the baseline's mean|. Writes, into `--out` (default `<sweep>/report`):
 
   report.md      per noise level: env x method, mean +- standard error across seeds (n); wins of each symmetric
                  method over its baseline ("16 / 22"); % improvement over `--baseline` per method (the mean
@@ -17,11 +26,13 @@ says which. Writes, into `--out` (default `<sweep>/report`):
                  below as a table; with --attribution, the gap SPPO - PPO_authors (DSPPO - DPPO) split into
                  advantage normalisation, actor-loss scale and the rest, as differences of IQM with intervals
   scores.csv     one row per (env, noise, method): n, mean, se, which score
+  metrics.csv    RLHF runs: one row per (env, noise, method, metric): n, mean, se, the value at update 0
   robust.csv     per noise level and family (Atari, continuous): IQM, mean, optimality gap with 95 % stratified-
                  bootstrap intervals, and the probability of improvement over the baseline (benchmark/stats.py);
                  Atari scores human-normalised, the others divided by |the baseline's mean| on each env
   profile_<family>_<noise>.png   performance profiles (fraction of runs above each score), with bootstrap bands
-  curves_<env>_<noise>.png       learning curves, mean +- s.e. across seeds
+  curves_<env>_<noise>.png       learning curves, mean +- s.e. across seeds (RLHF: also
+                                 curves_<env>_<noise>_<metric>.png for each of its validation metrics)
   sign_change_<env>_<noise>.png  charts/adv_sign_change_rate, mean +- s.e. (the paper's Fig. 2)
 
 Runs that cannot be read (no event file, no logged arguments, no finished episode, a corrupt file) are listed
@@ -52,6 +63,38 @@ GRID = 100  # points of the common step grid for the curves
 # On the continuous tasks the authors' DPPO normalised its advantages as DSPPO does: that step is zero by construction.
 ATTRIBUTION = [("PPO_authors", "PPO", "PPO_scaled", "SPPO"), (None, "DPPO", "DPPO_scaled", "DSPPO")]
 STEPS = ["advantage normalisation", "actor-loss scale", "the rest (value/entropy balance, grad-norm clip)"]
+# RLHF: task -> its final score's tag and every metric the report tables, as (tag, +1 higher is better / -1 lower /
+# 0 neither). The tags are the ones sppo_rlhf_imdb.py and sppo_rlhf_tldr.py write (`eval/*`: validation prompts
+# every --eval-every updates; `test/*`: the TL;DR test split, before the first update and after the last).
+RLHF_METRICS = {
+    "imdb": (
+        "eval/reward",
+        [
+            ("eval/reward", +1),
+            ("eval/review_perplexity", -1),
+            ("eval/gen_perplexity_ref", 0),
+            ("charts/kl", 0),
+        ],
+    ),
+    "tldr": (
+        "eval/rm_score",
+        [
+            ("eval/rm_score", +1),
+            ("eval/rm_win_rate", +1),
+            ("eval/rouge_l", +1),
+            ("eval/ref_perplexity", -1),
+            ("eval/gen_perplexity_ref", 0),
+            ("eval/response_length", 0),
+            ("test/rm_score", +1),
+            ("test/rm_win_rate", +1),
+            ("test/judge_win_rate", +1),
+            ("test/rouge_l", +1),
+            ("test/ref_perplexity", -1),
+            ("charts/kl", 0),
+        ],
+    ),
+}
+ARROW = {+1: " ↑", -1: " ↓", 0: ""}
 
 
 def find_runs(root):
@@ -81,6 +124,40 @@ def read_run(path):
         events = acc.Scalars(tag) if tag in scalars else []
         return np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64)
 
+    written = max(os.path.getmtime(f) for f in glob.glob(os.path.join(path, "events.out.tfevents.*")))
+    if "env_id" not in params and "reward_model" in params:  # an RLHF run: no environment, a policy and a reward model
+        task = "tldr" if "sft_steps" in params else "imdb"
+        primary, metrics = RLHF_METRICS[task]
+        steps, values = series(primary)
+        if len(values) == 0:
+            raise ValueError(f"no evaluation yet ({primary})")
+        table = {}
+        for tag, _ in metrics:
+            s, v = series(tag)
+            if len(v):
+                table[tag] = {
+                    "final": float(v[-1]),
+                    "initial": float(v[0]) if s[0] == 0 else float("nan"),
+                    "curve": (s, v),
+                }
+        policy = str(params.get("policy", "?")).rstrip("/")
+        return {
+            "env": f"{task}:{os.path.basename(policy) or policy}",
+            "method": params.get("exp_name", "?"),
+            "noise": float(params.get("rm_label_noise", 0) or 0),
+            "seed": params.get("seed", "?"),
+            "final": float(values[-1]),
+            "kind": f"last evaluation ({primary})",
+            "curve": (steps, values),
+            "sign_change": series("charts/adv_sign_change_rate"),
+            "path": path,
+            "written": written,
+            "rlhf": {
+                "task": task,
+                "metrics": table,
+                "setting": {k: params.get(k, "?") for k in ("policy", "dataset", "reward_model")},
+            },
+        }
     if "eval/episodic_return" in scalars:
         steps, values = series("eval/episodic_return")
         final, kind = float(values[-1]), "last evaluation"
@@ -102,7 +179,7 @@ def read_run(path):
         "curve": (steps, values),
         "sign_change": series("charts/adv_sign_change_rate"),
         "path": path,
-        "written": max(os.path.getmtime(f) for f in glob.glob(os.path.join(path, "events.out.tfevents.*"))),
+        "written": written,
     }
 
 
@@ -219,7 +296,7 @@ def robust_section(cells, noise, methods, baseline, reps, out, family):
         ax.set_title(f"performance profile, {family}, noise {noise:g}")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        name = f"profile_{family}_{noise:g}.png"
+        name = re.sub(r"[^\w.-]+", "_", f"profile_{family}_{noise:g}") + ".png"
         fig.savefig(os.path.join(out, name), dpi=100)
         plt.close(fig)
         lines += [f"Performance profile: `{name}`.", ""]
@@ -278,8 +355,95 @@ def mean_se(values):
     return float(values.mean()), float(se)
 
 
-def fmt(mean, se, n):
-    return f"{mean:.1f} ± {se:.1f} ({n})" if not math.isnan(se) else f"{mean:.1f} ({n})"
+def fmt(mean, se, n, digits=1):
+    return f"{mean:.{digits}f} ± {se:.{digits}f} ({n})" if not math.isnan(se) else f"{mean:.{digits}f} ({n})"
+
+
+def rlhf_section(cells, noise, env, methods, baseline, reps):
+    """An RLHF environment's table of every metric its runs logged (the last value of each, mean ± s.e. across seeds,
+    and the value at update 0, before any training) and the probability of improvement over `baseline` on each
+    (lower is better for a perplexity: P(method < baseline) there), with 95 % stratified-bootstrap intervals.
+    -> (markdown lines, CSV rows)."""
+    runs = {m: cells[(noise, env, m)] for m in methods if (noise, env, m) in cells}
+    first = next(iter(runs.values()))[0]
+    task = first["rlhf"]["task"]
+    tags = [
+        (t, d) for t, d in RLHF_METRICS[task][1] if any(t in r["rlhf"]["metrics"] for rs in runs.values() for r in rs)
+    ]
+    setting = ", ".join(
+        f"{k} `{'`/`'.join(sorted({str(r['rlhf']['setting'][k]) for rs in runs.values() for r in rs}))}`"
+        for k in ("policy", "dataset", "reward_model")
+    )
+    lines = [
+        f"### {env}: RLHF metrics",
+        "",
+        f"{setting}. The last value of each metric (`eval/*`: validation prompts; `test/*`: the test split after the "
+        "last update), mean ± standard error across seeds (number of seeds); ↑ higher is better, ↓ lower. "
+        '"update 0" is the evaluation before the first update (the starting policy), averaged over all runs.',
+        "",
+        "| method | " + " | ".join(f"{t}{ARROW[d]}" for t, d in tags) + " |",
+        "|---|" + "---|" * len(tags),
+    ]
+    rows = []
+    start = []
+    for t, _ in tags:
+        v = [r["rlhf"]["metrics"][t]["initial"] for rs in runs.values() for r in rs if t in r["rlhf"]["metrics"]]
+        v = [x for x in v if np.isfinite(x)]
+        start.append(f"{np.mean(v):.3f}" if v else "–")
+    lines.append("| update 0 | " + " | ".join(start) + " |")
+    for m, rs in runs.items():
+        cols = []
+        for t, _ in tags:
+            finals = [r["rlhf"]["metrics"][t]["final"] for r in rs if t in r["rlhf"]["metrics"]]
+            initial = [r["rlhf"]["metrics"][t]["initial"] for r in rs if t in r["rlhf"]["metrics"]]
+            if not finals:
+                cols.append("–")
+                continue
+            mean, se = mean_se(finals)
+            cols.append(fmt(mean, se, len(finals), digits=3))
+            rows.append(
+                {
+                    "env": env,
+                    "noise": noise,
+                    "method": m,
+                    "metric": t,
+                    "n": len(finals),
+                    "mean": mean,
+                    "se": se,
+                    "initial": float(np.nanmean(initial)) if np.isfinite(initial).any() else float("nan"),
+                    "seeds": " ".join(sorted(str(r["seed"]) for r in rs if t in r["rlhf"]["metrics"])),
+                }
+            )
+        lines.append(f"| {m} | " + " | ".join(cols) + " |")
+    lines.append("")
+    directed = [(t, d) for t, d in tags if d != 0]
+    if baseline in runs and len(runs) > 1 and directed:
+        lines += [
+            f"Probability of improvement over {baseline} per metric (P(method > {baseline}) over seed pairs, ties ½; "
+            f"for a ↓ metric P(method < {baseline})), 95 % intervals from {reps} bootstrap replicates:",
+            "",
+            "| method | " + " | ".join(f"{t}{ARROW[d]}" for t, d in directed) + " |",
+            "|---|" + "---|" * len(directed),
+        ]
+        for i, m in enumerate(m for m in runs if m != baseline):
+            cols = []
+            for t, d in directed:
+                x = [d * r["rlhf"]["metrics"][t]["final"] for r in runs[m] if t in r["rlhf"]["metrics"]]
+                y = [d * r["rlhf"]["metrics"][t]["final"] for r in runs[baseline] if t in r["rlhf"]["metrics"]]
+                if not x or not y:
+                    cols.append("–")
+                    continue
+                point = stats.interval(
+                    stats.probability_of_improvement,
+                    np.asarray(x)[:, None],
+                    np.asarray(y)[:, None],
+                    reps=reps,
+                    seed=i,
+                )
+                cols.append(ci(*point))
+            lines.append(f"| {m} | " + " | ".join(cols) + " |")
+        lines.append("")
+    return lines, rows
 
 
 def on_grid(curves, grid):
@@ -292,7 +456,7 @@ def on_grid(curves, grid):
     return out
 
 
-def plot(groups, ylabel, title, path):
+def plot(groups, ylabel, title, path, xlabel="environment steps"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -310,7 +474,7 @@ def plot(groups, ylabel, title, path):
             se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
         ax.plot(grid, mean, label=f"{method} ({len(curves)} seeds)")
         ax.fill_between(grid, mean - se, mean + se, alpha=0.25)
-    ax.set_xlabel("environment steps")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend(fontsize=8)
@@ -383,7 +547,7 @@ def main(argv=None):
     for r in runs:
         cells[(r["noise"], r["env"], r["method"])].append(r)
     lines = [f"# Report: {args.sweep}", "", f"{len(runs)} runs read, {len(unreadable)} could not be read.", ""]
-    rows, robust_rows = [], []
+    rows, robust_rows, metric_rows = [], [], []
     for noise in sorted({k[0] for k in cells}):
         envs = sorted({k[1] for k in cells if k[0] == noise})
         methods = sorted({k[2] for k in cells if k[0] == noise})
@@ -396,6 +560,7 @@ def main(argv=None):
             "|---|" + "---|" * (len(methods) + 1),
         ]
         means, env_kinds = {}, {}
+        rlhf_envs = [e for e in envs if any("rlhf" in r for m in methods for r in cells.get((noise, e, m), []))]
         for env in envs:
             row = [env]
             for m in methods:
@@ -405,7 +570,7 @@ def main(argv=None):
                     continue
                 mean, se = mean_se([r["final"] for r in rs])
                 means[(env, m)] = mean
-                row.append(fmt(mean, se, len(rs)))
+                row.append(fmt(mean, se, len(rs), digits=3 if env in rlhf_envs else 1))
                 rows.append(
                     {
                         "env": env,
@@ -455,12 +620,23 @@ def main(argv=None):
                     *table,
                 ]
         lines.append("")
+        for env in rlhf_envs:
+            env_methods = [m for m in methods if (noise, env, m) in cells]
+            reference = (
+                args.baseline
+                if args.baseline in env_methods
+                else next((b for b, _ in PAIRS if b in env_methods), env_methods[0])
+            )
+            metric_lines, metric = rlhf_section(cells, noise, env, env_methods, reference, args.reps)
+            lines += metric_lines
+            metric_rows += metric
 
         # robust statistics per family of environments (Atari scores are human-normalised; the others are not comparable
         # with them), over the environments where every method of the family has runs
         for family, family_envs in (
             ("Atari", [e for e in envs if stats.atari_game(e)]),
-            ("continuous", [e for e in envs if not stats.atari_game(e)]),
+            ("continuous", [e for e in envs if not stats.atari_game(e) and e not in rlhf_envs]),
+            *((e, [e]) for e in rlhf_envs),  # an RLHF task is its own family: a reward is not comparable across tasks
         ):
             sub = {k: v for k, v in cells.items() if k[0] == noise and k[1] in family_envs}
             family_methods = sorted({k[2] for k in sub})
@@ -488,8 +664,28 @@ def main(argv=None):
                     if env_kinds[env] == {"last evaluation"}
                     else "training return (mean of last 10)"
                 )
+                xlabel = "environment steps"
                 safe = re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
-                plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"))
+                if env in rlhf_envs:
+                    label, xlabel = next(iter(env_kinds[env])).split("(")[-1].rstrip(")"), "update"
+                    runs_here = [r for m in methods for r in cells.get((noise, env, m), [])]
+                    for tag, _ in RLHF_METRICS[runs_here[0]["rlhf"]["task"]][1]:
+                        if not tag.startswith("eval/") or tag == RLHF_METRICS[runs_here[0]["rlhf"]["task"]][0]:
+                            continue
+                        groups = {
+                            m: [
+                                r["rlhf"]["metrics"][tag]["curve"]
+                                for r in cells[(noise, env, m)]
+                                if tag in r["rlhf"]["metrics"]
+                            ]
+                            for m in methods
+                            if (noise, env, m) in cells
+                        }
+                        groups = {m: c for m, c in groups.items() if c}
+                        if groups:
+                            name = re.sub(r"[^\w.-]+", "_", f"curves_{env}_{noise:g}_{tag.split('/')[-1]}") + ".png"
+                            plot(groups, tag, f"{env}, noise {noise:g}", os.path.join(out, name), xlabel="update")
+                plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"), xlabel=xlabel)
                 signs = {
                     m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells
                 }
@@ -498,6 +694,7 @@ def main(argv=None):
                     "advantage sign change (%)",
                     f"{env}, noise {noise:g}",
                     os.path.join(out, f"sign_change_{safe}.png"),
+                    xlabel=xlabel,
                 )
     if duplicates:
         lines += [
@@ -516,6 +713,13 @@ def main(argv=None):
         writer = csv.DictWriter(f, fieldnames=["env", "noise", "method", "n", "mean", "se", "score", "seeds"])
         writer.writeheader()
         writer.writerows(rows)
+    if metric_rows:
+        with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
+            writer = csv.DictWriter(
+                f, fieldnames=["env", "noise", "method", "metric", "n", "mean", "se", "initial", "seeds"]
+            )
+            writer.writeheader()
+            writer.writerows(metric_rows)
     with open(os.path.join(out, "robust.csv"), "w", newline="") as f:
         writer = csv.DictWriter(
             f, fieldnames=["noise", "method", "statistic", "point", "lo", "hi", "tasks", "runs", "scores"]
@@ -523,7 +727,8 @@ def main(argv=None):
         writer.writeheader()
         writer.writerows(robust_rows)
     print("\n".join(lines))
-    print(f"written to {out}/ (report.md, scores.csv, robust.csv{', PNGs' if not args.no_plots else ''})")
+    written = ", metrics.csv" if metric_rows else ""
+    print(f"written to {out}/ (report.md, scores.csv, robust.csv{written}{', PNGs' if not args.no_plots else ''})")
     return 0 if runs else 1
 
 

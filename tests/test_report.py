@@ -3,6 +3,7 @@ out exactly; an empty or corrupt run is reported, not fatal."""
 
 import csv
 import os
+import re
 import subprocess
 import sys
 
@@ -169,3 +170,83 @@ def test_help_prints_every_flag():  # argparse expands % in help strings: a bare
     )
     assert out.returncode == 0, out.stderr
     assert "--baseline" in out.stdout and "--exclude-above" in out.stdout and "--attribution" in out.stdout
+
+
+def fake_rlhf_run(root, task, method, seed, evals, policy="gpt2", noise=0.0, final_extra=None):
+    """An RLHF run folder as sppo_rlhf_imdb.py / sppo_rlhf_tldr.py write it: their arguments table (no env_id; a
+    policy, a reward model, TL;DR's sft_steps and rm_label_noise) and `eval/*` scalars at updates 0, 10, 20, ..."""
+    path = os.path.join(root, "jobs", f"{method}__{task}__s{seed}")
+    w = SummaryWriter(path)
+    args = {"exp_name": method, "seed": seed, "policy": policy, "dataset": "d", "reward_model": "rm", "alpha": 0.5}
+    if task == "tldr":
+        args.update(sft_steps=0, rm_label_noise=noise)
+    w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in args.items()))
+    for i, values in enumerate(evals):
+        for tag, v in values.items():
+            w.add_scalar(tag, v, 10 * i)
+    for tag, v in (final_extra or {}).items():
+        w.add_scalar(tag, v, 10 * (len(evals) - 1))
+    for step in (1, 2, 3):
+        w.add_scalar("charts/adv_sign_change_rate", 3.0, step)
+    w.close()
+    return path
+
+
+def test_rlhf_runs_get_the_score_table_metric_table_and_robust_statistics(tmp_path):
+    root = str(tmp_path / "sweep")
+    for seed, (ppo, sppo) in enumerate(((0.80, 0.90), (0.90, 0.95), (0.85, 0.92)), start=1):
+        for method, reward, ppl in (("PPO", ppo, 40.0 + seed), ("SPPO", sppo, 39.0 + seed)):
+            fake_rlhf_run(
+                root,
+                "imdb",
+                method,
+                seed,
+                [
+                    {"eval/reward": 0.5, "eval/review_perplexity": 33.0, "eval/gen_perplexity_ref": 10.0},
+                    {"eval/reward": reward, "eval/review_perplexity": ppl, "eval/gen_perplexity_ref": 12.0},
+                ],
+            )
+    for seed in (1, 2):
+        for method, score in (("PPO", 5.9), ("SPPO", 6.1), ("SPPO_b20", 6.3)):
+            fake_rlhf_run(
+                root,
+                "tldr",
+                method,
+                seed,
+                [{"eval/rm_score": 5.8, "eval/rouge_l": 0.2}, {"eval/rm_score": score, "eval/rouge_l": 0.25}],
+                policy="Qwen/Qwen2-0.5B",
+                noise=0.2,
+                final_extra={"test/rm_win_rate": 0.4 + seed / 10},
+            )
+    fake_run(root, "Alien", "PPO", 1, finals=[10.0] * 10)  # a control run beside them keeps its own family
+    fake_run(root, "Alien", "SPPO", 1, finals=[20.0] * 10)
+    assert report.main([root, "--no-plots", "--reps", "200"]) == 0
+    with open(os.path.join(root, "report", "scores.csv")) as f:
+        scores = {(r["env"], r["noise"], r["method"]): r for r in csv.DictReader(f)}
+    imdb = scores[("imdb:gpt2", "0.0", "SPPO")]
+    assert float(imdb["mean"]) == pytest.approx(0.92333333) and imdb["score"] == "last evaluation (eval/reward)"
+    assert float(scores[("tldr:Qwen2-0.5B", "0.2", "SPPO_b20")]["mean"]) == pytest.approx(6.3)
+    md = open(os.path.join(root, "report", "report.md")).read()
+    noise0, noise02 = md.split("## Noise 0.2")
+    assert "| imdb:gpt2 | 0.850 ± 0.029 (3) | 0.923 ± 0.015 (3) | last evaluation (eval/reward) |" in noise0
+    assert "SPPO beats PPO on **2 / 2** environments" in noise0  # Alien and IMDB
+    assert "### imdb:gpt2: RLHF metrics" in noise0 and "policy `gpt2`, dataset `d`, reward_model `rm`" in noise0
+    assert "| method | eval/reward ↑ | eval/review_perplexity ↓ | eval/gen_perplexity_ref |" in noise0
+    assert "| update 0 | 0.500 | 33.000 | 10.000 |" in noise0
+    assert "| SPPO | 0.923 ± 0.015 (3) | 41.000 ± 0.577 (3) | 12.000 ± 0.000 (3) |" in noise0
+    # P(SPPO > PPO) over the 9 seed pairs, ties 1/2: reward 8.5 / 9 (0.90 vs 0.90 ties), perplexity lower 7 / 9
+    assert re.search(r"\| SPPO \| 0\.944 \[[^]]+\] \| 0\.778 \[[^]]+\] \|\n", noise0)
+    assert "### imdb:gpt2: robust statistics" in noise0 and "### Atari: robust statistics" in noise0
+    assert "divided by |mean of PPO| per env" in noise0.split("### imdb:gpt2: robust statistics")[1]
+    assert "### tldr:Qwen2-0.5B: RLHF metrics" in noise02 and "test/rm_win_rate ↑" in noise02
+    assert "| SPPO_b20 | 6.300 ± 0.000 (2) | 0.250 ± 0.000 (2) | 0.550 ± 0.050 (2) |" in noise02
+    assert "| SPPO_b20 | 1.000 [1.000, 1.000] |" in noise02  # P(SPPO_b20 > PPO) on the RM score
+    with open(os.path.join(root, "report", "metrics.csv")) as f:
+        metrics = {(r["env"], r["method"], r["metric"]): r for r in csv.DictReader(f)}
+    assert float(metrics[("imdb:gpt2", "PPO", "eval/review_perplexity")]["initial"]) == 33.0
+    assert int(metrics[("tldr:Qwen2-0.5B", "SPPO", "test/rm_win_rate")]["n"]) == 2
+    out = str(tmp_path / "plots")
+    assert report.main([root, "--out", out, "--reps", "100"]) == 0
+    pngs = set(os.listdir(out))
+    assert {"curves_imdb_gpt2_0.png", "curves_imdb_gpt2_0_review_perplexity.png", "profile_imdb_gpt2_0.png"} <= pngs
+    assert {"curves_tldr_Qwen2-0.5B_0.2.png", "sign_change_tldr_Qwen2-0.5B_0.2.png"} <= pngs
