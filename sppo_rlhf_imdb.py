@@ -35,7 +35,7 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -964,19 +964,32 @@ class NonFinite(Exception):
         self.epoch = epoch
 
 
+# ppo_update's per-token sums that the logs show as means (`losses/<name>`), in their order there
+LOSS_SUMS = (
+    "policy_loss",
+    "reverse_loss",
+    "actor_loss",
+    "approx_kl",
+    "clipfrac",
+    "value_loss",
+    "value_clipfrac",
+    "entropy",
+)
+
+
 def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_reduce, micro: int):
     """K epochs over this process's rollout `b`, one optimiser step per minibatch (micro-batches accumulate).
 
     Advantages are standardised per minibatch over its valid tokens on all processes together, and every
     loss is a sum over valid tokens divided by the minibatch's valid-token count, so the step is the same
     whatever the micro-batch size or the number of processes. Raises NonFinite before a step whose loss or
-    gradient norm is not finite (on every process at once). Returns (sums, sign_changes, nonzero): gradient-
-    free token sums of policy, reverse, actor, approx_kl, clipfrac, value, value_clipfrac, entropy, tokens.
+    gradient norm is not finite (on every process at once). Returns this process's gradient-free sums, by name:
+    each of LOSS_SUMS summed over valid tokens (a per-token mean once divided by `tokens`, the valid tokens trained
+    on), and the advantages' `sign_changes` under the normalisation among the `nonzero_advantages` valid tokens.
     """
     world, local_batch = accelerator.num_processes, len(b["mask"])
     local_mb = args.minibatch_size // world
-    sums = torch.zeros(9, dtype=torch.float64)
-    sign_changes = nonzero = 0.0
+    sums = dict.fromkeys((*LOSS_SUMS, "tokens", "sign_changes", "nonzero_advantages"), 0.0)
     for epoch in range(args.update_epochs):
         order = torch.randperm(local_batch)
         for start in range(0, local_batch, local_mb):
@@ -985,8 +998,8 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
             n_tokens = float(all_reduce(mb_mask.sum().double()).item())
             adv = normalize_advantages(raw, mb_mask, all_reduce) if args.norm_adv else raw
             nz = (raw != 0) & (mb_mask > 0)  # Fig. 2's confusion: valid tokens whose sign flips (exact zeros ignored)
-            sign_changes += float((nz & (torch.sign(raw) != torch.sign(adv))).sum())
-            nonzero += float(nz.sum())
+            sums["sign_changes"] += float((nz & (torch.sign(raw) != torch.sign(adv))).sum())
+            sums["nonzero_advantages"] += float(nz.sum())
             finite = True
             for k in range(0, local_mb, micro):
                 mi, m = mb[k : k + micro], mb_mask[k : k + micro]
@@ -1017,23 +1030,16 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
                     vclip = ((new_values - b["values"][mi]).abs() > args.clip_range_vf).float() * (
                         args.clip_range_vf > 0
                     )
-                    sums += (
-                        torch.stack(
-                            [
-                                stats["policy_loss"],
-                                stats["reverse_loss"],
-                                stats["actor_loss"],
-                                stats["approx_kl"],
-                                stats["clipfrac"],
-                                v_loss * n_tokens,
-                                (vclip * m).sum(),
-                                ent * n_tokens,
-                                m.sum(),
-                            ]
-                        )
-                        .double()
-                        .cpu()
-                    )
+                    step = {
+                        **stats,  # policy_loss, reverse_loss, actor_loss, approx_kl, clipfrac
+                        "value_loss": v_loss * n_tokens,
+                        "value_clipfrac": (vclip * m).sum(),
+                        "entropy": ent * n_tokens,
+                        "tokens": m.sum(),
+                    }
+                    # one device-to-host copy per micro-batch; the sums are float64, as the logs' means
+                    for name, v in zip(step, torch.stack(list(step.values())).double().cpu().tolist()):
+                        sums[name] += v
             grad_norm = accelerator.clip_grad_norm_(params, args.max_grad_norm)
             bad = all_reduce(torch.tensor([0.0 if finite and torch.isfinite(grad_norm) else 1.0], dtype=torch.float64))
             if bad.item() > 0:
@@ -1041,7 +1047,7 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
                 raise NonFinite(epoch + 1)
             optimizer.step()
             optimizer.zero_grad()
-    return sums, sign_changes, nonzero
+    return sums
 
 
 def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
@@ -1064,71 +1070,153 @@ def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
     return run.id
 
 
-def main(args: Args, checkpoint: dict | None = None):
+# ------------------------------------------------------------------------------------------------
+# The run, as steps. main() calls them in order: set-up (processes, run directory, data, models, the
+# policy and its resume, logs), then per update rollout -> score -> advantages -> update -> log ->
+# evaluate -> checkpoint -> stop, then the summary. Every process runs every step, because the
+# collectives inside must be joined by all; only the main process prints, builds caches and writes.
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Dist:
+    """This run's processes (one, or one per `accelerate launch` rank) and the few collectives the steps use; with one
+    process each collective is the identity."""
+
+    accelerator: object  # accelerate.Accelerator
+    device: torch.device
+    rank: int
+    world: int
+    is_main: bool
+    bf16: bool
+    made: list = field(default_factory=list)  # folders created before the inputs were checked: die() removes them
+
+    def all_reduce(self, t):
+        """A sum over processes (the identity with one)."""
+        if self.world > 1:
+            t = t.to(self.device)
+            torch.distributed.all_reduce(t)
+        return t
+
+    def anywhere(self, flag: bool) -> bool:
+        """True on every process if it is true on one."""
+        return bool(self.all_reduce(torch.tensor([float(flag)], dtype=torch.float64)).item())
+
+    def sum_named(self, sums: dict) -> dict:
+        """Named statistics, each summed over processes, in one all-reduce: stacked as float64 in the dict's key order,
+        which is the same on every process (the same code built it). Values are Python floats."""
+        total = self.all_reduce(torch.stack([torch.as_tensor(v, dtype=torch.float64).cpu() for v in sums.values()]))
+        return dict(zip(sums, total.cpu().tolist()))
+
+    def broadcast(self, objects: list) -> list:
+        """The main process's `objects` (a list, filled in place) on every process."""
+        if self.world > 1:
+            torch.distributed.broadcast_object_list(objects, src=0)
+        return objects
+
+    def die(self, flag: str, message: str):
+        """fail() from the main process only (one line, however many processes), leaving no folder this run made."""
+        if self.is_main:
+            print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
+            with contextlib.suppress(OSError):
+                if self.made:
+                    os.remove(os.path.join(self.made[0], ".lock"))
+                for folder in self.made:  # the run directory, then the parents it needed, while they stay empty
+                    os.rmdir(folder)
+        sys.exit(2)
+
+
+@dataclass
+class Run:
+    """What the training loop's steps share, built once by set_up_training()."""
+
+    args: Args
+    dist: Dist
+    path: str  # the run directory
+    tokenizer: object  # the policy's; left padding and truncation, so that a prompt ends where its continuation starts
+    policy: PolicyWithValue
+    ddp_policy: nn.Module  # the same policy as the update steps it (wrapped by DDP under a launcher)
+    reference_lm: (
+        nn.Module | None
+    )  # the frozen initial policy; None with LoRA (the adapter switched off is the reference)
+    reward_model: nn.Module
+    rm_tokenizer: object
+    label: int  # the reward model's positive class
+    params: list  # the trainable parameters
+    trainable: set  # their names: what a checkpoint holds
+    optimizer: torch.optim.Optimizer
+    texts: list  # every review
+    train: np.ndarray  # the indices of the training prompts' reviews
+    eval_prompts: list  # this process's share of the fixed validation prompts
+    ppl_reviews: list  # this process's share of the validation reviews whose perplexity is measured
+    history: list  # every evaluation so far, in order (checkpointed)
+    saved: list  # the updates whose checkpoints were written, the last one last
+    writer: object = None  # tensorboard's SummaryWriter (the main process only)
+    wandb_id: str | None = None
+
+    @property
+    def ckpt_path(self) -> str:
+        return os.path.join(self.path, "checkpoint.pt")
+
+
+def first_line(e: Exception) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def start_processes(args: Args) -> Dist:
+    """The Accelerator: this process's place among those of `accelerate launch` (or the only one), its device and
+    precision. Quiets transformers: our lines are the log."""
     from accelerate import Accelerator
-    from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
     from transformers.utils import logging as hf_logging
 
     hf_logging.set_verbosity_error()  # the LOAD REPORTs of a classifier head are expected, not news
     hf_logging.disable_progress_bar()  # our progress lines are the log; errors stay one line
     bf16 = args.cuda and torch.cuda.is_bf16_supported()
     accelerator = Accelerator(cpu=not args.cuda, mixed_precision="bf16" if bf16 else "no")
-    device, rank, world = accelerator.device, accelerator.process_index, accelerator.num_processes
-    is_main = accelerator.is_main_process
+    return Dist(
+        accelerator,
+        accelerator.device,
+        accelerator.process_index,
+        accelerator.num_processes,
+        accelerator.is_main_process,
+        bf16,
+    )
 
-    made = []  # folders this run created before its inputs were checked: a refused run leaves nothing behind
 
-    def die(flag, message):  # fail() from the main process only: one line, however many processes
-        if is_main:
-            print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
-            with contextlib.suppress(OSError):
-                if made:
-                    os.remove(os.path.join(made[0], ".lock"))
-                for folder in made:  # the run directory, then the parents it needed, while they stay empty
-                    os.rmdir(folder)
-        sys.exit(2)
-
-    def first_line(e):
-        return str(e).splitlines()[0] if str(e) else type(e).__name__
-
+def check_processes(args: Args, checkpoint: dict | None, dist: Dist):
+    """The flag checks that need the process count: a checkpoint resumes with as many processes as wrote it (each
+    holds its own RNG state), and every batch divides evenly among them."""
+    world = dist.world
     if checkpoint is not None and checkpoint["processes"] != world:
-        die("--resume", f"the checkpoint was written by {checkpoint['processes']} process(es), this run has {world}")
+        dist.die(
+            "--resume", f"the checkpoint was written by {checkpoint['processes']} process(es), this run has {world}"
+        )
     if args.trajectories_per_update % world or args.minibatch_size % world:
-        die(
+        dist.die(
             "--minibatch-size",
             f"--trajectories-per-update {args.trajectories_per_update} and --minibatch-size "
             f"{args.minibatch_size} must both divide among the {world} processes",
         )
     if args.micro_batch_size and (args.minibatch_size // world) % args.micro_batch_size:
-        die(
+        dist.die(
             "--micro-batch-size",
             f"{args.micro_batch_size} does not divide the per-process minibatch of {args.minibatch_size // world}",
         )
-    local_batch = args.trajectories_per_update // world
-    micro = args.micro_batch_size or args.minibatch_size // world
 
-    def all_reduce(t):  # a sum over processes (identity with one)
-        if world > 1:
-            t = t.to(device)
-            torch.distributed.all_reduce(t)
-        return t
 
-    def anywhere(flag: bool) -> bool:  # true on every process if it is true on one
-        return bool(all_reduce(torch.tensor([float(flag)], dtype=torch.float64)).item())
-
-    # --- run directory: named and locked by the main process before any work; its name and verdict go to all ---
+def open_run_dir(args: Args, checkpoint: dict | None, dist: Dist, task: str):
+    """The run directory (a new one, or the checkpoint's), created and locked by the main process before any work;
+    its name and the verdict go to every process, so all stop together when it is refused. Returns (path, the lock's
+    fd or None)."""
     if checkpoint is None:
         run_path = os.path.join(
-            args.run_dir, args.run_name or f"imdb__{args.exp_name}__{args.seed}__{int(time.time())}"
+            args.run_dir, args.run_name or f"{task}__{args.exp_name}__{args.seed}__{int(time.time())}"
         )
     else:
         run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    ckpt_path = os.path.join(run_path, "checkpoint.pt")
     lock, verdict = None, [run_path, 0]
-    if is_main and not args.prepare_only:
+    if dist.is_main and not args.prepare_only:
         folder = os.path.abspath(run_path)
         while not os.path.exists(folder):
-            made.append(folder)
+            dist.made.append(folder)
             folder = os.path.dirname(folder)
         try:
             lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")
@@ -1136,21 +1224,28 @@ def main(args: Args, checkpoint: dict | None = None):
                 start_fresh(run_path)
         except SystemExit as e:  # its one line is printed: every process leaves with its code
             verdict[1] = e.code
-    if world > 1:
-        torch.distributed.broadcast_object_list(verdict, src=0)
-    run_path, ckpt_path = verdict[0], os.path.join(verdict[0], "checkpoint.pt")
-    if verdict[1]:
-        sys.exit(verdict[1])
+    run_path, code = dist.broadcast(verdict)
+    if code:
+        sys.exit(code)
+    return run_path, lock
 
-    # --- data and models: the main process builds the offline caches (once) and tells the others how it went ---
-    cache_dir = os.path.expanduser(args.cache_dir)
+
+def load_data(args: Args, dist: Dist):
+    """The reviews, their labels (or None) and the four disjoint splits of them."""
     try:
         texts, labels = load_reviews(args.dataset)
         splits = split_reviews(len(texts), args)
     except Exception as e:
-        die("--dataset", f"cannot use {args.dataset!r}: {first_line(e)}")
+        dist.die("--dataset", f"cannot use {args.dataset!r}: {first_line(e)}")
+    return texts, labels, splits
+
+
+def build_models(args: Args, texts, labels, splits, dist: Dist):
+    """The policy's and the reward model's folders: the main process builds the offline ones into the cache (once;
+    the other processes wait) and tells every process the paths, or the one line saying what went wrong."""
+    cache_dir = os.path.expanduser(args.cache_dir)
     paths = [None, None, None]  # policy path, reward-model path, (flag, message) of a failure
-    if is_main:
+    if dist.is_main:
         try:
             paths[0] = offline_policy(cache_dir) if args.policy == OFFLINE_POLICY else os.path.expanduser(args.policy)
         except Exception as e:
@@ -1163,48 +1258,75 @@ def main(args: Args, checkpoint: dict | None = None):
             )
         except Exception as e:
             paths[2] = paths[2] or ("--reward-model", f"cannot build the offline reward model: {first_line(e)}")
-    if world > 1:
-        torch.distributed.broadcast_object_list(paths, src=0)
+    dist.broadcast(paths)
     if paths[2] is not None:
-        die(*paths[2])
-    policy_path, rm_path = paths[:2]
+        dist.die(*paths[2])
+    return paths[0], paths[1]
+
+
+def load_models(args: Args, policy_path: str, rm_path: str, dist: Dist):
+    """The policy LM and its tokenizer, the reward model (on the device, in eval mode) and its tokenizer, and the
+    reward model's accuracy on record (or None); refused in one line if the prompt and continuation do not fit."""
+    from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
+
     try:
         tokenizer = AutoTokenizer.from_pretrained(policy_path)
         lm = AutoModelForCausalLM.from_pretrained(policy_path, dtype=torch.float32)
     except Exception as e:
-        die("--policy", f"cannot load {args.policy!r}: {first_line(e)}")
+        dist.die("--policy", f"cannot load {args.policy!r}: {first_line(e)}")
     try:
         rm_tokenizer = AutoTokenizer.from_pretrained(rm_path)
-        reward_model = AutoModelForSequenceClassification.from_pretrained(rm_path).to(device).eval()
+        reward_model = AutoModelForSequenceClassification.from_pretrained(rm_path).to(dist.device).eval()
     except Exception as e:
-        die("--reward-model", f"cannot load {args.reward_model!r}: {first_line(e)}")
+        dist.die("--reward-model", f"cannot load {args.reward_model!r}: {first_line(e)}")
     text_config = lm.config.get_text_config()
     positions = getattr(text_config, "n_positions", None) or getattr(text_config, "max_position_embeddings", None)
     if positions is not None and max(args.prompt_len + args.gen_len, args.ppl_len) > positions:
-        die(
+        dist.die(
             "--prompt-len",
             f"--prompt-len {args.prompt_len} + --gen-len {args.gen_len} (or --ppl-len {args.ppl_len}) is "
             f"more than the policy's {positions} positions",
         )
     rm_accuracy = reward_model_accuracy(rm_path)
-    if is_main:
+    if dist.is_main:
         acc = (
             f"held-out accuracy {rm_accuracy['accuracy']:.3f} on {rm_accuracy['held_out_reviews']} reviews"
             if rm_accuracy
             else "no accuracy on record"
         )
         print(f"policy {policy_path}\nreward model {rm_path} ({acc})")
-    if args.prepare_only:
-        return None
+    return tokenizer, lm, reward_model, rm_tokenizer, rm_accuracy
+
+
+def restore(checkpoint: dict, policy, optimizer, trainable: set, dist: Dist):
+    """A resume: the trainable weights, the optimiser and this process's RNGs as the checkpoint holds them. Returns
+    (the first update to run, the evaluations so far)."""
+    missing = set(policy.load_state_dict(checkpoint["model"], strict=False).missing_keys) & trainable
+    assert not missing, f"checkpoint lacks trainable weights {sorted(missing)[:3]}"
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    rng = checkpoint["rng"][dist.rank]
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    torch.set_rng_state(rng["torch"])
+    if dist.device.type == "cuda" and rng["cuda"] is not None:
+        torch.cuda.set_rng_state(rng["cuda"])
+    return checkpoint["update"] + 1, checkpoint["history"]
+
+
+def set_up_training(
+    args: Args, checkpoint, dist: Dist, run_path, texts, splits, tokenizer, lm, reward_model, rm_tokenizer
+):
+    """The policy (with its value head), its reference and optimiser, seeded, or restored from `checkpoint`; the
+    evaluation sets. Returns (the Run, the first update to run)."""
     label = positive_label(reward_model.config)
     tokenizer.padding_side, tokenizer.truncation_side = "left", "left"  # prompts: left-padded, left-truncated
     if tokenizer.pad_token is None:
         tokenizer.pad_token = tokenizer.eos_token  # GPT-2 has none; padding is masked everywhere anyway
     lm.generation_config.pad_token_id = tokenizer.pad_token_id
 
-    random.seed(args.seed + rank)
-    np.random.seed(args.seed + rank)
-    torch.manual_seed(args.seed + rank)
+    random.seed(args.seed + dist.rank)
+    np.random.seed(args.seed + dist.rank)
+    torch.manual_seed(args.seed + dist.rank)
 
     reference_lm = None
     if args.lora_r:
@@ -1214,352 +1336,431 @@ def main(args: Args, checkpoint: dict | None = None):
             lm, LoraConfig(r=args.lora_r, lora_alpha=args.lora_alpha, lora_dropout=0.0, target_modules="all-linear")
         )
     else:
-        reference_lm = copy.deepcopy(lm).to(device).eval().requires_grad_(False)
-    policy = PolicyWithValue(lm).to(device)
+        reference_lm = copy.deepcopy(lm).to(dist.device).eval().requires_grad_(False)
+    policy = PolicyWithValue(lm).to(dist.device)
     policy.eval()  # dropout off throughout: PPO's ratio must compare the same function at rollout and update
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.learning_rate, eps=1e-5, weight_decay=args.weight_decay)
-
-    # --- resume ---
     trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
     start_update, history = 1, []
     if checkpoint is not None:
-        missing = set(policy.load_state_dict(checkpoint["model"], strict=False).missing_keys) & trainable
-        assert not missing, f"checkpoint lacks trainable weights {sorted(missing)[:3]}"
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        rng = checkpoint["rng"][rank]
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
-        torch.set_rng_state(rng["torch"])
-        if device.type == "cuda" and rng["cuda"] is not None:
-            torch.cuda.set_rng_state(rng["cuda"])
-        start_update, history = checkpoint["update"] + 1, checkpoint["history"]
-        if is_main:
+        start_update, history = restore(checkpoint, policy, optimizer, trainable, dist)
+        if dist.is_main:
             print(f"resuming {run_path} at update {start_update}")
-    ddp_policy, optimizer = accelerator.prepare(policy, optimizer)
+    ddp_policy, optimizer = dist.accelerator.prepare(policy, optimizer)
 
-    writer, wandb_id = None, None
-    if is_main:
-        from torch.utils.tensorboard import SummaryWriter
-
-        if args.track:  # the main process's logs, as its tensorboard events
-            wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id"))
-        writer = SummaryWriter(run_path, purge_step=start_update if checkpoint is not None else None)
-        if checkpoint is None:
-            table = {
-                **vars(args),
-                "processes": world,
-                "policy_path": policy_path,
-                "reward_model_path": rm_path,
-                "reward_model_accuracy": rm_accuracy and rm_accuracy["accuracy"],
-                "train_prompts": len(splits["train"]),
-            }
-            writer.add_text(
-                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items())
-            )
-        print(
-            f"{run_path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "
-            f"{args.minibatch_size}, {args.update_epochs} epochs, {args.prompt_len}+{args.gen_len} tokens, "
-            f"{world} process(es), {device}{' bf16' if bf16 else ''}"
-        )
-
-    def save(update):
-        """Trainable weights (all, or the LoRA adapter) + value head, optimiser, every process's RNGs."""
-        rng = {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None,
-        }
-        rngs, error = [rng] * world, None
-        if world > 1:
-            torch.distributed.all_gather_object(rngs, rng)
-        if is_main:
-            state = {
-                "script": SCRIPT,
-                "version": CHECKPOINT_VERSION,
-                "args": asdict(args),
-                "update": update,
-                "rng": rngs,
-                "processes": world,
-                "history": history,
-                "optimizer": optimizer.state_dict(),
-                "wandb_id": wandb_id,
-                "model": {k: v for k, v in policy.state_dict().items() if k in trainable},
-            }
-            try:
-                save_checkpoint(state, ckpt_path)
-            except WriteError as e:
-                error = e
-        if anywhere(
-            error is not None
-        ):  # the main process's write failed: every process stops, the last checkpoint stands
-            if is_main:
-                print(f"{SCRIPT}.py: error: {error}", file=sys.stderr)
-            sys.exit(EXIT_IO_ERROR)
-        saved.append(update)
-
-    saved = [checkpoint["update"]] if checkpoint is not None else []  # the updates on disk, the last one last
-
-    def kept():
-        return (
-            f"kept the last checkpoint, of update {saved[-1]}, in {ckpt_path}" if saved else "no checkpoint was written"
-        )
-
-    @torch.no_grad()
-    def sample(prompts):
-        """Continuations of `prompts` with their mask, log pi_ref and reward: what rollout and evaluation share."""
-        ids, attn = encode_prompts(tokenizer, prompts, args.prompt_len, device)
-        responses = generate(policy.lm, tokenizer, ids, attn, args)
-        mask = response_mask(responses, tokenizer.eos_token_id)
-        texts_ = decode(tokenizer, ids, attn, responses, mask)
-        full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
-        return {
-            "input_ids": full_ids,
-            "attention_mask": full_mask,
-            "responses": responses,
-            "mask": mask,
-            "ref_logprobs": reference_logprobs(policy, reference_lm, full_ids, full_mask, responses, args.gen_len),
-            "scores": score(reward_model, rm_tokenizer, label, texts_, device),
-        }, texts_
-
-    # --- evaluation: fixed validation prompts and reviews, sampled with a fixed seed (same noise every time) ---
+    # the evaluation's fixed validation prompts and reviews, each process its share
     val = splits["val"]
-    eval_prompts = [make_prompt(texts[i], args.prompt_fraction) for i in val[: args.eval_prompts]][rank::world]
-    ppl_reviews = [texts[i] for i in val[: args.eval_ppl_reviews]][rank::world]
+    eval_prompts = [make_prompt(texts[i], args.prompt_fraction) for i in val[: args.eval_prompts]][
+        dist.rank :: dist.world
+    ]
+    ppl_reviews = [texts[i] for i in val[: args.eval_ppl_reviews]][dist.rank :: dist.world]
+    run = Run(
+        args=args,
+        dist=dist,
+        path=run_path,
+        tokenizer=tokenizer,
+        policy=policy,
+        ddp_policy=ddp_policy,
+        reference_lm=reference_lm,
+        reward_model=reward_model,
+        rm_tokenizer=rm_tokenizer,
+        label=label,
+        params=params,
+        trainable=trainable,
+        optimizer=optimizer,
+        texts=texts,
+        train=splits["train"],
+        eval_prompts=eval_prompts,
+        ppl_reviews=ppl_reviews,
+        history=history,
+        saved=[checkpoint["update"]] if checkpoint is not None else [],
+    )
+    return run, start_update
 
-    @torch.no_grad()
-    def evaluate(update):
-        sums = torch.zeros(
-            6, dtype=torch.float64
-        )  # reward, prompts, ref NLL, generated tokens, review NLL, review tokens
-        example = None
-        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []), accelerator.autocast():
-            torch.manual_seed(int(np.random.SeedSequence([args.seed, rank, 2024]).generate_state(1)[0]))
-            for i in range(0, len(eval_prompts), args.eval_batch_size):
-                s, texts_ = sample(eval_prompts[i : i + args.eval_batch_size])
-                example = example or texts_[0]
-                sums[:4] += torch.tensor(
-                    [
-                        s["scores"].sum().item(),
-                        len(texts_),
-                        -(s["ref_logprobs"] * s["mask"]).sum().item(),
-                        s["mask"].sum().item(),
-                    ],
-                    dtype=torch.float64,
-                )
-            tokenizer.padding_side, tokenizer.truncation_side = "right", "right"  # a review's first --ppl-len tokens
-            for i in range(0, len(ppl_reviews), args.eval_batch_size):
-                enc = tokenizer(
-                    ppl_reviews[i : i + args.eval_batch_size],
-                    truncation=True,
-                    max_length=args.ppl_len,
-                    padding=True,
-                    return_tensors="pt",
-                ).to(device)
-                logits = policy.lm(**enc, use_cache=False).logits[:, :-1].float()
-                target, valid = enc.input_ids[:, 1:], enc.attention_mask[:, 1:].float()
-                sums[4] += float((-token_logprobs(logits, target)[0] * valid).sum())
-                sums[5] += float(valid.sum())
-            tokenizer.padding_side, tokenizer.truncation_side = "left", "left"
-        sums = all_reduce(sums).cpu()
-        result = {
-            "update": update,
-            "reward": float(sums[0] / sums[1]),
-            "gen_perplexity_ref": math.exp(sums[2] / sums[3]),
-            "review_perplexity": math.exp(sums[4] / max(float(sums[5]), 1.0)),
-        }
-        if is_main:
-            for k in ("reward", "gen_perplexity_ref", "review_perplexity"):
-                writer.add_scalar(f"eval/{k}", result[k], update)
-            writer.add_text("eval/sample", example or "", update)
-            writer.flush()
+
+def open_logs(run: Run, checkpoint: dict | None, start_update: int, record: dict):
+    """The main process's logs: W&B with --track, tensorboard events in the run directory (a resume drops what its
+    checkpoint did not see), a new run's hyperparameters table (the Args and `record`), and the run's header line."""
+    args, dist = run.args, run.dist
+    if not dist.is_main:
+        return
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.track:  # the main process's logs, as its tensorboard events
+        run.wandb_id = start_tracking(args, run.path, checkpoint and checkpoint.get("wandb_id"))
+    run.writer = SummaryWriter(run.path, purge_step=start_update if checkpoint is not None else None)
+    if checkpoint is None:
+        table = {**vars(args), "processes": dist.world, **record}
+        run.writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items())
+        )
+    print(
+        f"{run.path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "
+        f"{args.minibatch_size}, {args.update_epochs} epochs, {args.prompt_len}+{args.gen_len} tokens, "
+        f"{dist.world} process(es), {dist.device}{' bf16' if dist.bf16 else ''}"
+    )
+
+
+@torch.no_grad()
+def sample(run: Run, prompts):
+    """Continuations of `prompts` with their mask and log pi_ref, and the texts the reward model reads (prompt +
+    continuation): what rollout and evaluation share."""
+    args, tokenizer = run.args, run.tokenizer
+    ids, attn = encode_prompts(tokenizer, prompts, args.prompt_len, run.dist.device)
+    responses = generate(run.policy.lm, tokenizer, ids, attn, args)
+    mask = response_mask(responses, tokenizer.eos_token_id)
+    texts = decode(tokenizer, ids, attn, responses, mask)
+    full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
+    return {
+        "input_ids": full_ids,
+        "attention_mask": full_mask,
+        "responses": responses,
+        "mask": mask,
+        "ref_logprobs": reference_logprobs(run.policy, run.reference_lm, full_ids, full_mask, responses, args.gen_len),
+    }, texts
+
+
+@torch.no_grad()
+def rollout(run: Run, update: int):
+    """This process's trajectories of `update`: its share of a seeded draw of prompts (the same draw on every process
+    and after a resume), sampled --eval-batch-size at a time, with the sampling policy's log-probs and values.
+    Returns (the batch, the texts for the reward model, one list per sampling batch)."""
+    args, dist = run.args, run.dist
+    chosen = np.random.default_rng([args.seed, update]).choice(run.train, args.trajectories_per_update, replace=False)
+    prompts = [make_prompt(run.texts[i], args.prompt_fraction) for i in chosen[dist.rank :: dist.world]]
+    chunks, texts = [], []
+    for i in range(0, len(prompts), args.eval_batch_size):
+        with dist.accelerator.autocast():
+            c, t = sample(run, prompts[i : i + args.eval_batch_size])
+            logits, values = run.policy(c["input_ids"], c["attention_mask"], args.gen_len)
+            c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
+            del logits
+        chunks.append(c)
+        texts.append(t)
+    return {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}, texts
+
+
+@torch.no_grad()
+def score_rollout(run: Run, texts) -> torch.Tensor:
+    """The reward model's score of every trajectory (its positive-class probability), in the batches they were
+    sampled in."""
+    with run.dist.accelerator.autocast():
+        return torch.cat([score(run.reward_model, run.rm_tokenizer, run.label, t, run.dist.device) for t in texts])
+
+
+def add_advantages(b: dict, args: Args) -> torch.Tensor:
+    """Per-token rewards (the score on the last valid token, the KL penalty on every one) and GAE over them: adds
+    `advantages` and `returns` to the batch; returns the per-token KL, for the logs."""
+    rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
+    b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
+    return kl
+
+
+def update_policy(run: Run, b: dict, update: int) -> dict:
+    """ppo_update on the batch, then the weights checked: a non-finite loss, gradient or weight stops every process
+    (exit 3) with the last checkpoint kept. Returns ppo_update's named sums."""
+    args, dist = run.args, run.dist
+    micro = args.micro_batch_size or args.minibatch_size // dist.world
+    try:
+        sums = ppo_update(run.ddp_policy, run.optimizer, run.params, b, args, dist.accelerator, dist.all_reduce, micro)
+    except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
+        if dist.is_main:
             print(
-                f"eval update {update}: reward {result['reward']:.4f}  perplexity of generations under the reference "
-                f"{result['gen_perplexity_ref']:.2f}  of validation reviews {result['review_perplexity']:.2f}",
-                flush=True,
+                f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; {kept(run)}; stopping",
+                file=sys.stderr,
             )
-        return result
+        sys.exit(EXIT_NON_FINITE)
+    # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
+    bad = first_non_finite(run.policy, run.optimizer)
+    if dist.anywhere(bad is not None):
+        if dist.is_main:
+            print(
+                f"{SCRIPT}.py: non-finite {bad or 'weights (on another process)'} after update {update}; "
+                f"{kept(run)}; stopping",
+                file=sys.stderr,
+            )
+        sys.exit(EXIT_NON_FINITE)
+    return sums
 
-    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
-    train_prompts = splits["train"]
-    update = start_update - 1
-    start_time = time.time()
+
+def update_scalars(run: Run, b: dict, kl, sums: dict, rollout_time: float, update_time: float) -> dict:
+    """The update's tensorboard scalars, by tag. The rollout's means per trajectory and the losses' means per valid
+    token are over every process (one all-reduce of all the named sums); the explained variance is this process's."""
+    args = run.args
+    totals = run.dist.sum_named(
+        {
+            **sums,
+            "score": b["scores"].sum(),
+            "kl": kl.sum(),
+            "generated_tokens": b["mask"].sum(),
+            "trajectories": len(b["scores"]),
+        }
+    )
+    ret, val = b["returns"][b["mask"] > 0], b["values"][b["mask"] > 0]
+    explained_var = float(1 - torch.var(ret - val) / torch.var(ret)) if torch.var(ret) > 0 else float("nan")
+    n, tokens = totals["trajectories"], totals["generated_tokens"]
+    return {
+        "charts/reward": totals["score"] / n,
+        "charts/kl": totals["kl"] / n,
+        "charts/adv_sign_change_rate": 100.0 * (totals["sign_changes"] / max(totals["nonzero_advantages"], 1.0)),
+        "charts/learning_rate": args.learning_rate,
+        "charts/generated_tokens_per_s": tokens / rollout_time,
+        "charts/update_tokens_per_s": tokens * args.update_epochs / update_time,
+        "charts/response_length": tokens / n,
+        "losses/explained_variance": explained_var,
+        **{f"losses/{k}": totals[k] / totals["tokens"] for k in LOSS_SUMS},
+    }
+
+
+def log_update(run: Run, update: int, b: dict, kl, sums: dict, rollout_time: float, update_time: float):
+    """The update's scalars to tensorboard, and its line to the terminal (the main process)."""
+    scalars = update_scalars(run, b, kl, sums, rollout_time, update_time)  # on every process: an all-reduce
+    if not run.dist.is_main:
+        return
+    for k, v in scalars.items():
+        run.writer.add_scalar(k, v, update)
+    run.writer.flush()
+    print(
+        f"update {update}/{run.args.num_updates}  reward {scalars['charts/reward']:.4f}  kl {scalars['charts/kl']:.4f}  "
+        f"actor {scalars['losses/actor_loss']:.4f}  reverse {scalars['losses/reverse_loss']:.4f}  "
+        f"value {scalars['losses/value_loss']:.4f}  sign-change {scalars['charts/adv_sign_change_rate']:.1f}%  "
+        f"rollout {rollout_time:.0f}s  update {update_time:.0f}s ({scalars['charts/update_tokens_per_s']:.0f} tok/s)",
+        flush=True,
+    )
+
+
+@torch.no_grad()
+def evaluate(run: Run, update: int) -> dict:
+    """Reward and perplexities on the fixed validation prompts and reviews, sampled with a fixed seed (the same draws
+    every time, whatever the training RNGs' state); logged by the main process."""
+    args, dist, tokenizer = run.args, run.dist, run.tokenizer
+    sums = dict.fromkeys(("reward", "prompts", "gen_nll_ref", "gen_tokens", "review_nll", "review_tokens"), 0.0)
+    example = None
+    with (
+        torch.random.fork_rng(devices=[dist.device] if dist.device.type == "cuda" else []),
+        dist.accelerator.autocast(),
+    ):
+        torch.manual_seed(int(np.random.SeedSequence([args.seed, dist.rank, 2024]).generate_state(1)[0]))
+        for i in range(0, len(run.eval_prompts), args.eval_batch_size):
+            s, texts = sample(run, run.eval_prompts[i : i + args.eval_batch_size])
+            example = example or texts[0]
+            sums["reward"] += score(run.reward_model, run.rm_tokenizer, run.label, texts, dist.device).sum().item()
+            sums["prompts"] += len(texts)
+            sums["gen_nll_ref"] += -(s["ref_logprobs"] * s["mask"]).sum().item()
+            sums["gen_tokens"] += s["mask"].sum().item()
+        tokenizer.padding_side, tokenizer.truncation_side = "right", "right"  # a review's first --ppl-len tokens
+        for i in range(0, len(run.ppl_reviews), args.eval_batch_size):
+            enc = tokenizer(
+                run.ppl_reviews[i : i + args.eval_batch_size],
+                truncation=True,
+                max_length=args.ppl_len,
+                padding=True,
+                return_tensors="pt",
+            ).to(dist.device)
+            logits = run.policy.lm(**enc, use_cache=False).logits[:, :-1].float()
+            target, valid = enc.input_ids[:, 1:], enc.attention_mask[:, 1:].float()
+            sums["review_nll"] += float((-token_logprobs(logits, target)[0] * valid).sum())
+            sums["review_tokens"] += float(valid.sum())
+        tokenizer.padding_side, tokenizer.truncation_side = "left", "left"
+    totals = dist.sum_named(sums)
+    result = {
+        "update": update,
+        "reward": totals["reward"] / totals["prompts"],
+        "gen_perplexity_ref": math.exp(totals["gen_nll_ref"] / totals["gen_tokens"]),
+        "review_perplexity": math.exp(totals["review_nll"] / max(totals["review_tokens"], 1.0)),
+    }
+    if dist.is_main:
+        for k in ("reward", "gen_perplexity_ref", "review_perplexity"):
+            run.writer.add_scalar(f"eval/{k}", result[k], update)
+        run.writer.add_text("eval/sample", example or "", update)
+        run.writer.flush()
+        print(
+            f"eval update {update}: reward {result['reward']:.4f}  perplexity of generations under the reference "
+            f"{result['gen_perplexity_ref']:.2f}  of validation reviews {result['review_perplexity']:.2f}",
+            flush=True,
+        )
+    return result
+
+
+def save_run(run: Run, update: int):
+    """A checkpoint of the state after `update`: the trainable weights (the LoRA adapter, or all) and the value head,
+    the optimiser, every process's RNGs, the evaluations so far. A failed write stops every process (exit 74); the
+    last checkpoint on disk stands."""
+    dist = run.dist
+    rng = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state() if dist.device.type == "cuda" else None,
+    }
+    rngs, error = [rng] * dist.world, None
+    if dist.world > 1:
+        torch.distributed.all_gather_object(rngs, rng)
+    if dist.is_main:
+        state = {
+            "script": SCRIPT,
+            "version": CHECKPOINT_VERSION,
+            "args": asdict(run.args),
+            "update": update,
+            "rng": rngs,
+            "processes": dist.world,
+            "history": run.history,
+            "optimizer": run.optimizer.state_dict(),
+            "wandb_id": run.wandb_id,
+            "model": {k: v for k, v in run.policy.state_dict().items() if k in run.trainable},
+        }
+        try:
+            save_checkpoint(state, run.ckpt_path)
+        except WriteError as e:
+            error = e
+    if dist.anywhere(error is not None):  # the main process's write failed: every process stops, the last one stands
+        if dist.is_main:
+            print(f"{SCRIPT}.py: error: {error}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
+    run.saved.append(update)
+
+
+def kept(run: Run) -> str:
+    if run.saved:
+        return f"kept the last checkpoint, of update {run.saved[-1]}, in {run.ckpt_path}"
+    return "no checkpoint was written"
+
+
+def evaluation_due(args: Args, update: int) -> bool:
+    """Every --eval-every updates, and after the last (the one before the first is main's)."""
+    return bool(args.eval_every and update % args.eval_every == 0) or update == args.num_updates
+
+
+def checkpoint_due(args: Args, update: int) -> bool:
+    """Every --checkpoint-every updates, and after the last."""
+    return update == args.num_updates or bool(args.checkpoint_every and update % args.checkpoint_every == 0)
+
+
+def pausing(args: Args, update: int, start_update: int) -> bool:
+    """--stop-after-updates reached before the last update: checkpoint and stop, to be resumed."""
+    return (
+        bool(args.stop_after_updates)
+        and update - start_update + 1 >= args.stop_after_updates
+        and update < args.num_updates
+    )
+
+
+def exit_if_interrupted(run: Run, update: int, stop: StopRequest):
+    """After a SIGINT/SIGTERM on any process, every process checkpoints the state after `update` (unless just done)
+    and exits 130, to be resumed."""
+    if run.dist.anywhere(bool(stop)):
+        if run.saved[-1:] != [update]:
+            save_run(run, update)
+        if run.dist.is_main:
+            print(f"\ninterrupted; saved the state after update {update} to {run.ckpt_path}", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+
+
+def write_summary(run: Run, policy_path: str, rm_path: str, rm_accuracy: dict | None, start_time: float):
+    """summary.json in the run directory (the models, every evaluation) and its line; the model with --save-model."""
+    history = run.history
+    summary = {
+        "script": SCRIPT,
+        "args": asdict(run.args),
+        "processes": run.dist.world,
+        "policy_path": policy_path,
+        "reward_model_path": rm_path,
+        "reward_model_accuracy": rm_accuracy,
+        "initial": history[0],
+        "final": history[-1],
+        "evaluations": history,
+        "minutes_this_process": (time.time() - start_time) / 60,
+    }
+    with open(os.path.join(run.path, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    print(f"reward {history[0]['reward']:.4f} -> {history[-1]['reward']:.4f}; summary in {run.path}/summary.json")
+    if run.args.save_model:
+        save_model(run)
+
+
+def save_model(run: Run):
+    """--save-model: the final policy (HF folder, or the LoRA adapter), its tokenizer and the value head, in `model/`."""
+    out = os.path.join(run.path, "model")
+    run.policy.lm.save_pretrained(out)
+    run.tokenizer.save_pretrained(out)
+    torch.save(run.policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
+    print(f"model saved to {out}")
+
+
+def close_run(run: Run, lock: int | None):
+    """The logs and the run directory's lock, released however the run ends."""
+    if run.writer is not None:
+        with contextlib.suppress(OSError):
+            run.writer.close()
+    if run.wandb_id is not None:
+        import wandb
+
+        wandb.finish()
+    if lock is not None:
+        os.close(lock)
+
+
+def main(args: Args, checkpoint: dict | None = None):
+    """The run: set-up, then per update rollout, score, advantages, update, log, evaluate, checkpoint and stop
+    handling, then the summary. Returns the run directory (None with --prepare-only)."""
+    # set-up: the processes, the run directory (locked before any work), data and models, the policy or its resume
+    dist = start_processes(args)
+    check_processes(args, checkpoint, dist)
+    run_path, lock = open_run_dir(args, checkpoint, dist, task="imdb")
+    texts, labels, splits = load_data(args, dist)
+    policy_path, rm_path = build_models(args, texts, labels, splits, dist)
+    tokenizer, lm, reward_model, rm_tokenizer, rm_accuracy = load_models(args, policy_path, rm_path, dist)
+    if args.prepare_only:
+        return None
+    run, start_update = set_up_training(
+        args, checkpoint, dist, run_path, texts, splits, tokenizer, lm, reward_model, rm_tokenizer
+    )
+    accuracy = rm_accuracy and rm_accuracy["accuracy"]  # the hyperparameters table's record of models and data:
+    record = {"policy_path": policy_path, "reward_model_path": rm_path, "reward_model_accuracy": accuracy}
+    open_logs(run, checkpoint, start_update, {**record, "train_prompts": len(splits["train"])})
+
+    update, start_time = start_update - 1, time.time()
     quiet_writer_thread()
     try:
+        # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
         with StopRequest() as stop:
             if checkpoint is None:
-                history.append(evaluate(0))
-                save(0)
+                run.history.append(evaluate(run, 0))
+                save_run(run, 0)
             for update in range(start_update, args.num_updates + 1):
                 t0 = time.time()
-                # --- rollout: this update's prompts are a seeded draw (the same on every process and after a resume) ---
-                chosen = np.random.default_rng([args.seed, update]).choice(
-                    train_prompts, args.trajectories_per_update, replace=False
-                )
-                prompts = [make_prompt(texts[i], args.prompt_fraction) for i in chosen[rank::world]]
-                chunks = []
-                for i in range(0, local_batch, args.eval_batch_size):
-                    with torch.no_grad(), accelerator.autocast():
-                        c, _ = sample(prompts[i : i + args.eval_batch_size])
-                        logits, values = policy(c["input_ids"], c["attention_mask"], args.gen_len)
-                        c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
-                        del logits
-                    chunks.append(c)
-                b = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
-                rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
-                b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
-                rollout_time = time.time() - t0
-
-                # --- update: K epochs of minibatches; one optimiser step per minibatch, micro-batches accumulate ---
-                t1 = time.time()
-                try:
-                    sums, sign_changes, nonzero = ppo_update(
-                        ddp_policy, optimizer, params, b, args, accelerator, all_reduce, micro
-                    )
-                except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
-                    if is_main:
-                        print(
-                            f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; {kept()}; "
-                            "stopping",
-                            file=sys.stderr,
-                        )
-                    sys.exit(EXIT_NON_FINITE)
-                # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
-                bad = first_non_finite(policy, optimizer)
-                if anywhere(bad is not None):
-                    if is_main:
-                        print(
-                            f"{SCRIPT}.py: non-finite {bad or 'weights (on another process)'} after update {update}; "
-                            f"{kept()}; stopping",
-                            file=sys.stderr,
-                        )
-                    sys.exit(EXIT_NON_FINITE)
+                b, generated = rollout(run, update)
+                b["scores"] = score_rollout(run, generated)
+                kl = add_advantages(b, args)
+                rollout_time, t1 = time.time() - t0, time.time()
+                sums = update_policy(run, b, update)
                 update_time = time.time() - t1
-
-                # --- logging (sums over all processes; means per valid token) ---
-                sums = all_reduce(sums).cpu()
-                stat = dict(
-                    zip(
-                        (
-                            "policy_loss",
-                            "reverse_loss",
-                            "actor_loss",
-                            "approx_kl",
-                            "clipfrac",
-                            "value_loss",
-                            "value_clipfrac",
-                            "entropy",
-                        ),
-                        (sums[:8] / sums[8]).tolist(),
-                    )
-                )
-                flips = all_reduce(torch.tensor([sign_changes, nonzero], dtype=torch.float64)).cpu()
-                sign_change_rate = 100.0 * float(flips[0] / flips[1].clamp(min=1))
-                roll = all_reduce(
-                    torch.stack(
-                        [
-                            b["scores"].sum(),
-                            kl.sum(),
-                            b["mask"].sum(),
-                            torch.tensor(float(len(b["scores"])), device=kl.device),
-                        ]
-                    ).double()
-                ).cpu()
-                ret, val_ = b["returns"][b["mask"] > 0], b["values"][b["mask"] > 0]
-                explained_var = (
-                    float(1 - torch.var(ret - val_) / torch.var(ret)) if torch.var(ret) > 0 else float("nan")
-                )
-                trained_tokens = float(roll[2]) * args.update_epochs
-                if is_main:
-                    scalars = {
-                        "charts/reward": float(roll[0] / roll[3]),
-                        "charts/kl": float(roll[1] / roll[3]),
-                        "charts/adv_sign_change_rate": sign_change_rate,
-                        "charts/learning_rate": args.learning_rate,
-                        "charts/generated_tokens_per_s": float(roll[2]) / rollout_time,
-                        "charts/update_tokens_per_s": trained_tokens / update_time,
-                        "charts/response_length": float(roll[2] / roll[3]),
-                        "losses/explained_variance": explained_var,
-                        **{f"losses/{k}": v for k, v in stat.items()},
-                    }
-                    for k, v in scalars.items():
-                        writer.add_scalar(k, v, update)
-                    writer.flush()
-                    print(
-                        f"update {update}/{args.num_updates}  reward {scalars['charts/reward']:.4f}  kl {scalars['charts/kl']:.4f}  "
-                        f"actor {stat['actor_loss']:.4f}  reverse {stat['reverse_loss']:.4f}  value {stat['value_loss']:.4f}  "
-                        f"sign-change {sign_change_rate:.1f}%  rollout {rollout_time:.0f}s  update {update_time:.0f}s "
-                        f"({scalars['charts/update_tokens_per_s']:.0f} tok/s)",
-                        flush=True,
-                    )
-                if (args.eval_every and update % args.eval_every == 0) or update == args.num_updates:
-                    history.append(evaluate(update))
-                pause = (
-                    bool(args.stop_after_updates)
-                    and update - start_update + 1 >= args.stop_after_updates
-                    and update < args.num_updates
-                )
-                if (
-                    update == args.num_updates
-                    or pause
-                    or (args.checkpoint_every and update % args.checkpoint_every == 0)
-                ):
-                    save(update)
-                if anywhere(bool(stop)):
-                    if saved[-1:] != [update]:
-                        save(update)
-                    if is_main:
-                        print(f"\ninterrupted; saved the state after update {update} to {ckpt_path}", file=sys.stderr)
-                    sys.exit(EXIT_INTERRUPTED)
+                log_update(run, update, b, kl, sums, rollout_time, update_time)
+                if evaluation_due(args, update):
+                    run.history.append(evaluate(run, update))
+                pause = pausing(args, update, start_update)
+                if pause or checkpoint_due(args, update):
+                    save_run(run, update)
+                exit_if_interrupted(run, update, stop)
                 if pause:
-                    if is_main:
-                        print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                    if dist.is_main:
+                        print(
+                            f"stopped after {args.stop_after_updates} updates; continue with --resume {run.ckpt_path}"
+                        )
                     break
-        if update == args.num_updates and is_main:
-            summary = {
-                "script": SCRIPT,
-                "args": asdict(args),
-                "processes": world,
-                "policy_path": policy_path,
-                "reward_model_path": rm_path,
-                "reward_model_accuracy": rm_accuracy,
-                "initial": history[0],
-                "final": history[-1],
-                "evaluations": history,
-                "minutes_this_process": (time.time() - start_time) / 60,
-            }
-            with open(os.path.join(run_path, "summary.json"), "w") as f:
-                json.dump(summary, f, indent=1)
-            print(
-                f"reward {history[0]['reward']:.4f} -> {history[-1]['reward']:.4f}; summary in {run_path}/summary.json"
-            )
-            if args.save_model:
-                out = os.path.join(run_path, "model")
-                policy.lm.save_pretrained(out)
-                tokenizer.save_pretrained(out)
-                torch.save(policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
-                print(f"model saved to {out}")
-        if writer is not None:
-            writer.close()
-    except (
-        WriteError,
-        OSError,
-    ) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
-        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
+        if update == args.num_updates and dist.is_main:
+            write_summary(run, policy_path, rm_path, rm_accuracy, start_time)
+        if run.writer is not None:
+            run.writer.close()
+    except (WriteError, OSError) as e:
+        # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+        why = e if isinstance(e, WriteError) else f"cannot write to {run.path!r}: {e.strerror or e}"
         print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)
     finally:
-        if writer is not None:
-            with contextlib.suppress(OSError):
-                writer.close()
-        if wandb_id is not None:
-            import wandb
-
-            wandb.finish()
-        if lock is not None:
-            os.close(lock)
-    accelerator.wait_for_everyone()
+        close_run(run, lock)
+    dist.accelerator.wait_for_everyone()
     return run_path
 
 

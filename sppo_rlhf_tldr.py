@@ -1259,19 +1259,32 @@ class NonFinite(Exception):
         self.epoch = epoch
 
 
+# ppo_update's per-token sums that the logs show as means (`losses/<name>`), in their order there
+LOSS_SUMS = (
+    "policy_loss",
+    "reverse_loss",
+    "actor_loss",
+    "approx_kl",
+    "clipfrac",
+    "value_loss",
+    "value_clipfrac",
+    "entropy",
+)
+
+
 def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_reduce, micro: int):
     """K epochs over this process's rollout `b`, one optimiser step per minibatch (micro-batches accumulate).
 
     Advantages are standardised per minibatch over its valid tokens on all processes together, and every
     loss is a sum over valid tokens divided by the minibatch's valid-token count, so the step is the same
     whatever the micro-batch size or the number of processes. Raises NonFinite before a step whose loss or
-    gradient norm is not finite (on every process at once). Returns (sums, sign_changes, nonzero): gradient-
-    free token sums of policy, reverse, actor, approx_kl, clipfrac, value, value_clipfrac, entropy, tokens.
+    gradient norm is not finite (on every process at once). Returns this process's gradient-free sums, by name:
+    each of LOSS_SUMS summed over valid tokens (a per-token mean once divided by `tokens`, the valid tokens trained
+    on), and the advantages' `sign_changes` under the normalisation among the `nonzero_advantages` valid tokens.
     """
     world, local_batch = accelerator.num_processes, len(b["mask"])
     local_mb = args.minibatch_size // world
-    sums = torch.zeros(9, dtype=torch.float64)
-    sign_changes = nonzero = 0.0
+    sums = dict.fromkeys((*LOSS_SUMS, "tokens", "sign_changes", "nonzero_advantages"), 0.0)
     for epoch in range(args.update_epochs):
         order = torch.randperm(local_batch)
         for start in range(0, local_batch, local_mb):
@@ -1280,8 +1293,8 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
             n_tokens = float(all_reduce(mb_mask.sum().double()).item())
             adv = normalize_advantages(raw, mb_mask, all_reduce) if args.norm_adv else raw
             nz = (raw != 0) & (mb_mask > 0)  # Fig. 2's confusion: valid tokens whose sign flips (exact zeros ignored)
-            sign_changes += float((nz & (torch.sign(raw) != torch.sign(adv))).sum())
-            nonzero += float(nz.sum())
+            sums["sign_changes"] += float((nz & (torch.sign(raw) != torch.sign(adv))).sum())
+            sums["nonzero_advantages"] += float(nz.sum())
             finite = True
             for k in range(0, local_mb, micro):
                 mi, m = mb[k : k + micro], mb_mask[k : k + micro]
@@ -1312,23 +1325,16 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
                     vclip = ((new_values - b["values"][mi]).abs() > args.clip_range_vf).float() * (
                         args.clip_range_vf > 0
                     )
-                    sums += (
-                        torch.stack(
-                            [
-                                stats["policy_loss"],
-                                stats["reverse_loss"],
-                                stats["actor_loss"],
-                                stats["approx_kl"],
-                                stats["clipfrac"],
-                                v_loss * n_tokens,
-                                (vclip * m).sum(),
-                                ent * n_tokens,
-                                m.sum(),
-                            ]
-                        )
-                        .double()
-                        .cpu()
-                    )
+                    step = {
+                        **stats,  # policy_loss, reverse_loss, actor_loss, approx_kl, clipfrac
+                        "value_loss": v_loss * n_tokens,
+                        "value_clipfrac": (vclip * m).sum(),
+                        "entropy": ent * n_tokens,
+                        "tokens": m.sum(),
+                    }
+                    # one device-to-host copy per micro-batch; the sums are float64, as the logs' means
+                    for name, v in zip(step, torch.stack(list(step.values())).double().cpu().tolist()):
+                        sums[name] += v
             grad_norm = accelerator.clip_grad_norm_(params, args.max_grad_norm)
             bad = all_reduce(torch.tensor([0.0 if finite and torch.isfinite(grad_norm) else 1.0], dtype=torch.float64))
             if bad.item() > 0:
@@ -1336,7 +1342,7 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
                 raise NonFinite(epoch + 1)
             optimizer.step()
             optimizer.zero_grad()
-    return sums, sign_changes, nonzero
+    return sums
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1929,9 +1935,9 @@ def main(args: Args, checkpoint: dict | None = None):
                 for m in lora_dropouts:  # LoRA's dropout (the paper's 0.1) in the update's forward passes only
                     m.train()
                 try:
-                    sums, sign_changes, nonzero = ppo_update(
-                        ddp_policy, optimizer, params, b, args, accelerator, all_reduce, micro
-                    )
+                    named = ppo_update(ddp_policy, optimizer, params, b, args, accelerator, all_reduce, micro)
+                    sums = torch.tensor([named[k] for k in (*LOSS_SUMS, "tokens")], dtype=torch.float64)
+                    sign_changes, nonzero = named["sign_changes"], named["nonzero_advantages"]
                 except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
                     if is_main:
                         print(

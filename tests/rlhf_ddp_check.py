@@ -80,11 +80,11 @@ def main():
         return t
 
     try:
-        sums, _, _ = m.ppo_update(ddp_policy, optimizer, params, b, args, accelerator, all_reduce, 2)
+        sums = m.ppo_update(ddp_policy, optimizer, params, b, args, accelerator, all_reduce, 2)
     except m.NonFinite as e:
         print(f"rank {rank}: {e}", flush=True)
         sys.exit(3)
-    sums = all_reduce(sums)
+    sums = dict(zip(sums, all_reduce(torch.tensor(list(sums.values()), dtype=torch.float64)).tolist()))  # by name
     if accelerator.is_main_process:
         torch.save({"params": {n: q.detach().clone() for n, q in policy.named_parameters()}, "sums": sums}, a.out)
 

@@ -420,8 +420,8 @@ def test_two_processes_take_the_one_process_step(tiny, tmp_path):
         if name.startswith("lm.") and name[3:] in init:
             moved += int(not torch.equal(w, init[name[3:]]))
     assert moved > 10
-    assert torch.allclose(a["sums"], b["sums"], rtol=1e-5)  # the same loss sums and token count
-    assert a["sums"][8] == 30  # 5+3+5+1+4+5+2+5 valid tokens
+    assert a["sums"] == pytest.approx(b["sums"], rel=1e-5, abs=1e-8)  # the same loss sums, token and sign counts
+    assert a["sums"]["tokens"] == 30  # 5+3+5+1+4+5+2+5 valid tokens
     # a NaN on one process only: both refuse the step and stop, neither hangs
     p = subprocess.run(
         [*LAUNCH, "--main_process_port", "29521", check, policy, two, "--poison-rank", "1"],
