@@ -2,7 +2,8 @@
 
 Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales",
 IMDB experiment (TRIL-based reference code). Single-file, CleanRL-style; reads top to bottom:
-Args -> data and models -> policy/value network -> the losses -> rollout, update, evaluation -> main().
+Args -> data and models -> policy/value network -> the losses -> rollout, update -> the run's steps (set-up,
+rollout, score, advantages, update, log, evaluate, checkpoint) -> main(), which calls them in that order.
 
 The policy continues the first half of an IMDB review (<= 64 tokens, left-truncated) with exactly 48
 sampled tokens (top-k 50); a sentiment classifier's positive-class probability on prompt + continuation
@@ -1522,9 +1523,10 @@ def log_update(run: Run, update: int, b: dict, kl, sums: dict, rollout_time: flo
         run.writer.add_scalar(k, v, update)
     run.writer.flush()
     print(
-        f"update {update}/{run.args.num_updates}  reward {scalars['charts/reward']:.4f}  kl {scalars['charts/kl']:.4f}  "
-        f"actor {scalars['losses/actor_loss']:.4f}  reverse {scalars['losses/reverse_loss']:.4f}  "
-        f"value {scalars['losses/value_loss']:.4f}  sign-change {scalars['charts/adv_sign_change_rate']:.1f}%  "
+        f"update {update}/{run.args.num_updates}  reward {scalars['charts/reward']:.4f}  "
+        f"kl {scalars['charts/kl']:.4f}  actor {scalars['losses/actor_loss']:.4f}  "
+        f"reverse {scalars['losses/reverse_loss']:.4f}  value {scalars['losses/value_loss']:.4f}  "
+        f"sign-change {scalars['charts/adv_sign_change_rate']:.1f}%  "
         f"rollout {rollout_time:.0f}s  update {update_time:.0f}s ({scalars['charts/update_tokens_per_s']:.0f} tok/s)",
         flush=True,
     )
@@ -1680,7 +1682,7 @@ def write_summary(run: Run, policy_path: str, rm_path: str, rm_accuracy: dict | 
 
 
 def save_model(run: Run):
-    """--save-model: the final policy (HF folder, or the LoRA adapter), its tokenizer and the value head, in `model/`."""
+    """--save-model: the final policy (HF folder, or LoRA adapter), its tokenizer and the value head, in `model/`."""
     out = os.path.join(run.path, "model")
     run.policy.lm.save_pretrained(out)
     run.tokenizer.save_pretrained(out)

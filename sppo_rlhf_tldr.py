@@ -3,7 +3,8 @@
 Paper: "Symmetric Reinforcement Learning Loss for Robust Learning on Diverse Tasks and Model Scales",
 TL;DR experiment (TRIL-based reference code). Single-file, CleanRL-style; reads top to bottom:
 Args -> data -> models (supervised warm start, pairwise reward model) -> policy/value network -> the
-losses -> rollout and update -> evaluation metrics (ROUGE-L, win rates, an LLM judge) -> main().
+losses -> rollout and update -> evaluation metrics (ROUGE-L, win rates, an LLM judge) -> the run's steps
+(set-up, rollout, score, advantages, update, log, evaluate, checkpoint) -> main(), which calls them in order.
 
 A document (<= --prompt-len tokens with its "\\nTL;DR:" suffix; the document's start is kept) is summarised
 in at most 50 tokens, sampled in training and greedy in evaluation. A LoRA adapter (r 8, alpha 64, dropout
@@ -50,7 +51,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -1473,11 +1474,103 @@ def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
     return run.id
 
 
-def main(args: Args, checkpoint: dict | None = None):
+# ------------------------------------------------------------------------------------------------
+# The run, as steps. main() calls them in order: set-up (processes, run directory, data, the judge,
+# models, the policy and its resume, logs), then per update rollout -> score -> advantages -> update
+# -> log -> evaluate -> checkpoint -> stop, then the summary. Every process runs every step, because
+# the collectives inside must be joined by all; only the main process prints, builds caches and writes.
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Dist:
+    """This run's processes (one, or one per `accelerate launch` rank) and the few collectives the steps use; with one
+    process each collective is the identity."""
+
+    accelerator: object  # accelerate.Accelerator
+    device: torch.device
+    rank: int
+    world: int
+    is_main: bool
+    bf16: bool
+    made: list = field(default_factory=list)  # folders created before the inputs were checked: die() removes them
+
+    def all_reduce(self, t):
+        """A sum over processes (the identity with one)."""
+        if self.world > 1:
+            t = t.to(self.device)
+            torch.distributed.all_reduce(t)
+        return t
+
+    def anywhere(self, flag: bool) -> bool:
+        """True on every process if it is true on one."""
+        return bool(self.all_reduce(torch.tensor([float(flag)], dtype=torch.float64)).item())
+
+    def sum_named(self, sums: dict) -> dict:
+        """Named statistics, each summed over processes, in one all-reduce: stacked as float64 in the dict's key order,
+        which is the same on every process (the same code built it). Values are Python floats."""
+        total = self.all_reduce(torch.stack([torch.as_tensor(v, dtype=torch.float64).cpu() for v in sums.values()]))
+        return dict(zip(sums, total.cpu().tolist()))
+
+    def broadcast(self, objects: list) -> list:
+        """The main process's `objects` (a list, filled in place) on every process."""
+        if self.world > 1:
+            torch.distributed.broadcast_object_list(objects, src=0)
+        return objects
+
+    def die(self, flag: str, message: str):
+        """fail() from the main process only (one line, however many processes), leaving no folder this run made."""
+        if self.is_main:
+            print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
+            with contextlib.suppress(OSError):
+                if self.made:
+                    os.remove(os.path.join(self.made[0], ".lock"))
+                for folder in self.made:  # the run directory, then the parents it needed, while they stay empty
+                    os.rmdir(folder)
+        sys.exit(2)
+
+
+@dataclass
+class Run:
+    """What the training loop's steps share, built once by set_up_training()."""
+
+    args: Args
+    dist: Dist
+    path: str  # the run directory
+    tokenizer: object  # the policy's (prepare_tokenizer: left padding, and a document is cut at its end)
+    policy: PolicyWithValue
+    ddp_policy: nn.Module  # the same policy as the update steps it (wrapped by DDP under a launcher)
+    reference_lm: nn.Module | None  # the frozen SFT policy; None with LoRA (the adapter switched off is the reference)
+    reward_model: nn.Module
+    rm_tokenizer: object
+    params: list  # the trainable parameters
+    trainable: set  # their names: what a checkpoint holds
+    optimizer: torch.optim.Optimizer
+    lora_dropouts: list  # LoRA's dropout modules: on in the update's forward passes only
+    documents: list
+    summaries: list  # each document's reference summary
+    train: np.ndarray  # the indices of the training documents
+    eval_sets: dict  # "val", "test": the indices of the documents evaluated on (the same ones every time)
+    policy_is_a: np.ndarray  # the judge's A/B order: one seeded coin per test pair, the same for every evaluation
+    judge_key: str | None  # the judge's API key (None: none is sent)
+    history: dict  # "val", "test": every evaluation so far, in order (checkpointed)
+    saved: list  # the updates whose checkpoints were written, the last one last
+    writer: object = None  # tensorboard's SummaryWriter (the main process only)
+    wandb_id: str | None = None
+
+    @property
+    def ckpt_path(self) -> str:
+        return os.path.join(self.path, "checkpoint.pt")
+
+
+def first_line(e: Exception) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def start_processes(args: Args) -> Dist:
+    """The Accelerator: this process's place among those of `accelerate launch` (or the only one), its device and
+    precision. Quiets transformers: our lines are the log."""
     from datetime import timedelta
 
     from accelerate import Accelerator, InitProcessGroupKwargs
-    from transformers import AutoConfig, AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
     from transformers.utils import logging as hf_logging
 
     hf_logging.set_verbosity_error()  # the LOAD REPORTs of a new score head are expected, not news
@@ -1490,62 +1583,52 @@ def main(args: Args, checkpoint: dict | None = None):
         mixed_precision="bf16" if bf16 else "no",
         kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
     )
-    device, rank, world = accelerator.device, accelerator.process_index, accelerator.num_processes
-    is_main = accelerator.is_main_process
+    return Dist(
+        accelerator,
+        accelerator.device,
+        accelerator.process_index,
+        accelerator.num_processes,
+        accelerator.is_main_process,
+        bf16,
+    )
 
-    made = []  # folders this run created before its inputs were checked: a refused run leaves nothing behind
 
-    def die(flag, message):  # fail() from the main process only: one line, however many processes
-        if is_main:
-            print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
-            with contextlib.suppress(OSError):
-                if made:
-                    os.remove(os.path.join(made[0], ".lock"))
-                for folder in made:  # the run directory, then the parents it needed, while they stay empty
-                    os.rmdir(folder)
-        sys.exit(2)
-
-    def first_line(e):
-        return str(e).splitlines()[0] if str(e) else type(e).__name__
-
+def check_processes(args: Args, checkpoint: dict | None, dist: Dist):
+    """The flag checks that need the process count: a checkpoint resumes with as many processes as wrote it (each
+    holds its own RNG state), and every batch divides evenly among them."""
+    world = dist.world
     if checkpoint is not None and checkpoint["processes"] != world:
-        die("--resume", f"the checkpoint was written by {checkpoint['processes']} process(es), this run has {world}")
+        dist.die(
+            "--resume", f"the checkpoint was written by {checkpoint['processes']} process(es), this run has {world}"
+        )
     if args.trajectories_per_update % world or args.minibatch_size % world:
-        die(
+        dist.die(
             "--minibatch-size",
             f"--trajectories-per-update {args.trajectories_per_update} and --minibatch-size "
             f"{args.minibatch_size} must both divide among the {world} processes",
         )
     if args.micro_batch_size and (args.minibatch_size // world) % args.micro_batch_size:
-        die(
+        dist.die(
             "--micro-batch-size",
             f"{args.micro_batch_size} does not divide the per-process minibatch of {args.minibatch_size // world}",
         )
-    local_batch = args.trajectories_per_update // world
-    micro = args.micro_batch_size or args.minibatch_size // world
 
-    def all_reduce(t):  # a sum over processes (identity with one)
-        if world > 1:
-            t = t.to(device)
-            torch.distributed.all_reduce(t)
-        return t
 
-    def anywhere(flag: bool) -> bool:  # true on every process if it is true on one
-        return bool(all_reduce(torch.tensor([float(flag)], dtype=torch.float64)).item())
-
-    # --- run directory: named and locked by the main process before any work; its name and verdict go to all ---
+def open_run_dir(args: Args, checkpoint: dict | None, dist: Dist, task: str):
+    """The run directory (a new one, or the checkpoint's), created and locked by the main process before any work;
+    its name and the verdict go to every process, so all stop together when it is refused. Returns (path, the lock's
+    fd or None)."""
     if checkpoint is None:
         run_path = os.path.join(
-            args.run_dir, args.run_name or f"tldr__{args.exp_name}__{args.seed}__{int(time.time())}"
+            args.run_dir, args.run_name or f"{task}__{args.exp_name}__{args.seed}__{int(time.time())}"
         )
     else:
         run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    ckpt_path = os.path.join(run_path, "checkpoint.pt")
     lock, verdict = None, [run_path, 0]
-    if is_main and not args.prepare_only:
+    if dist.is_main and not args.prepare_only:
         folder = os.path.abspath(run_path)
         while not os.path.exists(folder):
-            made.append(folder)
+            dist.made.append(folder)
             folder = os.path.dirname(folder)
         try:
             lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")
@@ -1553,49 +1636,63 @@ def main(args: Args, checkpoint: dict | None = None):
                 start_fresh(run_path)
         except SystemExit as e:  # its one line is printed: every process leaves with its code
             verdict[1] = e.code
-    if world > 1:
-        torch.distributed.broadcast_object_list(verdict, src=0)
-    run_path, ckpt_path = verdict[0], os.path.join(verdict[0], "checkpoint.pt")
-    if verdict[1]:
-        sys.exit(verdict[1])
+    run_path, code = dist.broadcast(verdict)
+    if code:
+        sys.exit(code)
+    return run_path, lock
 
-    # --- data, the judge, models: the main process builds the caches (once) and tells the others how it went ---
-    cache_dir = os.path.expanduser(args.cache_dir)
+
+def load_data(args: Args, dist: Dist):
+    """The documents, their reference summaries and topics, and the three disjoint splits of them."""
     try:
         documents, summaries, topics = load_documents(args.dataset)
         splits = split_documents(len(documents), args)
     except Exception as e:
-        die("--dataset", f"cannot use {args.dataset!r}: {first_line(e)}")
-    judge_key = os.environ.get(args.judge_api_key_env) or None
+        dist.die("--dataset", f"cannot use {args.dataset!r}: {first_line(e)}")
+    return documents, summaries, topics, splits
 
-    def length_problem(path):
-        """(flag, message) where the prompt and summary lengths do not fit the policy at `path`, else None."""
-        try:
-            text_config = AutoConfig.from_pretrained(path).get_text_config()
-            suffix_len = len(AutoTokenizer.from_pretrained(path)(PROMPT_SUFFIX, add_special_tokens=False).input_ids)
-        except Exception as e:
-            return "--policy", f"cannot load {args.policy!r}: {first_line(e)}"
-        positions = getattr(text_config, "n_positions", None) or getattr(text_config, "max_position_embeddings", None)
-        if positions is not None and args.prompt_len + args.gen_len > positions:
-            return (
-                "--prompt-len",
-                f"--prompt-len {args.prompt_len} + --gen-len {args.gen_len} is more than the policy's {positions} positions",
-            )
-        if args.prompt_len <= suffix_len:
-            return (
-                "--prompt-len",
-                f"{args.prompt_len} leaves no room for the document before the {suffix_len}-token {PROMPT_SUFFIX!r}",
-            )
-        return None
 
+def judge_api_key(args: Args) -> str | None:
+    """The judge's API key, from the environment variable that --judge-api-key-env names (None: none is sent)."""
+    return os.environ.get(args.judge_api_key_env) or None
+
+
+def length_problem(args: Args, path: str):
+    """(flag, message) where the prompt and summary lengths do not fit the policy at `path`, else None."""
+    from transformers import AutoConfig, AutoTokenizer
+
+    try:
+        text_config = AutoConfig.from_pretrained(path).get_text_config()
+        suffix_len = len(AutoTokenizer.from_pretrained(path)(PROMPT_SUFFIX, add_special_tokens=False).input_ids)
+    except Exception as e:
+        return "--policy", f"cannot load {args.policy!r}: {first_line(e)}"
+    positions = getattr(text_config, "n_positions", None) or getattr(text_config, "max_position_embeddings", None)
+    if positions is not None and args.prompt_len + args.gen_len > positions:
+        return (
+            "--prompt-len",
+            f"--prompt-len {args.prompt_len} + --gen-len {args.gen_len} is more than the policy's {positions} positions",
+        )
+    if args.prompt_len <= suffix_len:
+        return (
+            "--prompt-len",
+            f"{args.prompt_len} leaves no room for the document before the {suffix_len}-token {PROMPT_SUFFIX!r}",
+        )
+    return None
+
+
+def build_models(args: Args, documents, summaries, topics, splits, dist: Dist):
+    """The policy's and the reward model's folders: the main process asks the judge once (a wrong address, model or
+    key fails now, not after training), builds the SFT policy and the offline reward model into the cache (once; the
+    other processes wait) and tells every process the paths, or the one line saying what went wrong."""
+    cache_dir = os.path.expanduser(args.cache_dir)
     paths = [None, None, None]  # policy path, reward-model path, (flag, message) of a failure
-    if is_main:
+    if dist.is_main:
         if args.judge_url is not None and not args.prepare_only:
-            try:  # one judgement up front: a wrong address, model or key fails now, not after training
+            try:
                 judge_pair(
                     args.judge_url,
                     args.judge_model,
-                    judge_key,
+                    judge_api_key(args),
                     documents[0],
                     summaries[0],
                     summaries[1],
@@ -1608,9 +1705,9 @@ def main(args: Args, checkpoint: dict | None = None):
                 paths[0] = (
                     offline_policy(cache_dir) if args.policy == OFFLINE_POLICY else os.path.expanduser(args.policy)
                 )
-                paths[2] = length_problem(paths[0])  # before the warm start: a bad length costs no training
+                paths[2] = length_problem(args, paths[0])  # before the warm start: a bad length costs no training
                 if paths[2] is None and args.sft_steps:
-                    paths[0] = sft_warm_start(cache_dir, paths[0], documents, summaries, splits, args, device)
+                    paths[0] = sft_warm_start(cache_dir, paths[0], documents, summaries, splits, args, dist.device)
         except Exception as e:
             paths[2] = (
                 "--policy",
@@ -1625,35 +1722,42 @@ def main(args: Args, checkpoint: dict | None = None):
                 )
         except Exception as e:
             paths[2] = ("--reward-model", f"cannot build the offline reward model: {first_line(e)}")
-    if world > 1:
-        torch.distributed.broadcast_object_list(paths, src=0)
+    dist.broadcast(paths)
     if paths[2] is not None:
-        die(*paths[2])
-    policy_path, rm_path = paths[:2]
+        dist.die(*paths[2])
+    return paths[0], paths[1]
+
+
+def load_models(args: Args, policy_path: str, rm_path: str, dist: Dist):
+    """The policy LM and its tokenizer, the reward model (on the device, in eval mode; one score, a padding token)
+    and its tokenizer, and the SFT and reward-model records on file (or None), printed."""
+    from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
+
     try:
         tokenizer = prepare_tokenizer(AutoTokenizer.from_pretrained(policy_path))
         lm = AutoModelForCausalLM.from_pretrained(policy_path, dtype=torch.float32)
     except Exception as e:
-        die("--policy", f"cannot load {args.policy!r}: {first_line(e)}")
+        dist.die("--policy", f"cannot load {args.policy!r}: {first_line(e)}")
     try:
         rm_tokenizer = AutoTokenizer.from_pretrained(rm_path)
-        reward_model = AutoModelForSequenceClassification.from_pretrained(rm_path).to(device).eval()
+        reward_model = AutoModelForSequenceClassification.from_pretrained(rm_path).to(dist.device).eval()
     except Exception as e:
-        die("--reward-model", f"cannot load {args.reward_model!r}: {first_line(e)}")
+        dist.die("--reward-model", f"cannot load {args.reward_model!r}: {first_line(e)}")
     if reward_model.config.num_labels != 1:
-        die(
+        dist.die(
             "--reward-model",
             f"{args.reward_model!r} has {reward_model.config.num_labels} outputs; a reward model has one score",
         )
-    if (
-        rm_tokenizer.pad_token is None
-    ):  # a GPT-style reward model: pad with end-of-text (its score reads the last real token)
+    if rm_tokenizer.pad_token is None:
+        # a GPT-style reward model: pad with end-of-text (its score reads the last real token)
         if rm_tokenizer.eos_token is None:
-            die("--reward-model", f"{args.reward_model!r}'s tokenizer has neither a padding nor an end-of-text token")
+            dist.die(
+                "--reward-model", f"{args.reward_model!r}'s tokenizer has neither a padding nor an end-of-text token"
+            )
         rm_tokenizer.pad_token = rm_tokenizer.eos_token
         reward_model.config.pad_token_id = rm_tokenizer.pad_token_id
     sft_info, rm_info = read_info(policy_path, "sft.json"), read_info(rm_path, "reward_model.json")
-    if is_main:
+    if dist.is_main:
         sft = (
             f"SFT warm start: validation summary perplexity {sft_info['val_summary_perplexity_before']:.2f} -> "
             f"{sft_info['val_summary_perplexity']:.2f}"
@@ -1667,13 +1771,44 @@ def main(args: Args, checkpoint: dict | None = None):
             else "no accuracy on record"
         )
         print(f"policy {policy_path} ({sft})\nreward model {rm_path} ({acc})")
-    if args.prepare_only:
-        return None
+    return tokenizer, lm, reward_model, rm_tokenizer, sft_info, rm_info
+
+
+def restore(checkpoint: dict, policy, optimizer, trainable: set, dist: Dist):
+    """A resume: the trainable weights, the optimiser and this process's RNGs as the checkpoint holds them. Returns
+    (the first update to run, the evaluations so far)."""
+    missing = set(policy.load_state_dict(checkpoint["model"], strict=False).missing_keys) & trainable
+    assert not missing, f"checkpoint lacks trainable weights {sorted(missing)[:3]}"
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    rng = checkpoint["rng"][dist.rank]
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    torch.set_rng_state(rng["torch"])
+    if dist.device.type == "cuda" and rng["cuda"] is not None:
+        torch.cuda.set_rng_state(rng["cuda"])
+    return checkpoint["update"] + 1, checkpoint["history"]
+
+
+def set_up_training(
+    args: Args,
+    checkpoint,
+    dist: Dist,
+    run_path,
+    documents,
+    summaries,
+    splits,
+    tokenizer,
+    lm,
+    reward_model,
+    rm_tokenizer,
+):
+    """The policy (a LoRA adapter on the SFT model, with its value head), its reference and optimiser, seeded, or
+    restored from `checkpoint`; the evaluation sets. Returns (the Run, the first update to run)."""
     lm.generation_config.pad_token_id = tokenizer.pad_token_id
 
-    random.seed(args.seed + rank)
-    np.random.seed(args.seed + rank)
-    torch.manual_seed(args.seed + rank)
+    random.seed(args.seed + dist.rank)
+    np.random.seed(args.seed + dist.rank)
+    torch.manual_seed(args.seed + dist.rank)
 
     reference_lm = None
     if args.lora_r:
@@ -1686,417 +1821,506 @@ def main(args: Args, checkpoint: dict | None = None):
             ),
         )
     else:
-        reference_lm = copy.deepcopy(lm).to(device).eval().requires_grad_(False)
-    policy = PolicyWithValue(lm).to(device)
+        reference_lm = copy.deepcopy(lm).to(dist.device).eval().requires_grad_(False)
+    policy = PolicyWithValue(lm).to(dist.device)
     policy.eval()  # no dropout in the rollout, the reference or evaluation: old log-probs are the deterministic policy's
     lora_dropouts = [m for name, m in policy.named_modules() if ".lora_dropout." in name and isinstance(m, nn.Dropout)]
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.learning_rate, eps=1e-5, weight_decay=args.weight_decay)
-
-    # --- resume ---
     trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
     start_update, history = 1, {"val": [], "test": []}
     if checkpoint is not None:
-        missing = set(policy.load_state_dict(checkpoint["model"], strict=False).missing_keys) & trainable
-        assert not missing, f"checkpoint lacks trainable weights {sorted(missing)[:3]}"
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        rng = checkpoint["rng"][rank]
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
-        torch.set_rng_state(rng["torch"])
-        if device.type == "cuda" and rng["cuda"] is not None:
-            torch.cuda.set_rng_state(rng["cuda"])
-        start_update, history = checkpoint["update"] + 1, checkpoint["history"]
-        if is_main:
+        start_update, history = restore(checkpoint, policy, optimizer, trainable, dist)
+        if dist.is_main:
             print(f"resuming {run_path} at update {start_update}")
-    ddp_policy, optimizer = accelerator.prepare(policy, optimizer)
+    ddp_policy, optimizer = dist.accelerator.prepare(policy, optimizer)
 
-    writer, wandb_id = None, None
-    if is_main:
-        from torch.utils.tensorboard import SummaryWriter
+    run = Run(
+        args=args,
+        dist=dist,
+        path=run_path,
+        tokenizer=tokenizer,
+        policy=policy,
+        ddp_policy=ddp_policy,
+        reference_lm=reference_lm,
+        reward_model=reward_model,
+        rm_tokenizer=rm_tokenizer,
+        params=params,
+        trainable=trainable,
+        optimizer=optimizer,
+        lora_dropouts=lora_dropouts,
+        documents=documents,
+        summaries=summaries,
+        train=splits["train"],
+        eval_sets={"val": splits["val"][: args.eval_prompts], "test": splits["test"][: args.test_prompts]},
+        policy_is_a=np.random.default_rng([args.seed, 7]).random(args.test_prompts) < 0.5,
+        judge_key=judge_api_key(args),
+        history=history,
+        saved=[checkpoint["update"]] if checkpoint is not None else [],
+    )
+    return run, start_update
 
-        if args.track:  # the main process's logs, as its tensorboard events
-            wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id"))
-        writer = SummaryWriter(run_path, purge_step=start_update if checkpoint is not None else None)
-        if checkpoint is None:
-            table = {
-                **vars(args),
-                "processes": world,
-                "policy_path": policy_path,
-                "reward_model_path": rm_path,
-                "reward_model_accuracy": rm_info and rm_info["pairwise_accuracy"],
-                "train_prompts": len(splits["train"]),
-            }
-            writer.add_text(
-                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items())
-            )
-        print(
-            f"{run_path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "
-            f"{args.minibatch_size}, {args.update_epochs} epochs, {args.prompt_len}+{args.gen_len} tokens, "
-            f"{world} process(es), {device}{' bf16' if bf16 else ''}"
+
+def open_logs(run: Run, checkpoint: dict | None, start_update: int, record: dict):
+    """The main process's logs: W&B with --track, tensorboard events in the run directory (a resume drops what its
+    checkpoint did not see), a new run's hyperparameters table (the Args and `record`), and the run's header line."""
+    args, dist = run.args, run.dist
+    if not dist.is_main:
+        return
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.track:  # the main process's logs, as its tensorboard events
+        run.wandb_id = start_tracking(args, run.path, checkpoint and checkpoint.get("wandb_id"))
+    run.writer = SummaryWriter(run.path, purge_step=start_update if checkpoint is not None else None)
+    if checkpoint is None:
+        table = {**vars(args), "processes": dist.world, **record}
+        run.writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items())
+        )
+    print(
+        f"{run.path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "
+        f"{args.minibatch_size}, {args.update_epochs} epochs, {args.prompt_len}+{args.gen_len} tokens, "
+        f"{dist.world} process(es), {dist.device}{' bf16' if dist.bf16 else ''}"
+    )
+
+
+@torch.no_grad()
+def sample(run: Run, docs, greedy: bool):
+    """Summaries of `docs` with their mask and log pi_ref, their texts, and the encoded prompts: what rollout and
+    evaluation share."""
+    args, tokenizer = run.args, run.tokenizer
+    ids, attn = encode_prompts(tokenizer, docs, args.prompt_len, run.dist.device)
+    responses = generate(run.policy.lm, tokenizer, ids, attn, args, greedy)
+    mask = response_mask(responses, tokenizer.eos_token_id)
+    texts = decode_summaries(tokenizer, responses, mask)
+    full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
+    return (
+        {
+            "input_ids": full_ids,
+            "attention_mask": full_mask,
+            "responses": responses,
+            "mask": mask,
+            "ref_logprobs": reference_logprobs(
+                run.policy, run.reference_lm, full_ids, full_mask, responses, args.gen_len
+            ),
+        },
+        texts,
+        (ids, attn),
+    )
+
+
+@torch.no_grad()
+def rollout(run: Run, update: int):
+    """This process's trajectories of `update`: its share of a seeded draw of documents (the same draw on every
+    process and after a resume), summarised --eval-batch-size at a time, with the sampling policy's log-probs and
+    values. Returns (the batch, the (summaries, documents) the reward model is to read, one pair per batch)."""
+    args, dist = run.args, run.dist
+    chosen = np.random.default_rng([args.seed, update]).choice(run.train, args.trajectories_per_update, replace=False)
+    docs = [run.documents[i] for i in chosen[dist.rank :: dist.world]]
+    chunks, batches = [], []
+    for i in range(0, len(docs), args.eval_batch_size):
+        with dist.accelerator.autocast():
+            c, texts, _ = sample(run, docs[i : i + args.eval_batch_size], greedy=False)
+            logits, values = run.policy(c["input_ids"], c["attention_mask"], args.gen_len)
+            c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
+            del logits
+        chunks.append(c)
+        batches.append((texts, docs[i : i + args.eval_batch_size]))
+    return {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}, batches
+
+
+@torch.no_grad()
+def score_rollout(run: Run, batches) -> torch.Tensor:
+    """The reward model's score of every (summary, document), in the batches they were sampled in."""
+    args, device = run.args, run.dist.device
+    with run.dist.accelerator.autocast():
+        return torch.cat(
+            [
+                rm_score(run.reward_model, run.rm_tokenizer, texts, docs, args.rm_max_len, device)
+                for texts, docs in batches
+            ]
         )
 
-    def save(update):
-        """Trainable weights (the LoRA adapter, or all) + value head, optimiser, every process's RNGs."""
-        rng = {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None,
-        }
-        rngs, error = [rng] * world, None
-        if world > 1:
-            torch.distributed.all_gather_object(rngs, rng)
-        if is_main:
-            state = {
-                "script": SCRIPT,
-                "version": CHECKPOINT_VERSION,
-                "args": asdict(args),
-                "update": update,
-                "rng": rngs,
-                "processes": world,
-                "history": history,
-                "optimizer": optimizer.state_dict(),
-                "wandb_id": wandb_id,
-                "model": {k: v for k, v in policy.state_dict().items() if k in trainable},
-            }
-            try:
-                save_checkpoint(state, ckpt_path)
-            except WriteError as e:
-                error = e
-        if anywhere(
-            error is not None
-        ):  # the main process's write failed: every process stops, the last checkpoint stands
-            if is_main:
-                print(f"{SCRIPT}.py: error: {error}", file=sys.stderr)
-            sys.exit(EXIT_IO_ERROR)
-        saved.append(update)
 
-    saved = [checkpoint["update"]] if checkpoint is not None else []  # the updates on disk, the last one last
+def add_advantages(b: dict, args: Args) -> torch.Tensor:
+    """Per-token rewards (the score on the last valid token, the KL penalty on every one) and GAE over them: adds
+    `advantages` and `returns` to the batch; returns the per-token KL, for the logs."""
+    rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
+    b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
+    return kl
 
-    def kept():
-        return (
-            f"kept the last checkpoint, of update {saved[-1]}, in {ckpt_path}" if saved else "no checkpoint was written"
-        )
 
-    @torch.no_grad()
-    def sample(docs, greedy):
-        """Summaries of `docs` with their mask, log pi_ref and reward: what rollout and evaluation share."""
-        ids, attn = encode_prompts(tokenizer, docs, args.prompt_len, device)
-        responses = generate(policy.lm, tokenizer, ids, attn, args, greedy)
-        mask = response_mask(responses, tokenizer.eos_token_id)
-        texts = decode_summaries(tokenizer, responses, mask)
-        full_ids, full_mask = torch.cat([ids, responses], 1), torch.cat([attn, mask.long()], 1)
-        return (
-            {
-                "input_ids": full_ids,
-                "attention_mask": full_mask,
-                "responses": responses,
-                "mask": mask,
-                "ref_logprobs": reference_logprobs(policy, reference_lm, full_ids, full_mask, responses, args.gen_len),
-                "scores": rm_score(reward_model, rm_tokenizer, texts, docs, args.rm_max_len, device),
-            },
-            texts,
-            (ids, attn),
-        )
-
-    # --- evaluation: greedy summaries of fixed validation / test documents, against their reference summaries ---
-    eval_sets = {"val": splits["val"][: args.eval_prompts], "test": splits["test"][: args.test_prompts]}
-    # the judge's A/B order: one seeded coin per test pair, the same for every process count and evaluation
-    policy_is_a = np.random.default_rng([args.seed, 7]).random(args.test_prompts) < 0.5
-
-    @torch.no_grad()
-    def evaluate(update, split):
-        local = np.arange(len(eval_sets[split]))[rank::world]  # positions in the split's list: the coin's index
-        # sums: RM score, ROUGE-L, summaries, NLL of generations under the reference, their tokens, NLL of the
-        # references under the policy, their tokens, lost judgements; and the outcomes vs the reference (1, 0, 0.5)
-        sums = torch.zeros(8, dtype=torch.float64)
-        rm_outcomes, judge_outcomes, example, judge_error = [], [], None, None
-        with accelerator.autocast():
-            for k in range(0, len(local), args.eval_batch_size):
-                pos = local[k : k + args.eval_batch_size]
-                idx = eval_sets[split][pos]
-                docs, refs = [documents[i] for i in idx], [summaries[i] for i in idx]
-                s, gens, (ids, attn) = sample(docs, greedy=True)
-                ref_scores = rm_score(reward_model, rm_tokenizer, refs, docs, args.rm_max_len, device)
-                rm_outcomes += [
-                    outcome("tie" if g == r else ("A" if g > r else "B"), True)  # the policy as "A"
-                    for g, r in zip(s["scores"].tolist(), ref_scores.tolist())
-                ]
-                x = append_summaries(tokenizer, ids, attn, refs, args.gen_len)
-                nll, n_ref = continuation_nll(policy.lm, *x)
-                sums[:7] += torch.tensor(
-                    [
-                        s["scores"].sum().item(),
-                        sum(rouge_l(g, r) for g, r in zip(gens, refs)),
-                        len(gens),
-                        -(s["ref_logprobs"] * s["mask"]).sum().item(),
-                        s["mask"].sum().item(),
-                        float(nll),
-                        float(n_ref),
-                    ],
-                    dtype=torch.float64,
-                )
-                if split == "test" and args.judge_url is not None:
-                    for j, (p, g, r) in enumerate(zip(pos, gens, refs)):
-                        shown = tokenizer.decode(ids[j][attn[j].bool()], skip_special_tokens=True).removesuffix(
-                            PROMPT_SUFFIX
-                        )
-                        a, b = (g, r) if policy_is_a[p] else (r, g)
-                        try:
-                            choice = judge_pair(
-                                args.judge_url, args.judge_model, judge_key, shown.strip(), a, b, args.judge_timeout
-                            )
-                            judge_outcomes.append(outcome(choice, bool(policy_is_a[p])))
-                        except JudgeError as e:  # a lost judgement is counted and reported, not a lost run
-                            sums[7] += 1
-                            judge_error = judge_error or str(e)
-                example = example or f"{docs[0][:300]} ...\n\nTL;DR: {gens[0]}\n\n(reference: {refs[0]})"
-        sums = all_reduce(sums).cpu()
-        if world > 1:  # every process's outcomes: a win rate is their mean over all documents
-            gathered = [None] * world
-            torch.distributed.all_gather_object(gathered, (rm_outcomes, judge_outcomes))
-            rm_outcomes, judge_outcomes = ([o for part in gathered for o in part[k]] for k in (0, 1))
-        result = {
-            "update": update,
-            "rm_score": float(sums[0] / sums[2]),
-            "rm_win_rate": win_rate(rm_outcomes),
-            "rouge_l": float(sums[1] / sums[2]),
-            "gen_perplexity_ref": math.exp(sums[3] / max(float(sums[4]), 1.0)),
-            "ref_perplexity": math.exp(sums[5] / sums[6]),
-            "response_length": float(sums[4] / sums[2]),
-        }
-        if split == "test" and args.judge_url is not None:
-            result.update(
-                judge_win_rate=win_rate(judge_outcomes) if judge_outcomes else None,
-                judge_pairs=len(judge_outcomes),
-                judge_failures=int(sums[7]),
-                judge_model=args.judge_model,
-            )
-        if is_main:
-            for k, v in result.items():
-                if k not in ("update", "judge_model") and v is not None:
-                    writer.add_scalar(f"{'eval' if split == 'val' else 'test'}/{k}", v, update)
-            writer.add_text(f"{'eval' if split == 'val' else 'test'}/sample", example or "", update)
-            writer.flush()
-            judged = ""
-            if "judge_pairs" in result:
-                judged = (
-                    f"  judge win rate {result['judge_win_rate']:.3f} ({result['judge_pairs']} pairs)"
-                    if result["judge_win_rate"] is not None
-                    else "  judge win rate n/a"
-                )
-                if result["judge_failures"]:
-                    judged += (
-                        f", {result['judge_failures']} judgements lost (first: {judge_error or 'on another process'})"
-                    )
+def update_policy(run: Run, b: dict, update: int) -> dict:
+    """ppo_update on the batch, with LoRA's dropout on, then the weights checked: a non-finite loss, gradient or
+    weight stops every process (exit 3) with the last checkpoint kept. Returns ppo_update's named sums."""
+    args, dist = run.args, run.dist
+    micro = args.micro_batch_size or args.minibatch_size // dist.world
+    for m in run.lora_dropouts:  # LoRA's dropout (the paper's 0.1) in the update's forward passes only
+        m.train()
+    try:
+        sums = ppo_update(run.ddp_policy, run.optimizer, run.params, b, args, dist.accelerator, dist.all_reduce, micro)
+    except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
+        if dist.is_main:
             print(
-                f"{'eval' if split == 'val' else 'test'} update {update}: RM score {result['rm_score']:.4f}  RM win rate "
-                f"{result['rm_win_rate']:.3f}  ROUGE-L {result['rouge_l']:.4f}  perplexity of references "
-                f"{result['ref_perplexity']:.2f}  of generations under the reference {result['gen_perplexity_ref']:.2f}  "
-                f"length {result['response_length']:.1f}{judged}",
-                flush=True,
+                f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; {kept(run)}; stopping",
+                file=sys.stderr,
             )
-        return result
+        sys.exit(EXIT_NON_FINITE)
+    finally:
+        run.policy.eval()
+    # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
+    bad = first_non_finite(run.policy, run.optimizer)
+    if dist.anywhere(bad is not None):
+        if dist.is_main:
+            print(
+                f"{SCRIPT}.py: non-finite {bad or 'weights (on another process)'} after update {update}; "
+                f"{kept(run)}; stopping",
+                file=sys.stderr,
+            )
+        sys.exit(EXIT_NON_FINITE)
+    return sums
 
-    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
-    train_docs = splits["train"]
-    update = start_update - 1
-    start_time = time.time()
+
+def update_scalars(run: Run, b: dict, kl, sums: dict, rollout_time: float, update_time: float) -> dict:
+    """The update's tensorboard scalars, by tag. The rollout's means per trajectory and the losses' means per valid
+    token are over every process (one all-reduce of all the named sums); the explained variance is this process's."""
+    args = run.args
+    totals = run.dist.sum_named(
+        {
+            **sums,
+            "score": b["scores"].sum(),
+            "kl": kl.sum(),
+            "generated_tokens": b["mask"].sum(),
+            "trajectories": len(b["scores"]),
+        }
+    )
+    ret, val = b["returns"][b["mask"] > 0], b["values"][b["mask"] > 0]
+    explained_var = float(1 - torch.var(ret - val) / torch.var(ret)) if torch.var(ret) > 0 else float("nan")
+    n, tokens = totals["trajectories"], totals["generated_tokens"]
+    return {
+        "charts/reward": totals["score"] / n,
+        "charts/kl": totals["kl"] / n,
+        "charts/adv_sign_change_rate": 100.0 * (totals["sign_changes"] / max(totals["nonzero_advantages"], 1.0)),
+        "charts/learning_rate": args.learning_rate,
+        "charts/generated_tokens_per_s": tokens / rollout_time,
+        "charts/update_tokens_per_s": tokens * args.update_epochs / update_time,
+        "charts/response_length": tokens / n,
+        "losses/explained_variance": explained_var,
+        **{f"losses/{k}": totals[k] / totals["tokens"] for k in LOSS_SUMS},
+    }
+
+
+def log_update(run: Run, update: int, b: dict, kl, sums: dict, rollout_time: float, update_time: float):
+    """The update's scalars to tensorboard, and its line to the terminal (the main process)."""
+    scalars = update_scalars(run, b, kl, sums, rollout_time, update_time)  # on every process: an all-reduce
+    if not run.dist.is_main:
+        return
+    for k, v in scalars.items():
+        run.writer.add_scalar(k, v, update)
+    run.writer.flush()
+    print(
+        f"update {update}/{run.args.num_updates}  reward {scalars['charts/reward']:.4f}  "
+        f"kl {scalars['charts/kl']:.4f}  length {scalars['charts/response_length']:.1f}  "
+        f"actor {scalars['losses/actor_loss']:.4f}  "
+        f"reverse {scalars['losses/reverse_loss']:.4f}  value {scalars['losses/value_loss']:.4f}  "
+        f"sign-change {scalars['charts/adv_sign_change_rate']:.1f}%  rollout {rollout_time:.0f}s  "
+        f"update {update_time:.0f}s ({scalars['charts/update_tokens_per_s']:.0f} tok/s)",
+        flush=True,
+    )
+
+
+@torch.no_grad()
+def evaluate(run: Run, update: int, split: str) -> dict:
+    """Greedy summaries of the fixed `split` ("val" or "test") documents against their reference summaries: reward
+    model score and win rate, ROUGE-L, perplexities, length, and on "test" the judge's win rate with --judge-url;
+    logged by the main process."""
+    args, dist, tokenizer, eval_set = run.args, run.dist, run.tokenizer, run.eval_sets[split]
+    local = np.arange(len(eval_set))[dist.rank :: dist.world]  # positions in the split's list: the coin's index
+    # NLLs: of the generations under the reference, of the references under the policy
+    names = ("rm_score", "rouge_l", "summaries", "gen_nll_ref", "gen_tokens", "ref_nll", "ref_tokens", "judge_failures")
+    sums = dict.fromkeys(names, 0.0)
+    rm_outcomes, judge_outcomes, example, judge_error = [], [], None, None  # outcomes vs the reference: 1, 0, 0.5
+    with dist.accelerator.autocast():
+        for k in range(0, len(local), args.eval_batch_size):
+            pos = local[k : k + args.eval_batch_size]
+            idx = eval_set[pos]
+            docs, refs = [run.documents[i] for i in idx], [run.summaries[i] for i in idx]
+            s, gens, (ids, attn) = sample(run, docs, greedy=True)
+            scores = rm_score(run.reward_model, run.rm_tokenizer, gens, docs, args.rm_max_len, dist.device)
+            ref_scores = rm_score(run.reward_model, run.rm_tokenizer, refs, docs, args.rm_max_len, dist.device)
+            rm_outcomes += [
+                outcome("tie" if g == r else ("A" if g > r else "B"), True)  # the policy as "A"
+                for g, r in zip(scores.tolist(), ref_scores.tolist())
+            ]
+            x = append_summaries(tokenizer, ids, attn, refs, args.gen_len)
+            nll, n_ref = continuation_nll(run.policy.lm, *x)
+            sums["rm_score"] += scores.sum().item()
+            sums["rouge_l"] += sum(rouge_l(g, r) for g, r in zip(gens, refs))
+            sums["summaries"] += len(gens)
+            sums["gen_nll_ref"] += -(s["ref_logprobs"] * s["mask"]).sum().item()
+            sums["gen_tokens"] += s["mask"].sum().item()
+            sums["ref_nll"] += float(nll)
+            sums["ref_tokens"] += float(n_ref)
+            if split == "test" and args.judge_url is not None:
+                for j, (p, g, r) in enumerate(zip(pos, gens, refs)):
+                    shown = tokenizer.decode(ids[j][attn[j].bool()], skip_special_tokens=True).removesuffix(
+                        PROMPT_SUFFIX
+                    )
+                    a, b = (g, r) if run.policy_is_a[p] else (r, g)
+                    try:
+                        choice = judge_pair(
+                            args.judge_url, args.judge_model, run.judge_key, shown.strip(), a, b, args.judge_timeout
+                        )
+                        judge_outcomes.append(outcome(choice, bool(run.policy_is_a[p])))
+                    except JudgeError as e:  # a lost judgement is counted and reported, not a lost run
+                        sums["judge_failures"] += 1
+                        judge_error = judge_error or str(e)
+            example = example or f"{docs[0][:300]} ...\n\nTL;DR: {gens[0]}\n\n(reference: {refs[0]})"
+    totals = dist.sum_named(sums)
+    if dist.world > 1:  # every process's outcomes: a win rate is their mean over all documents
+        gathered = [None] * dist.world
+        torch.distributed.all_gather_object(gathered, (rm_outcomes, judge_outcomes))
+        rm_outcomes, judge_outcomes = ([o for part in gathered for o in part[k]] for k in (0, 1))
+    result = {
+        "update": update,
+        "rm_score": totals["rm_score"] / totals["summaries"],
+        "rm_win_rate": win_rate(rm_outcomes),
+        "rouge_l": totals["rouge_l"] / totals["summaries"],
+        "gen_perplexity_ref": math.exp(totals["gen_nll_ref"] / max(totals["gen_tokens"], 1.0)),
+        "ref_perplexity": math.exp(totals["ref_nll"] / totals["ref_tokens"]),
+        "response_length": totals["gen_tokens"] / totals["summaries"],
+    }
+    if split == "test" and args.judge_url is not None:
+        result.update(
+            judge_win_rate=win_rate(judge_outcomes) if judge_outcomes else None,
+            judge_pairs=len(judge_outcomes),
+            judge_failures=int(totals["judge_failures"]),
+            judge_model=args.judge_model,
+        )
+    if dist.is_main:
+        log_evaluation(run, update, split, result, example, judge_error)
+    return result
+
+
+def log_evaluation(run: Run, update: int, split: str, result: dict, example: str | None, judge_error: str | None):
+    """An evaluation's scalars and sample to tensorboard (`eval/*` for validation, `test/*`), and its line."""
+    prefix = "eval" if split == "val" else "test"
+    for k, v in result.items():
+        if k not in ("update", "judge_model") and v is not None:
+            run.writer.add_scalar(f"{prefix}/{k}", v, update)
+    run.writer.add_text(f"{prefix}/sample", example or "", update)
+    run.writer.flush()
+    judged = ""
+    if "judge_pairs" in result:
+        judged = (
+            f"  judge win rate {result['judge_win_rate']:.3f} ({result['judge_pairs']} pairs)"
+            if result["judge_win_rate"] is not None
+            else "  judge win rate n/a"
+        )
+        if result["judge_failures"]:
+            judged += f", {result['judge_failures']} judgements lost (first: {judge_error or 'on another process'})"
+    print(
+        f"{prefix} update {update}: RM score {result['rm_score']:.4f}  RM win rate "
+        f"{result['rm_win_rate']:.3f}  ROUGE-L {result['rouge_l']:.4f}  perplexity of references "
+        f"{result['ref_perplexity']:.2f}  of generations under the reference {result['gen_perplexity_ref']:.2f}  "
+        f"length {result['response_length']:.1f}{judged}",
+        flush=True,
+    )
+
+
+def save_run(run: Run, update: int):
+    """A checkpoint of the state after `update`: the trainable weights (the LoRA adapter, or all) and the value head,
+    the optimiser, every process's RNGs, the evaluations so far. A failed write stops every process (exit 74); the
+    last checkpoint on disk stands."""
+    dist = run.dist
+    rng = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state() if dist.device.type == "cuda" else None,
+    }
+    rngs, error = [rng] * dist.world, None
+    if dist.world > 1:
+        torch.distributed.all_gather_object(rngs, rng)
+    if dist.is_main:
+        state = {
+            "script": SCRIPT,
+            "version": CHECKPOINT_VERSION,
+            "args": asdict(run.args),
+            "update": update,
+            "rng": rngs,
+            "processes": dist.world,
+            "history": run.history,
+            "optimizer": run.optimizer.state_dict(),
+            "wandb_id": run.wandb_id,
+            "model": {k: v for k, v in run.policy.state_dict().items() if k in run.trainable},
+        }
+        try:
+            save_checkpoint(state, run.ckpt_path)
+        except WriteError as e:
+            error = e
+    if dist.anywhere(error is not None):  # the main process's write failed: every process stops, the last one stands
+        if dist.is_main:
+            print(f"{SCRIPT}.py: error: {error}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
+    run.saved.append(update)
+
+
+def kept(run: Run) -> str:
+    if run.saved:
+        return f"kept the last checkpoint, of update {run.saved[-1]}, in {run.ckpt_path}"
+    return "no checkpoint was written"
+
+
+def evaluation_due(args: Args, update: int) -> bool:
+    """Every --eval-every updates, and after the last (the one before the first is main's)."""
+    return bool(args.eval_every and update % args.eval_every == 0) or update == args.num_updates
+
+
+def checkpoint_due(args: Args, update: int) -> bool:
+    """Every --checkpoint-every updates, and after the last."""
+    return update == args.num_updates or bool(args.checkpoint_every and update % args.checkpoint_every == 0)
+
+
+def pausing(args: Args, update: int, start_update: int) -> bool:
+    """--stop-after-updates reached before the last update: checkpoint and stop, to be resumed."""
+    return (
+        bool(args.stop_after_updates)
+        and update - start_update + 1 >= args.stop_after_updates
+        and update < args.num_updates
+    )
+
+
+def exit_if_interrupted(run: Run, update: int, stop: StopRequest):
+    """After a SIGINT/SIGTERM on any process, every process checkpoints the state after `update` (unless just done)
+    and exits 130, to be resumed."""
+    if run.dist.anywhere(bool(stop)):
+        if run.saved[-1:] != [update]:
+            save_run(run, update)
+        if run.dist.is_main:
+            print(f"\ninterrupted; saved the state after update {update} to {run.ckpt_path}", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+
+
+def write_summary(run: Run, policy_path: str, rm_path: str, sft_info, rm_info, start_time: float):
+    """summary.json in the run directory (the models, every evaluation, the test set's before and after) and its
+    line; the model with --save-model."""
+    args, history = run.args, run.history
+    before, after = history["test"][0], history["test"][-1]
+    summary = {
+        "script": SCRIPT,
+        "args": asdict(args),
+        "processes": run.dist.world,
+        "policy_path": policy_path,
+        "sft": sft_info,
+        "reward_model_path": rm_path,
+        "reward_model": rm_info,
+        "initial": history["val"][0],
+        "final": history["val"][-1],
+        "evaluations": history["val"],
+        "test_initial": before,
+        "test_final": after,
+        "minutes_this_process": (time.time() - start_time) / 60,
+    }
+    with open(os.path.join(run.path, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    judged = (
+        f", judge win rate {before['judge_win_rate']} -> {after['judge_win_rate']}" if "judge_win_rate" in after else ""
+    )
+    print(
+        f"test ({args.test_prompts} documents): RM score {before['rm_score']:.4f} -> {after['rm_score']:.4f}, ROUGE-L "
+        f"{before['rouge_l']:.4f} -> {after['rouge_l']:.4f}, RM win rate {before['rm_win_rate']:.3f} -> "
+        f"{after['rm_win_rate']:.3f}{judged}; summary in {run.path}/summary.json"
+    )
+    if args.save_model:
+        save_model(run)
+
+
+def save_model(run: Run):
+    """--save-model: the final policy (HF folder, or LoRA adapter), its tokenizer and the value head, in `model/`."""
+    out = os.path.join(run.path, "model")
+    run.policy.lm.save_pretrained(out)
+    run.tokenizer.save_pretrained(out)
+    torch.save(run.policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
+    print(f"model saved to {out}")
+
+
+def close_run(run: Run, lock: int | None):
+    """The logs and the run directory's lock, released however the run ends."""
+    if run.writer is not None:
+        with contextlib.suppress(OSError):
+            run.writer.close()
+    if run.wandb_id is not None:
+        import wandb
+
+        wandb.finish()
+    if lock is not None:
+        os.close(lock)
+
+
+def main(args: Args, checkpoint: dict | None = None):
+    """The run: set-up, then per update rollout, score, advantages, update, log, evaluate, checkpoint and stop
+    handling, then the summary. Returns the run directory (None with --prepare-only)."""
+    # set-up: the processes, the run directory (locked before any work), data and models, the policy or its resume
+    dist = start_processes(args)
+    check_processes(args, checkpoint, dist)
+    run_path, lock = open_run_dir(args, checkpoint, dist, task="tldr")
+    documents, summaries, topics, splits = load_data(args, dist)
+    policy_path, rm_path = build_models(args, documents, summaries, topics, splits, dist)
+    tokenizer, lm, reward_model, rm_tokenizer, sft_info, rm_info = load_models(args, policy_path, rm_path, dist)
+    if args.prepare_only:
+        return None
+    run, start_update = set_up_training(
+        args, checkpoint, dist, run_path, documents, summaries, splits, tokenizer, lm, reward_model, rm_tokenizer
+    )
+    accuracy = rm_info and rm_info["pairwise_accuracy"]  # the hyperparameters table's record of models and data:
+    record = {"policy_path": policy_path, "reward_model_path": rm_path, "reward_model_accuracy": accuracy}
+    open_logs(run, checkpoint, start_update, {**record, "train_prompts": len(splits["train"])})
+
+    update, start_time = start_update - 1, time.time()
     quiet_writer_thread()
     try:
+        # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
         with StopRequest() as stop:
             if checkpoint is None:
-                history["val"].append(evaluate(0, "val"))
-                history["test"].append(evaluate(0, "test"))
-                save(0)
+                run.history["val"].append(evaluate(run, 0, "val"))
+                run.history["test"].append(evaluate(run, 0, "test"))
+                save_run(run, 0)
             for update in range(start_update, args.num_updates + 1):
                 t0 = time.time()
-                # --- rollout: this update's documents are a seeded draw (the same on every process and after a resume) ---
-                chosen = np.random.default_rng([args.seed, update]).choice(
-                    train_docs, args.trajectories_per_update, replace=False
-                )
-                docs = [documents[i] for i in chosen[rank::world]]
-                chunks = []
-                for i in range(0, local_batch, args.eval_batch_size):
-                    with torch.no_grad(), accelerator.autocast():
-                        c, _, _ = sample(docs[i : i + args.eval_batch_size], greedy=False)
-                        logits, values = policy(c["input_ids"], c["attention_mask"], args.gen_len)
-                        c["logprobs"], c["values"] = token_logprobs(logits, c["responses"])[0], values * c["mask"]
-                        del logits
-                    chunks.append(c)
-                b = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
-                rewards, kl = token_rewards(b["scores"], b["logprobs"], b["ref_logprobs"], b["mask"], args.kl_coef)
-                b["advantages"], b["returns"] = token_gae(rewards, b["values"], b["mask"], args.gamma, args.gae_lambda)
-                rollout_time = time.time() - t0
-
-                # --- update: K epochs of minibatches; one optimiser step per minibatch, micro-batches accumulate ---
-                t1 = time.time()
-                for m in lora_dropouts:  # LoRA's dropout (the paper's 0.1) in the update's forward passes only
-                    m.train()
-                try:
-                    named = ppo_update(ddp_policy, optimizer, params, b, args, accelerator, all_reduce, micro)
-                    sums = torch.tensor([named[k] for k in (*LOSS_SUMS, "tokens")], dtype=torch.float64)
-                    sign_changes, nonzero = named["sign_changes"], named["nonzero_advantages"]
-                except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
-                    if is_main:
-                        print(
-                            f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; {kept()}; "
-                            "stopping",
-                            file=sys.stderr,
-                        )
-                    sys.exit(EXIT_NON_FINITE)
-                finally:
-                    policy.eval()
-                # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
-                bad = first_non_finite(policy, optimizer)
-                if anywhere(bad is not None):
-                    if is_main:
-                        print(
-                            f"{SCRIPT}.py: non-finite {bad or 'weights (on another process)'} after update {update}; "
-                            f"{kept()}; stopping",
-                            file=sys.stderr,
-                        )
-                    sys.exit(EXIT_NON_FINITE)
+                b, generated = rollout(run, update)
+                b["scores"] = score_rollout(run, generated)
+                kl = add_advantages(b, args)
+                rollout_time, t1 = time.time() - t0, time.time()
+                sums = update_policy(run, b, update)
                 update_time = time.time() - t1
-
-                # --- logging (sums over all processes; means per valid token) ---
-                sums = all_reduce(sums).cpu()
-                stat = dict(
-                    zip(
-                        (
-                            "policy_loss",
-                            "reverse_loss",
-                            "actor_loss",
-                            "approx_kl",
-                            "clipfrac",
-                            "value_loss",
-                            "value_clipfrac",
-                            "entropy",
-                        ),
-                        (sums[:8] / sums[8]).tolist(),
-                    )
-                )
-                flips = all_reduce(torch.tensor([sign_changes, nonzero], dtype=torch.float64)).cpu()
-                sign_change_rate = 100.0 * float(flips[0] / flips[1].clamp(min=1))
-                roll = all_reduce(
-                    torch.stack(
-                        [
-                            b["scores"].sum(),
-                            kl.sum(),
-                            b["mask"].sum(),
-                            torch.tensor(float(len(b["scores"])), device=kl.device),
-                        ]
-                    ).double()
-                ).cpu()
-                ret, val_ = b["returns"][b["mask"] > 0], b["values"][b["mask"] > 0]
-                explained_var = (
-                    float(1 - torch.var(ret - val_) / torch.var(ret)) if torch.var(ret) > 0 else float("nan")
-                )
-                trained_tokens = float(roll[2]) * args.update_epochs
-                if is_main:
-                    scalars = {
-                        "charts/reward": float(roll[0] / roll[3]),
-                        "charts/kl": float(roll[1] / roll[3]),
-                        "charts/adv_sign_change_rate": sign_change_rate,
-                        "charts/learning_rate": args.learning_rate,
-                        "charts/generated_tokens_per_s": float(roll[2]) / rollout_time,
-                        "charts/update_tokens_per_s": trained_tokens / update_time,
-                        "charts/response_length": float(roll[2] / roll[3]),
-                        "losses/explained_variance": explained_var,
-                        **{f"losses/{k}": v for k, v in stat.items()},
-                    }
-                    for k, v in scalars.items():
-                        writer.add_scalar(k, v, update)
-                    writer.flush()
-                    print(
-                        f"update {update}/{args.num_updates}  reward {scalars['charts/reward']:.4f}  kl {scalars['charts/kl']:.4f}  "
-                        f"length {scalars['charts/response_length']:.1f}  actor {stat['actor_loss']:.4f}  reverse "
-                        f"{stat['reverse_loss']:.4f}  value {stat['value_loss']:.4f}  sign-change {sign_change_rate:.1f}%  "
-                        f"rollout {rollout_time:.0f}s  update {update_time:.0f}s "
-                        f"({scalars['charts/update_tokens_per_s']:.0f} tok/s)",
-                        flush=True,
-                    )
-                if (args.eval_every and update % args.eval_every == 0) or update == args.num_updates:
-                    history["val"].append(evaluate(update, "val"))
+                log_update(run, update, b, kl, sums, rollout_time, update_time)
+                if evaluation_due(args, update):
+                    run.history["val"].append(evaluate(run, update, "val"))
                 if update == args.num_updates:
-                    history["test"].append(evaluate(update, "test"))
-                pause = (
-                    bool(args.stop_after_updates)
-                    and update - start_update + 1 >= args.stop_after_updates
-                    and update < args.num_updates
-                )
-                if (
-                    update == args.num_updates
-                    or pause
-                    or (args.checkpoint_every and update % args.checkpoint_every == 0)
-                ):
-                    save(update)
-                if anywhere(bool(stop)):
-                    if saved[-1:] != [update]:
-                        save(update)
-                    if is_main:
-                        print(f"\ninterrupted; saved the state after update {update} to {ckpt_path}", file=sys.stderr)
-                    sys.exit(EXIT_INTERRUPTED)
+                    run.history["test"].append(evaluate(run, update, "test"))
+                pause = pausing(args, update, start_update)
+                if pause or checkpoint_due(args, update):
+                    save_run(run, update)
+                exit_if_interrupted(run, update, stop)
                 if pause:
-                    if is_main:
-                        print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
+                    if dist.is_main:
+                        print(
+                            f"stopped after {args.stop_after_updates} updates; continue with --resume {run.ckpt_path}"
+                        )
                     break
-        if update == args.num_updates and is_main:
-            before, after = history["test"][0], history["test"][-1]
-            summary = {
-                "script": SCRIPT,
-                "args": asdict(args),
-                "processes": world,
-                "policy_path": policy_path,
-                "sft": sft_info,
-                "reward_model_path": rm_path,
-                "reward_model": rm_info,
-                "initial": history["val"][0],
-                "final": history["val"][-1],
-                "evaluations": history["val"],
-                "test_initial": before,
-                "test_final": after,
-                "minutes_this_process": (time.time() - start_time) / 60,
-            }
-            with open(os.path.join(run_path, "summary.json"), "w") as f:
-                json.dump(summary, f, indent=1)
-            judged = (
-                f", judge win rate {before['judge_win_rate']} -> {after['judge_win_rate']}"
-                if "judge_win_rate" in after
-                else ""
-            )
-            print(
-                f"test ({args.test_prompts} documents): RM score {before['rm_score']:.4f} -> {after['rm_score']:.4f}, ROUGE-L "
-                f"{before['rouge_l']:.4f} -> {after['rouge_l']:.4f}, RM win rate {before['rm_win_rate']:.3f} -> "
-                f"{after['rm_win_rate']:.3f}{judged}; summary in {run_path}/summary.json"
-            )
-            if args.save_model:
-                out = os.path.join(run_path, "model")
-                policy.lm.save_pretrained(out)
-                tokenizer.save_pretrained(out)
-                torch.save(policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
-                print(f"model saved to {out}")
-        if writer is not None:
-            writer.close()
-    except (
-        WriteError,
-        OSError,
-    ) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
-        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
+        if update == args.num_updates and dist.is_main:
+            write_summary(run, policy_path, rm_path, sft_info, rm_info, start_time)
+        if run.writer is not None:
+            run.writer.close()
+    except (WriteError, OSError) as e:
+        # a full disk, a failing or read-only mount: one line; the last checkpoint stands
+        why = e if isinstance(e, WriteError) else f"cannot write to {run.path!r}: {e.strerror or e}"
         print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)
     finally:
-        if writer is not None:
-            with contextlib.suppress(OSError):
-                writer.close()
-        if wandb_id is not None:
-            import wandb
-
-            wandb.finish()
-        if lock is not None:
-            os.close(lock)
-    accelerator.wait_for_everyone()
+        close_run(run, lock)
+    dist.accelerator.wait_for_everyone()
     return run_path
 
 
