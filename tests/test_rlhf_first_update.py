@@ -37,9 +37,10 @@ TIMINGS = {"charts/generated_tokens_per_s", "charts/update_tokens_per_s"}  # wal
 # Recorded with the code of commit 0765ff4 (before the refactor) on this project's 2-core x86-64 machine (Intel Xeon,
 # AVX-512; torch 2.13.0+cpu, transformers 5.27.0, accelerate 1.16.0), one torch thread, as tensorboard stores them
 # (float32). The refactored code reproduces them bit for bit there. The comparison allows 1e-6 relative (about 16
-# float32 ulps): room for another CPU's or library version's last-bit rounding, far less than any change of behaviour
-# moves them (another sampled token, loss term or normalisation shifts a value by percent, not ppm). A much
-# different machine may round further apart; re-record there with the code of 0765ff4 and the command in the test.
+# float32 ulps) rather than equality: room for another CPU's or library version's last-bit rounding (a second torch
+# thread moved some update-2 values by about 5e-7 relative here), and far less than any change of behaviour moves
+# them (another sampled token, loss term or normalisation shifts a value by percent, not ppm). A machine that rounds
+# further apart needs the values re-recorded there, with the code of 0765ff4 and first_updates() below.
 FIRST_UPDATES = {
     "imdb": {
         "charts/adv_sign_change_rate": [(1, 50.0), (2, 51.5625)],
