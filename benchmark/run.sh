@@ -8,6 +8,12 @@
 #                    --methods "PPO=1:0 SPPO=0.5:1" --noise "0 0.1" -- --total-timesteps 1000000
 #   benchmark/run.sh --preset atari_ppo --slurm --max-parallel 50 --partition cpu --time 24:00:00 --cpus 2
 #   benchmark/run.sh --summary sweeps/atari_ppo                    # done / failed / pending of a sweep
+#   benchmark/run.sh --preset rlhf_cpu                             # RLHF: PPO vs SPPO on the offline models
+#   benchmark/run.sh --script sppo_rlhf_tldr --seeds "1 2" --methods "PPO=1:0 SPPO=0.5:0.2" --noise "0 0.2"
+#
+# RLHF scripts (sppo_rlhf_imdb, sppo_rlhf_tldr) have no environment: a preset lists them with `rlhf_job`, and a
+# --script sweep of one takes no --envs (its --noise is TL;DR's --rm-label-noise; IMDB has none). A preset's
+# `prepare` lines (the RLHF scripts' cached offline models: --prepare-only) run once, in order, before the jobs.
 #
 # Re-running the same sweep skips the jobs that completed and resumes (--resume) those that left a checkpoint.
 # Flags after `--` go to every job. Each local job runs with OMP_NUM_THREADS=1. The run ends with a summary
@@ -83,14 +89,16 @@ usage() {
   cat <<'EOF'
 usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [options] [-- flags for every job]
   --preset NAME        a job list from benchmark/presets/NAME.sh (e.g. cpu_smoke, atari_ppo, continuous_ppo)
-  --script SCRIPT      build the job list from one script (sppo_atari, sa2c_atari, sppo/sa2c_continuous_discrete)
-  --envs "E1 E2"       environments of a --script sweep (required with --script)
+  --script SCRIPT      build the job list from one script (sppo_atari, sa2c_atari, sppo/sa2c_continuous_discrete,
+                       sppo_rlhf_imdb, sppo_rlhf_tldr)
+  --envs "E1 E2"       environments of a --script sweep (required with --script; none for an RLHF script)
   --seeds "1 2 3"      seeds of a --script sweep (default: 1)
   --methods "N=A:B"    NAME=ALPHA:BETA entries of a --script sweep; NAME becomes --exp-name (default: a1_b0=1:0)
-  --noise "0 0.1"      noise levels of a --script sweep: BSC p (Atari) or reward-noise sigma (continuous) (default: 0)
+  --noise "0 0.1"      noise levels of a --script sweep: BSC p (Atari), reward-noise sigma (continuous) or the
+                       reward model's --rm-label-noise (sppo_rlhf_tldr) (default: 0)
   --sweep-dir DIR      where the sweep lives (default: sweeps/PRESET or sweeps/SCRIPT)
   --workers N          local jobs at a time (default: the number of cores)
-  --dry-run            print the job list and exit
+  --dry-run            print the job list (and the preset's prepare steps) and exit
   --slurm              submit the jobs as one Slurm array instead of running them here
   --max-parallel N     with --slurm: at most N array tasks at once (default: no limit)
   --partition NAME     with --slurm: the partition to submit to
@@ -121,6 +129,24 @@ job() {
   local f
   for f in "$@" "${PASS[@]}"; do line+=$'\t'"$f"; done
   JOBS+=("$line")
+}
+# rlhf_job METHOD SCRIPT TASK SEED [flags...]: one run of an RLHF script (no environment, no noise flag of its own).
+# TASK only names the job (METHOD__TASK__sSEED); benchmark/report.py reads the task and the policy from the run.
+rlhf_job() {
+  local method="$1" script="$2" task="$3" seed="$4"; shift 4
+  [[ "$script" == sppo_rlhf_* ]] || die "rlhf_job: $script is not an RLHF script (use job)"
+  local line="${method}__${task}__s${seed}"$'\t'"$script"$'\t'--exp-name$'\t'"$method"$'\t'--seed$'\t'"$seed"
+  local f
+  for f in "$@" "${PASS[@]}"; do line+=$'\t'"$f"; done
+  JOBS+=("$line")
+}
+# prepare SCRIPT [flags...]: `SCRIPT.py flags --prepare-only` once before the jobs (builds the cached offline models
+# the jobs share, which parallel jobs would otherwise each build). Give it the flags the cache depends on.
+PREPARES=()
+prepare() {
+  local line="$1" f; shift
+  for f in "$@" "${PASS[@]}"; do line+=$'\t'"$f"; done
+  PREPARES+=("$line")
 }
 
 PRESET="" SCRIPT="" ENVS="" SEEDS="1" METHODS="" NOISE="0" SWEEP="" WORKERS="$(nproc 2>/dev/null || echo 2)"
@@ -157,13 +183,29 @@ if [ -n "$PRESET" ]; then
   SWEEP="${SWEEP:-sweeps/$PRESET}"
 elif [ -n "$SCRIPT" ]; then
   [ -f "$ROOT/$SCRIPT.py" ] || die "no script $SCRIPT.py"
-  [ -n "$ENVS" ] || die "--envs is required with --script"
   METHODS="${METHODS:-a1_b0=1:0}"
-  for env in $ENVS; do for seed in $SEEDS; do for noise in $NOISE; do for m in $METHODS; do
-    [[ "$m" == *=*:* ]] || die "--methods takes NAME=ALPHA:BETA entries (got $m)"
-    ab="${m#*=}"
-    job "${m%%=*}" "$SCRIPT" "$env" "$seed" "$noise" --alpha "${ab%%:*}" --beta "${ab#*:}"
-  done; done; done; done
+  if [[ "$SCRIPT" == sppo_rlhf_* ]]; then
+    [ -z "$ENVS" ] || die "--envs: an RLHF script has no environments"
+    task="${SCRIPT#sppo_rlhf_}"
+    for seed in $SEEDS; do for noise in $NOISE; do for m in $METHODS; do
+      [[ "$m" == *=*:* ]] || die "--methods takes NAME=ALPHA:BETA entries (got $m)"
+      ab="${m#*=}"
+      if [ "$task" = imdb ]; then
+        [ "$noise" = 0 ] || die "--noise: sppo_rlhf_imdb has no noise setting (got $noise)"
+        rlhf_job "${m%%=*}" "$SCRIPT" imdb "$seed" --alpha "${ab%%:*}" --beta "${ab#*:}"
+      else
+        rlhf_job "${m%%=*}" "$SCRIPT" "${task}__n${noise}" "$seed" --rm-label-noise "$noise" --alpha "${ab%%:*}" \
+          --beta "${ab#*:}"
+      fi
+    done; done; done
+  else
+    [ -n "$ENVS" ] || die "--envs is required with --script"
+    for env in $ENVS; do for seed in $SEEDS; do for noise in $NOISE; do for m in $METHODS; do
+      [[ "$m" == *=*:* ]] || die "--methods takes NAME=ALPHA:BETA entries (got $m)"
+      ab="${m#*=}"
+      job "${m%%=*}" "$SCRIPT" "$env" "$seed" "$noise" --alpha "${ab%%:*}" --beta "${ab#*:}"
+    done; done; done; done
+  fi
   SWEEP="${SWEEP:-sweeps/$SCRIPT}"
 else
   die "give --preset NAME or --script SCRIPT (see --help)"
@@ -171,6 +213,10 @@ fi
 [ "${#JOBS[@]}" -gt 0 ] || die "the sweep has no jobs"
 
 if [ "$DRY" -eq 1 ]; then
+  for line in "${PREPARES[@]}"; do
+    IFS=$'\t' read -r -a f <<<"$line"
+    echo "prepare: python ${f[0]}.py ${f[*]:1} --prepare-only"
+  done
   for line in "${JOBS[@]}"; do
     IFS=$'\t' read -r -a f <<<"$line"
     echo "${f[0]}: python ${f[1]}.py ${f[*]:2}"
@@ -191,6 +237,11 @@ rm -f "$SWEEP"/status/*  # this invocation's statuses only
 
 if [ "$SLURM" -eq 1 ]; then
   command -v sbatch >/dev/null || die "--slurm: sbatch not found"
+  for line in "${PREPARES[@]}"; do  # not run here (a login node): the first jobs would each build the same cache
+    IFS=$'\t' read -r -a f <<<"$line"
+    echo "run.sh: note: run this once on a compute node before the array starts (or let each job build its cache):" \
+      "python ${f[0]}.py ${f[*]:1} --prepare-only" >&2
+  done
   array="1-$N"; [ "$MAXPAR" -gt 0 ] && array+="%$MAXPAR"
   {
     echo "#!/usr/bin/env bash"
@@ -208,6 +259,19 @@ if [ "$SLURM" -eq 1 ]; then
   exit 0
 fi
 
+i=0
+for line in "${PREPARES[@]}"; do  # the shared caches, once, with every core (nothing else runs yet)
+  i=$((i + 1))
+  IFS=$'\t' read -r -a f <<<"$line"
+  log="$SWEEP/logs/prepare_$i.log"
+  echo "prepare $i/${#PREPARES[@]}: python ${f[0]}.py ${f[*]:1} --prepare-only (log: $log)"
+  if ! OMP_NUM_THREADS="${OMP_NUM_THREADS_PREPARE:-$WORKERS}" "$PYTHON" "$ROOT/${f[0]}.py" "${f[@]:1}" --prepare-only \
+      >>"$log" 2>&1; then
+    echo "run.sh: prepare step $i failed; last lines of $log:" >&2
+    tail -n 8 "$log" | sed 's/^/   /' >&2
+    exit 1
+  fi
+done
 echo "$N jobs, $WORKERS at a time -> $SWEEP (logs in $SWEEP/logs)"
 seq 1 "$N" | xargs -P "$WORKERS" -I{} bash "$HERE/run.sh" --run-job "$SWEEP" {}
 summary "$SWEEP"
