@@ -9,14 +9,15 @@ HTML comments, so GitHub does not render them. The quick tier checks that every 
 command cannot slip in unchecked), that every relative link and anchor resolves, that the README's test command is the
 one `.ci/run` runs, and that every `pip install -r FILE` names a file that exists.
 
-The slow tier runs each `run` block, verbatim, with bash, in a copy of the repository in a temporary directory (so
-nothing lands in the repo), page by page in order (a page's later blocks see what its earlier ones made, as a reader
-following it would). Shell functions stand in for a few commands:
+The slow tier runs each `run` block, verbatim, with bash, in one copy of the repository in a temporary directory (so
+nothing lands in the repo), page by page and block by block in order (a later block sees what earlier ones made, as in
+one reader's checkout). Shell functions stand in for a few commands:
 
 - `python SCRIPT.py ...` for the six scripts: the flags of `TINY` are appended (tyro lets the last occurrence of a flag
   win: `test_a_repeated_flag_takes_the_last_value`), so `--total-timesteps 10000000` becomes one small update. They
   run in processes forked from one server that imported torch and the rest once (a run costs its work, not seconds
-  of imports). `<run>` (and the example run name in usage.md) is the newest run directory of that script.
+  of imports). `<run>` (and the example run name in usage.md) is the newest run directory of that script. A command
+  that an earlier block already ran with the same flags (the README repeats some of usage.md's) is not run twice.
 - `python -m pytest ...` is not run from inside the suite: the quick tier checks it is `.ci/run`'s command.
 - `pip install -r FILE`: the files must exist; nothing is installed (the suite runs in the installed environment).
 - `bash benchmark/run.sh`: `--dry-run` is added (the job list), except for the `cpu_smoke` preset, whose 8 jobs run
@@ -306,8 +307,8 @@ while True:
             os._exit(code)
     for fd in fds:
         os.close(fd)
-    _, status = os.waitpid(pid, 0)
-    conn.sendall(struct.pack("i", os.waitstatus_to_exitcode(status)))
+    _, status, usage = os.wait4(pid, 0)
+    conn.sendall(struct.pack("id", os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime))
     conn.close()
 """
 
@@ -317,7 +318,11 @@ s = socket.socket(socket.AF_UNIX)
 s.connect(os.environ["DOCS_CHECK_SOCKET"])
 req = {"argv": sys.argv[1:], "cwd": os.getcwd(), "env": dict(os.environ)}
 socket.send_fds(s, [json.dumps(req).encode()], [0, 1, 2])
-code = struct.unpack("i", s.recv(4))[0]
+data = b""
+while len(data) < struct.calcsize("id"):
+    data += s.recv(64)
+code, cpu = struct.unpack("id", data)
+print(f"  (cpu {cpu:.1f} s)", file=sys.stderr)
 sys.exit(code if code >= 0 else 128 - code)
 """
 
@@ -342,6 +347,13 @@ python() {
           if [[ "$a" == *@RUN@* ]]; then run=$(_newest_run "$script" | sed 's|^runs/||'); a=${a//@RUN@/$run}; fi
           args+=("$a")
         done
+        # the same command (and flags) already run by an earlier block of this session is not run again; one that
+        # reads a run (--resume) always is
+        local key; key=$(printf '%s\n' "$script" "${args[@]:1}" | md5sum | cut -c1-32)
+        if [[ " ${args[*]} " != *" --resume "* ]] && [ -e "$DOCS_CHECK_BASE/ran/$key" ]; then
+          echo "+ python ${args[*]}: ran earlier in this session (exit 0)" >&2
+          return 0
+        fi
         # run directories are named by the second they start in (CleanRL's {env}__{exp}__{seed}__{time}): one a second
         while [ "$(date +%s)" = "$(cat "$DOCS_CHECK_BASE/last_start" 2>/dev/null)" ]; do sleep 0.05; done
         date +%s >"$DOCS_CHECK_BASE/last_start"
@@ -350,6 +362,7 @@ python() {
         # shellcheck disable=SC2086
         command python "$DOCS_CHECK_CLIENT" "$DOCS_CHECK_ROOT/$script.py" "${args[@]:1}" ${!tiny} || rc=$?
         echo "  ($(_since "$t0") s, exit $rc)" >&2
+        if [ "$rc" = 0 ]; then mkdir -p "$DOCS_CHECK_BASE/ran" && touch "$DOCS_CHECK_BASE/ran/$key"; fi
         return $rc
       else
         echo "+ python $*" >&2
