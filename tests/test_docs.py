@@ -462,22 +462,28 @@ def workspace():
     return base, repo, env, server
 
 
-@functools.cache
-def run_all():
-    """Run every runnable block, page by page in order, in one fresh copy of the repository: {(page, line): result}.
+RESULTS = {}  # (page, line) -> (exit code, output tail, seconds), filled in RUNNABLE's order
+
+
+def run_block(page, line):
+    """Run the runnable blocks in order, in one fresh copy of the repository, up to (page, line); return its result.
 
     One copy for all pages, as one reader would use one checkout: a later block sees what earlier ones made (the
     `cpu_smoke` sweep that README.md runs is complete, so docs/sweeps.md's run of it skips its jobs, as a rerun does).
+    Each test runs its own block (and any earlier one not run yet), so no single test pays for all of them.
     """
     base, repo, env, _ = workspace()
-    results = {}
-    for page, line, body in RUNNABLE:
+    for p, n, body in RUNNABLE:
+        if (page, line) in RESULTS:
+            break
+        if (p, n) in RESULTS:
+            continue
         text = "\n".join(body)
         for placeholder in RUN_PLACEHOLDERS:
             text = text.replace(placeholder, "@RUN@")
         script = f"source {shlex.quote(os.path.join(base, 'shims.sh'))}\n{text}\n"
         start = time.monotonic()
-        p = subprocess.run(
+        r = subprocess.run(
             ["bash", "-c", script],
             cwd=repo,
             env=env,
@@ -486,8 +492,8 @@ def run_all():
             timeout=600,
             stdin=subprocess.DEVNULL,
         )
-        results[page, line] = (p.returncode, p.stdout[-4000:] + "\n" + p.stderr[-6000:], time.monotonic() - start)
-    return results
+        RESULTS[p, n] = (r.returncode, r.stdout[-4000:] + "\n" + r.stderr[-6000:], time.monotonic() - start)
+    return RESULTS[page, line]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -503,14 +509,14 @@ def stop_server():
 @pytest.mark.slow
 @pytest.mark.parametrize("page,line", [(p, n) for p, n, _ in RUNNABLE], ids=[f"{p}:{n}" for p, n, _ in RUNNABLE])
 def test_runnable_block_runs(page, line):
-    code, output, seconds = run_all()[page, line]
+    code, output, seconds = run_block(page, line)
     assert code == 0, f"{page}:{line} exited {code} after {seconds:.1f} s:\n{output}"
     assert "Traceback" not in output, output
 
 
 @pytest.mark.slow
 def test_the_runs_land_in_the_copy_not_in_the_repository():
-    run_all()
+    run_block(*RUNNABLE[-1][:2])
     _, repo, _, _ = workspace()
     made = os.listdir(os.path.join(repo, "runs"))
     assert made and os.path.isfile(os.path.join(repo, "sweeps", "cpu_smoke", "report", "report.md"))
