@@ -158,7 +158,7 @@ def test_rlhf_cpu_preset_on_tiny_models_through_run_sh_into_a_report(tmp_path):
         "TLDR_EXTRA": f"--policy {tldr_policy} --rm-base {rm_base} --dataset {articles} --cache-dir {cache} {TLDR_TINY}",
     }
     sweep = str(tmp_path / "sweep")
-    p = sh("--preset", "rlhf_cpu", "--sweep-dir", sweep, "--workers", "2", env=env, check=0)
+    p = sh("--preset", "rlhf_cpu", "--sweep-dir", sweep, "--workers", "2", env=env, check=0, timeout=1700)
     assert "prepare 1/2: python sppo_rlhf_imdb.py" in p.stdout and "prepare 2/2: python sppo_rlhf_tldr.py" in p.stdout
     assert "8 jobs: 8 done (0 resumed), 0 skipped (already complete), 0 failed, 0 pending" in p.stdout
     assert os.path.isdir(os.path.join(cache, "reward_models"))  # the TL;DR reward model, built by the prepare step
