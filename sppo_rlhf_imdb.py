@@ -37,6 +37,7 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields
+from typing import Literal
 
 import numpy as np
 import torch
@@ -99,6 +100,11 @@ class Args:
     the same model with its adapter switched off"""
     lora_alpha: float = 16.0
     """LoRA scaling alpha (used when --lora-r > 0)"""
+    value_model: Literal["shared", "adapter"] = "shared"
+    """`shared`: the value head reads the policy's last hidden state (one forward; the value loss also trains the
+    policy's weights). `adapter`: the head reads a second LoRA adapter of its own on the same frozen base (two
+    forwards; the value loss trains only that adapter and the head), as TRIL, the paper's code, does with LoRA;
+    needs --lora-r > 0"""
 
     # Algorithm: the paper's IMDB PPO hyperparameters (TRIL `alg=ppo task=imdb`)
     num_updates: int = 60
@@ -255,6 +261,7 @@ def parse_args(argv=None):
                     f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr
                 )
             checkpoint["path"] = path
+            checkpoint["args"].setdefault("value_model", "shared")  # what runs before --value-model trained
             checkpoint["args"] = args_from_checkpoint(checkpoint["args"], path)
             default = Args(**checkpoint["args"])
     args = tyro_cli(argv, default)
@@ -314,6 +321,7 @@ def parse_args(argv=None):
         ("prompt_fraction", 0 < args.prompt_fraction <= 1, "in (0, 1]"),
         ("top_k", args.top_k >= 0, ">= 0"),
         ("lora_r", args.lora_r >= 0, ">= 0"),
+        ("value_model", args.value_model == "shared" or args.lora_r > 0, "adapter needs --lora-r > 0"),
         ("micro_batch_size", args.micro_batch_size >= 0, ">= 0"),
         ("eval_every", args.eval_every >= 0, ">= 0"),
         ("checkpoint_every", args.checkpoint_every >= 0, ">= 0"),
@@ -748,32 +756,73 @@ def positive_label(config) -> int:
 # Policy and value: one trunk, two heads. The value of generating token t is read off the same
 # hidden state that predicts token t (TRIL's `value_fn="policy"`, TRL's value head).
 # ------------------------------------------------------------------------------------------------
+VALUE_ADAPTER = "value"  # --value-model adapter: the value function's LoRA adapter; the policy's is peft's "default"
+
+
+@contextlib.contextmanager
+def lora_adapter(layers, name: str):
+    """Every LoRA layer in `layers` computes with adapter `name` inside the block. Not peft's `set_adapter`: that
+    also freezes the other adapters, and both must stay trainable (one optimiser, one DDP graph per forward)."""
+    before = [layer._active_adapter for layer in layers]
+    for layer in layers:
+        layer._active_adapter = [name]
+    try:
+        yield
+    finally:
+        for layer, active in zip(layers, before):
+            layer._active_adapter = active
+
+
+def add_value_adapter(lm):
+    """--value-model adapter: a second LoRA adapter on the peft model `lm`, the value function's, with the policy's
+    configuration (B = 0: it starts as the base model). peft adds it frozen, as it leaves every inactive adapter, so
+    its weights are made trainable here: both adapters train, each from its own loss."""
+    lm.add_adapter(VALUE_ADAPTER, lm.peft_config["default"])
+    for name, p in lm.named_parameters():
+        if f".{VALUE_ADAPTER}." in name:
+            p.requires_grad_(True)
+    return lm
+
+
 class PolicyWithValue(nn.Module):
-    def __init__(self, lm):
+    def __init__(self, lm, value_model: str = "shared"):
         super().__init__()
         self.lm = lm
+        self.value_model = value_model
         self.value_head = nn.Linear(lm.config.get_text_config().hidden_size, 1)
         # Zero init: V = 0 at the start, so the first advantages are the discounted rewards-to-go, not a random
         # head's noise that a learning rate of 5e-6 would take many updates to unlearn.
         nn.init.zeros_(self.value_head.weight)
         nn.init.zeros_(self.value_head.bias)
+        self.lora_layers = []
+        if value_model == "adapter":
+            from peft.tuners.tuners_utils import BaseTunerLayer
 
-    def forward(self, input_ids, attention_mask, gen_len: int):
-        """Logits (float32) and values for the last `gen_len` tokens, from the positions that predict them."""
-        position_ids = (attention_mask.cumsum(-1) - 1).clamp(
-            min=0
-        )  # left padding: positions start at the first real token
-        out = self.lm(
+            self.lora_layers = [m for m in lm.modules() if isinstance(m, BaseTunerLayer)]
+
+    def forward(self, input_ids, attention_mask, gen_len: int, values: bool = True):
+        """Logits (float32) and values for the last `gen_len` tokens, from the positions that predict them (values
+        None with values=False). With --value-model adapter the values come from a second pass, through the value
+        adapter: the policy's pass, its logits and its gradients are what they are without a value function."""
+        position_ids = (attention_mask.cumsum(-1) - 1).clamp(min=0)  # left padding: positions start at the first token
+        inputs = dict(
             input_ids=input_ids,
             attention_mask=attention_mask,
             position_ids=position_ids,
-            output_hidden_states=True,
             logits_to_keep=gen_len + 1,
             use_cache=False,
         )
+        shared = self.value_model == "shared"
+        out = self.lm(**inputs, output_hidden_states=values and shared)
         logits = out.logits[:, :-1].float()
-        values = self.value_head(out.hidden_states[-1][:, -gen_len - 1 : -1]).squeeze(-1).float()
-        return logits, values
+        if not values:
+            return logits, None
+        if shared:
+            hidden = out.hidden_states[-1]
+        else:
+            with lora_adapter(self.lora_layers, VALUE_ADAPTER):
+                hidden = self.lm(**inputs, output_hidden_states=True).hidden_states[-1]
+        return logits, self.value_head(hidden[:, -gen_len - 1 : -1]).squeeze(-1).float()
 
 
 def token_logprobs(logits, tokens):
@@ -941,8 +990,8 @@ def decode(tokenizer, prompt_ids, prompt_mask, responses, mask):
 def reference_logprobs(policy, reference_lm, input_ids, attention_mask, responses, gen_len):
     """log pi_ref of the generated tokens: the frozen copy, or the LoRA policy with its adapter off."""
     if reference_lm is None:
-        with policy.lm.disable_adapter():
-            logits, _ = policy(input_ids, attention_mask, gen_len)
+        with policy.lm.disable_adapter():  # every adapter off: the base model
+            logits, _ = policy(input_ids, attention_mask, gen_len, values=False)
     else:
         position_ids = (attention_mask.cumsum(-1) - 1).clamp(min=0)
         logits = (
@@ -1338,7 +1387,9 @@ def set_up_training(
         )
     else:
         reference_lm = copy.deepcopy(lm).to(dist.device).eval().requires_grad_(False)
-    policy = PolicyWithValue(lm).to(dist.device)
+    if args.value_model == "adapter":
+        add_value_adapter(lm)
+    policy = PolicyWithValue(lm, args.value_model).to(dist.device)
     policy.eval()  # dropout off throughout: PPO's ratio must compare the same function at rollout and update
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.learning_rate, eps=1e-5, weight_decay=args.weight_decay)

@@ -31,6 +31,7 @@ TLDR = [
     *("--prompt-len", "32", "--gen-len", "8", "--eval-prompts", "4", "--test-prompts", "4", "--eval-batch-size", "4"),
     *("--sft-steps", "3", "--sft-batch-size", "4", "--rm-max-len", "48", "--learning-rate", "1e-3"),
     *("--num-updates", "2"),
+    *("--value-model", "shared"),  # the arrangement these were recorded with (before the adapter default)
 ]
 TIMINGS = {"charts/generated_tokens_per_s", "charts/update_tokens_per_s"}  # wall-clock rates: not pinned
 

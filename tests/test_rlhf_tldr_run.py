@@ -274,6 +274,8 @@ def test_lora_trains_only_the_adapter_and_the_reference_is_the_sft_policy(tiny, 
     path = two_updates[0]
     keys = set(sppo_rlhf_tldr.load_checkpoint(os.path.join(path, "checkpoint.pt"))["model"])
     assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
+    # --value-model adapter (the default): the policy's adapter and the value function's own, both trained and kept
+    assert any(".default." in k for k in keys) and any(".value." in k for k in keys), sorted(keys)[:5]
     (_, kl1), (_, kl2) = scalars(path)["charts/kl"]
     assert kl1 == 0.0 and kl2 != 0.0  # the adapter starts as the identity; switched off it is the reference
 
@@ -411,6 +413,7 @@ BAD = [
     (["--sft-steps", "-1"], "--sft-steps: must be >= 0"),
     (["--num-updates", "x"], "--num-updates"),
     (["--resume", "/no/such/run"], "--resume: no checkpoint"),
+    (["--lora-r", "0", "--value-model", "adapter"], "--value-model: adapter needs --lora-r > 0"),
 ]
 
 
@@ -454,3 +457,26 @@ def test_inputs_found_wrong_on_loading_fail_in_one_line_before_any_training(tiny
     assert not (tmp_path / "runs").exists()
     p = run("--resume", two_updates[0], "--beta", "0", check=False)
     assert p.returncode == 2 and "--beta: is 0.0 but the checkpoint was trained with 0.2" in p.stderr
+
+
+def test_a_checkpoint_from_before_value_model_resumes_with_the_shared_head(tiny):
+    parent = os.path.join(tiny["root"], "old_ckpt")
+    run(
+        *tiny["flags"],
+        "--value-model",
+        "shared",
+        "--num-updates",
+        "2",
+        "--stop-after-updates",
+        "1",
+        "--run-dir",
+        parent,
+    )
+    path = only_run(parent)
+    ckpt = os.path.join(path, "checkpoint.pt")
+    state = sppo_rlhf_tldr.load_checkpoint(ckpt)
+    del state["args"]["value_model"]  # as written before the flag existed
+    sppo_rlhf_tldr.save_checkpoint(state, ckpt)
+    p = run("--resume", path)
+    assert "resuming" in p.stdout and "value_model" not in p.stderr
+    assert os.path.exists(os.path.join(path, "summary.json"))
