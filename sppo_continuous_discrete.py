@@ -353,9 +353,7 @@ def check_flags(args):
             fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
     for name in ("exp_name", "run_name"):
         value = getattr(args, name)
-        if (value or name == "exp_name") and (
-            not value.strip() or "/" in value or os.sep in value or ".." in value or "\0" in value
-        ):
+        if (value or name == "exp_name") and (not value.strip() or "/" in value or ".." in value or "\0" in value):
             fail(
                 f"--{name.replace('_', '-')}",
                 f"{value!r} must be a plain name (no path separator, no '..'): it names a folder",
@@ -507,13 +505,17 @@ class StopRequest:
 
 def quiet_writer_thread():
     """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
-    prints it as a traceback of its own: keep that one off the terminal."""
+    prints it as a traceback of its own: keep that one off the terminal. Idempotent: runs after the first in one
+    process (the tests, an evaluation after training) keep the one hook."""
+    if getattr(threading.excepthook, "quiet_writer_thread", False):
+        return
     default = threading.excepthook
 
     def hook(hook_args):
         if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
             default(hook_args)
 
+    hook.quiet_writer_thread = True
     threading.excepthook = hook
 
 

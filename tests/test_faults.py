@@ -696,3 +696,14 @@ def test_a_run_writes_nothing_outside_its_run_directory(script, tmp_path):
     )
     assert p.returncode == 0, p.stderr
     assert os.listdir(scratch) == []
+
+
+def test_quiet_writer_thread_installs_one_hook_however_often_it_is_called(monkeypatch):
+    import threading
+
+    monkeypatch.setattr(threading, "excepthook", threading.__excepthook__)
+    sppo_atari.quiet_writer_thread()
+    first = threading.excepthook
+    sppo_atari.quiet_writer_thread()  # a second run in the same process
+    assert threading.excepthook is first and first is not threading.__excepthook__
+    assert first.__closure__[0].cell_contents is threading.__excepthook__  # it wraps the original, not itself
