@@ -1098,6 +1098,20 @@ def add_value_adapter(lm):
     return lm
 
 
+@contextlib.contextmanager
+def adapters_off(layers):
+    """Every LoRA layer in `layers` skips its adapters inside the block: the base model. Not peft's
+    `disable_adapter`: on leaving it, peft makes only the active adapter trainable again, freezing the value's."""
+    before = [layer._disable_adapters for layer in layers]
+    for layer in layers:
+        layer._disable_adapters = True
+    try:
+        yield
+    finally:
+        for layer, off in zip(layers, before):
+            layer._disable_adapters = off
+
+
 class PolicyWithValue(nn.Module):
     def __init__(self, lm, value_model: str = "shared"):
         super().__init__()
@@ -1108,11 +1122,9 @@ class PolicyWithValue(nn.Module):
         # head's noise that a learning rate of 5e-6 would take many updates to unlearn.
         nn.init.zeros_(self.value_head.weight)
         nn.init.zeros_(self.value_head.bias)
-        self.lora_layers = []
-        if value_model == "adapter":
-            from peft.tuners.tuners_utils import BaseTunerLayer
+        from peft.tuners.tuners_utils import BaseTunerLayer
 
-            self.lora_layers = [m for m in lm.modules() if isinstance(m, BaseTunerLayer)]
+        self.lora_layers = [m for m in lm.modules() if isinstance(m, BaseTunerLayer)]  # none without LoRA
 
     def forward(self, input_ids, attention_mask, gen_len: int, values: bool = True):
         """Logits (float32) and values for the last `gen_len` tokens, from the positions that predict them (values
@@ -1287,7 +1299,7 @@ def decode_summaries(tokenizer, responses, mask):
 def reference_logprobs(policy, reference_lm, input_ids, attention_mask, responses, gen_len):
     """log pi_ref of the generated tokens: the frozen copy, or the LoRA policy with its adapter off."""
     if reference_lm is None:
-        with policy.lm.disable_adapter():  # every adapter off: the base model
+        with adapters_off(policy.lora_layers):  # every adapter off: the base model
             logits, _ = policy(input_ids, attention_mask, gen_len, values=False)
     else:
         position_ids = (attention_mask.cumsum(-1) - 1).clamp(min=0)

@@ -97,3 +97,19 @@ def test_the_defaults_follow_the_paper():
     # TL;DR: TRIL with LoRA, whose critic is an adapter of its own; IMDB: all weights fine-tuned (no LoRA to share)
     assert sppo_rlhf_tldr.Args().value_model == "adapter" and sppo_rlhf_tldr.Args().lora_r > 0
     assert sppo_rlhf_imdb.Args().value_model == "shared" and sppo_rlhf_imdb.Args().lora_r == 0
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_the_reference_pass_is_the_base_model_and_leaves_both_adapters_trainable(module):
+    policy = tiny_policy(module, "adapter")
+    ids, mask, gen_len = batch()
+    responses = ids[:, -gen_len:]
+    ref = module.reference_logprobs(policy, None, ids, mask, responses, gen_len)
+    # peft's disable_adapter would leave only the active adapter trainable: the value adapter would stop learning
+    assert all(p.requires_grad for n, p in policy.named_parameters() if "lora_" in n)
+    base = policy.lm.get_base_model()
+    position_ids = (mask.cumsum(-1) - 1).clamp(min=0)
+    with policy.lm.disable_adapter():
+        logits = base(input_ids=ids, attention_mask=mask, position_ids=position_ids).logits[:, -gen_len - 1 : -1]
+    assert torch.allclose(ref, module.token_logprobs(logits.float(), responses)[0], atol=1e-6)
+    assert not torch.allclose(ref, module.token_logprobs(policy(ids, mask, gen_len)[0], responses)[0])
