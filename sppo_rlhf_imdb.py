@@ -321,7 +321,11 @@ def parse_args(argv=None):
         ("prompt_fraction", 0 < args.prompt_fraction <= 1, "in (0, 1]"),
         ("top_k", args.top_k >= 0, ">= 0"),
         ("lora_r", args.lora_r >= 0, ">= 0"),
-        ("value_model", args.value_model == "shared" or args.lora_r > 0, "adapter needs --lora-r > 0"),
+        (
+            "value_model",
+            args.value_model == "shared" or args.lora_r > 0,
+            "shared when --lora-r is 0 (adapter needs LoRA)",
+        ),
         ("micro_batch_size", args.micro_batch_size >= 0, ">= 0"),
         ("eval_every", args.eval_every >= 0, ">= 0"),
         ("checkpoint_every", args.checkpoint_every >= 0, ">= 0"),

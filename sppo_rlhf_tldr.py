@@ -369,7 +369,11 @@ def parse_args(argv=None):
         ("weight_decay", args.weight_decay >= 0, ">= 0"),
         ("top_k", args.top_k >= 0, ">= 0"),
         ("lora_r", args.lora_r >= 0, ">= 0"),
-        ("value_model", args.value_model == "shared" or args.lora_r > 0, "adapter needs --lora-r > 0"),
+        (
+            "value_model",
+            args.value_model == "shared" or args.lora_r > 0,
+            "shared when --lora-r is 0 (adapter needs LoRA)",
+        ),
         ("lora_dropout", 0 <= args.lora_dropout < 1, "in [0, 1)"),
         ("sft_steps", args.sft_steps >= 0, ">= 0"),
         ("sft_learning_rate", args.sft_learning_rate > 0, "> 0"),

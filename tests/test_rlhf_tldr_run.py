@@ -413,7 +413,10 @@ BAD = [
     (["--sft-steps", "-1"], "--sft-steps: must be >= 0"),
     (["--num-updates", "x"], "--num-updates"),
     (["--resume", "/no/such/run"], "--resume: no checkpoint"),
-    (["--lora-r", "0", "--value-model", "adapter"], "--value-model: adapter needs --lora-r > 0"),
+    (
+        ["--lora-r", "0", "--value-model", "adapter"],
+        "--value-model: must be shared when --lora-r is 0 (adapter needs LoRA)",
+    ),
 ]
 
 
