@@ -104,8 +104,9 @@ def find_runs(root):
     )
 
 
-def read_run(path):
-    """-> dict(env, method, noise, seed, final, kind, curve, sign_change) or raises ValueError(reason)."""
+def open_run(path):
+    """-> (params, series) of one run folder: its logged arguments as strings, and series(tag) -> (steps, values)
+    arrays (empty where the tag was never written). Raises ValueError(reason) for what is not a readable run."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(path, size_guidance={"scalars": 0, "tensors": 0})
@@ -124,6 +125,12 @@ def read_run(path):
         events = acc.Scalars(tag) if tag in scalars else []
         return np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64)
 
+    return params, series
+
+
+def read_run(path):
+    """-> dict(env, method, noise, seed, final, kind, curve, sign_change) or raises ValueError(reason)."""
+    params, series = open_run(path)
     written = max(os.path.getmtime(f) for f in glob.glob(os.path.join(path, "events.out.tfevents.*")))
     if "env_id" not in params and "reward_model" in params:  # an RLHF run: no environment, a policy and a reward model
         task = "tldr" if "sft_steps" in params else "imdb"
@@ -158,8 +165,8 @@ def read_run(path):
                 "setting": {k: params.get(k, "?") for k in ("policy", "dataset", "reward_model")},
             },
         }
-    if "eval/episodic_return" in scalars:
-        steps, values = series("eval/episodic_return")
+    steps, values = series("eval/episodic_return")
+    if len(values):
         final, kind = float(values[-1]), "last evaluation"
     else:
         steps, values = series("charts/episodic_return")

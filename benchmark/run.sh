@@ -29,7 +29,7 @@ need() { [ $# -ge 2 ] || die "$1 needs a value (see --help)"; }
 
 # ---- one job: line $2 of $1/jobs.tsv (name, script, flags...) -------------------------------------------
 run_job() {
-  local sweep="$1" index="$2" line name script
+  local sweep="$1" index="$2" line name script results="${SYMRL_RESULTS:-}"
   line="$(sed -n "${index}p" "$sweep/jobs.tsv")"
   [ -n "$line" ] || die "no job $index in $sweep/jobs.tsv"
   IFS=$'\t' read -r -a fields <<<"$line"
@@ -38,7 +38,12 @@ run_job() {
   # the job's run directory is a function of the job alone: a rerun (after a kill, a preemption) finds it
   local dir="$sweep/jobs/$name" log="$sweep/logs/$name.log" status="$sweep/status/$name"
   mkdir -p "$dir" "$sweep/logs" "$sweep/status"
-  if [ -f "$dir/DONE" ]; then echo skipped >"$status"; return 0; fi
+  # --results: a job with a result file is complete, wherever it ran (a sweep carried on from committed results)
+  if [ -n "$results" ] && [ -f "$results/$name.json" ]; then echo skipped >"$status"; return 0; fi
+  if [ -f "$dir/DONE" ]; then
+    [ -z "$results" ] || export_result "$dir" "$results/$name.json" "$log"
+    echo skipped >"$status"; return 0
+  fi
   if command -v flock >/dev/null; then  # a second task on the same job (a resubmitted sweep) leaves it to the first
     exec {jobfd}>"$dir/.job.lock"
     flock -n "$jobfd" || { echo "run.sh: job $name is running elsewhere; leaving it to that task" >&2; return 0; }
@@ -57,11 +62,18 @@ run_job() {
       echo "stopped (resumable)" >"$status"
     else
       touch "$dir/DONE"; echo "done${ckpt:+ (resumed)}" >"$status"
+      [ -z "$results" ] || export_result "$dir" "$results/$name.json" "$log"
     fi
   else
     echo "failed (exit $?)" >"$status"
   fi
   return 0
+}
+
+# export_result RUN_DIR OUT.json LOG: the finished run's small result file (benchmark/results.py), written atomically
+export_result() {
+  mkdir -p "$(dirname "$2")"
+  "$PYTHON" "$HERE/results.py" "$1" "$2" >>"$3" 2>&1 || echo "run.sh: could not write the result file $2 (see $3)" >&2
 }
 
 summary() {
@@ -104,6 +116,9 @@ usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [option
   --partition NAME     with --slurm: the partition to submit to
   --time HH:MM:SS      with --slurm: each task's time limit
   --cpus N             with --slurm: CPUs per task, also each job's OMP_NUM_THREADS (default: 1)
+  --results DIR        write each finished job's result file DIR/<job>.json (scores, a thinned curve, the code's
+                       commit: benchmark/results.py), and skip every job that already has one (a sweep carried on
+                       from committed results on another machine)
   --summary DIR        done / failed / pending of the sweep in DIR, and exit
   --run-job DIR I      (internal) run job I of the sweep in DIR: what the local pool and Slurm tasks call
   -h, --help           this list
@@ -150,7 +165,7 @@ prepare() {
 }
 
 PRESET="" SCRIPT="" ENVS="" SEEDS="1" METHODS="" NOISE="0" SWEEP="" WORKERS="$(nproc 2>/dev/null || echo 2)"
-DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=()
+DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=() RESULTS=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --preset) need "$@"; PRESET="$2"; shift 2 ;;
@@ -160,6 +175,7 @@ while [ $# -gt 0 ]; do
     --methods) need "$@"; METHODS="$2"; shift 2 ;;
     --noise) need "$@"; NOISE="$2"; shift 2 ;;
     --sweep-dir) need "$@"; SWEEP="$2"; shift 2 ;;
+    --results) need "$@"; RESULTS="$2"; shift 2 ;;
     --workers) need "$@"; WORKERS="$2"; shift 2 ;;
     --dry-run) DRY=1; shift ;;
     --slurm) SLURM=1; shift ;;
@@ -225,6 +241,10 @@ if [ "$DRY" -eq 1 ]; then
   exit 0
 fi
 
+if [ -n "$RESULTS" ]; then  # the jobs (local, or Slurm tasks on other nodes) find it by absolute path
+  mkdir -p "$RESULTS" || die "--results: cannot create $RESULTS"
+  export SYMRL_RESULTS="$(cd "$RESULTS" && pwd)"
+fi
 mkdir -p "$SWEEP/logs" "$SWEEP/status" "$SWEEP/jobs"
 SWEEP="$(cd "$SWEEP" && pwd)"
 printf '%s\n' "${JOBS[@]}" >"$SWEEP/jobs.tsv.new"
@@ -252,6 +272,7 @@ if [ "$SLURM" -eq 1 ]; then
     [ -n "$PARTITION" ] && echo "#SBATCH --partition=$PARTITION"
     [ -n "$TIME" ] && echo "#SBATCH --time=$TIME"
     echo "export PYTHON=\"$(command -v "$PYTHON")\" OMP_NUM_THREADS_JOB=$CPUS"
+    [ -n "${SYMRL_RESULTS:-}" ] && echo "export SYMRL_RESULTS=\"$SYMRL_RESULTS\""
     echo "exec bash \"$HERE/run.sh\" --run-job \"$SWEEP\" \"\$SLURM_ARRAY_TASK_ID\""
   } >"$SWEEP/sbatch.sh"
   id="$(sbatch --parsable "$SWEEP/sbatch.sh")" || die "sbatch failed"

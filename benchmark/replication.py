@@ -1,0 +1,316 @@
+"""The pre-registered analysis of docs/replication.md, from the sweep's committed result files alone.
+
+    python benchmark/replication.py docs/results/replication          # -> report.md, summary.csv, curves.png there
+
+Reads every `*.json` that benchmark/results.py wrote (benchmark/run.sh --results), keeps those whose logged
+arguments are the pre-registered setting of their arm (any other is listed with the reason and left out), and
+computes on the primary metric (the mean raw return of the last 10 training episodes) and, separately, on the
+secondary one (the final deterministic evaluation):
+
+  - per arm: n, mean +- standard error, beside the paper's (table a2c_noise_result, LunarLanderContinuous);
+  - DSA2C - DA2C: the difference of means with a 95 % percentile bootstrap interval (10,000 replicates, each arm
+    resampled on its own, generator seed 0); Welch's t, its degrees of freedom and two-sided p; P(DSA2C > DA2C)
+    (Mann-Whitney, ties one half) with its 95 % bootstrap interval (benchmark/stats.py);
+  - the same against DA2C_scaled where that arm has runs;
+  - the pre-registered decision (replicated / not replicated / inconclusive), only once both primary arms have all
+    30 seeds: before that the page says "interim" and draws none.
+"""
+
+import argparse
+import csv
+import glob
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import stats  # noqa: E402
+
+SEEDS = 30
+STEPS = 2_000_000
+PAPER = {"DA2C": (106.0, 20.0), "DSA2C": (179.0, 12.0)}  # mean, s.e. over 30 seeds (the paper's a2c_noise_result)
+PAPER_DIFF = PAPER["DSA2C"][0] - PAPER["DA2C"][0]  # 73
+# the pre-registered setting of each arm: the logged arguments a result must carry (as the scripts log them)
+COMMON = {
+    "env_id": "LunarLanderContinuous-v3",
+    "reward_noise_std": "0.05",
+    "total_timesteps": str(STEPS),
+    "optimizer": "torch-rmsprop",
+    "num_envs": "4",
+    "num_steps": "8",
+    "bins": "11",
+    "actions": "discrete",
+    "norm_adv": "False",
+}
+ARMS = {
+    "DA2C": {"alpha": "1.0", "beta": "0.0"},
+    "DSA2C": {"alpha": "0.5", "beta": "5.0"},
+    "DA2C_scaled": {"alpha": "5.5", "beta": "0.0"},
+}
+METRICS = [
+    ("last10", "primary: mean raw return of the last 10 training episodes"),
+    ("final_eval", "secondary: final deterministic evaluation (10 episodes)"),
+]
+REPS = 10_000
+
+
+def student_t_sf(t, df):
+    """P(T > t) for Student's t with `df` degrees of freedom (df may be fractional): the regularised incomplete beta
+    I_x(df/2, 1/2) / 2 at x = df / (df + t^2), by its continued fraction (Numerical Recipes' betacf, Lentz's method)."""
+    if not math.isfinite(t):
+        return 0.0 if t > 0 else 1.0
+    if t == 0:
+        return 0.5
+    x = df / (df + t * t)
+    a, b = df / 2.0, 0.5
+    ln_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+
+    def cf(a, b, x):
+        tiny, c, d = 1e-300, 1.0, 1.0 - (a + b) * x / (a + 1.0)
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        h = d
+        for m in range(1, 500):
+            for num in (
+                m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1)),
+            ):
+                d = 1.0 + num * d
+                d = 1.0 / (d if abs(d) > tiny else tiny)
+                c = 1.0 + num / c
+                c = c if abs(c) > tiny else tiny
+                h *= d * c
+            if abs(d * c - 1.0) < 1e-15:
+                break
+        return h
+
+    # I_x(a, b) directly where its continued fraction converges fast, else through 1 - I_{1-x}(b, a)
+    if x < (a + 1.0) / (a + b + 2.0):
+        ibeta = math.exp(ln_front) * cf(a, b, x) / a
+    else:
+        ibeta = 1.0 - math.exp(ln_front) * cf(b, a, 1.0 - x) / b
+    tail = 0.5 * ibeta  # P(|T| > |t|) / 2
+    return tail if t > 0 else 1.0 - tail
+
+
+def welch(x, y):
+    """Welch's unequal-variance t-test of mean(x) - mean(y): (t, Welch-Satterthwaite df, two-sided p)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    if vx + vy == 0:  # two constant samples: no test
+        return float("nan"), float("nan"), float("nan")
+    t = (x.mean() - y.mean()) / math.sqrt(vx + vy)
+    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
+    return float(t), float(df), float(min(1.0, 2.0 * student_t_sf(abs(t), df)))
+
+
+def compare(x, y, reps=REPS, seed=0):
+    """The pre-registered statistics of x against y (1-D score arrays)."""
+    x, y = np.asarray(x, dtype=np.float64)[:, None], np.asarray(y, dtype=np.float64)[:, None]
+    diff = stats.interval(lambda a, b: stats.mean(a) - stats.mean(b), x, y, reps=reps, seed=seed)
+    prob = stats.interval(stats.probability_of_improvement, x, y, reps=reps, seed=seed)
+    t, df, p = welch(x[:, 0], y[:, 0])
+    return {"diff": diff, "welch": (t, df, p), "prob": prob}
+
+
+def decide(comparison):
+    """The pre-registered decision rule on the primary comparison DSA2C - DA2C."""
+    _, lo, hi = comparison["diff"]
+    p = comparison["welch"][2]
+    if lo > 0 and p < 0.05:
+        size = (
+            "the paper's difference of 73 lies in the interval"
+            if lo <= PAPER_DIFF <= hi
+            else ("an effect of another size: the paper's 73 lies outside the interval")
+        )
+        return "replicated", f"the interval lies above 0 and Welch's p < 0.05; {size}"
+    if hi < PAPER_DIFF:
+        return "not replicated", "the interval's upper end is below the paper's 73, and it does not lie above 0"
+    if lo > 0:
+        return "inconclusive", "the interval lies above 0 but Welch's p is not below 0.05"
+    return "inconclusive", "the interval holds both 0 and the paper's 73"
+
+
+def check(data):
+    """None if the result is the pre-registered setting of its arm, else the reason it is not."""
+    arm = data.get("method")
+    if arm not in ARMS:
+        return f"not a pre-registered arm ({arm})"
+    args = data.get("args", {})
+    for key, want in {**COMMON, **ARMS[arm]}.items():
+        if str(args.get(key)) != want:
+            return f"{key} is {args.get(key)!r}, not {want!r}"
+    if data.get("last_step", 0) < STEPS - 32:
+        return f"unfinished (step {data.get('last_step')})"
+    return None
+
+
+def load(folder):
+    """-> ({arm: {seed: result}}, [(file, reason)]): the usable results, and the files left out."""
+    arms, skipped = {arm: {} for arm in ARMS}, []
+    for path in sorted(glob.glob(os.path.join(folder, "*.json"))):
+        try:
+            with open(path) as f:
+                data = json.load(f)
+        except (OSError, ValueError) as e:
+            skipped.append((os.path.basename(path), f"unreadable ({e})"))
+            continue
+        reason = check(data)
+        if reason is None and data["seed"] in arms[data["method"]]:
+            reason = f"a second result for seed {data['seed']}"
+        if reason:
+            skipped.append((os.path.basename(path), reason))
+        else:
+            arms[data["method"]][data["seed"]] = data
+    return arms, skipped
+
+
+def mean_se(v):
+    v = np.asarray(v, dtype=np.float64)
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan")
+
+
+def scores(arm_results, metric):
+    return np.array([r[metric] for _, r in sorted(arm_results.items()) if r[metric] is not None], dtype=np.float64)
+
+
+def plot_curves(arms, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid = np.linspace(0, STEPS, 101)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for arm, results in arms.items():
+        if not results:
+            continue
+        ys = []
+        for r in results.values():
+            s, v = np.asarray(r["curve"]["step"]), np.asarray(r["curve"]["return_last10"])
+            idx = np.searchsorted(s, grid, side="right") - 1
+            ys.append(np.where(idx >= 0, v[np.clip(idx, 0, None)], np.nan))
+        y = np.array(ys)
+        n = np.sum(~np.isnan(y), axis=0)
+        with np.errstate(invalid="ignore"):
+            m = np.nanmean(np.where(np.isnan(y), np.nan, y), axis=0) if len(ys) else grid * np.nan
+            se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
+        ax.plot(grid, m, label=f"{arm} ({len(results)} seeds)")
+        ax.fill_between(grid, m - se, m + se, alpha=0.25)
+    for arm, (value, _) in PAPER.items():
+        ax.axhline(value, ls=":", lw=1, color="C0" if arm == "DA2C" else "C1")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("raw return, running mean of 10 training episodes")
+    ax.set_title("LunarLanderContinuous-v3, N(0, 0.05²) reward noise\n(dotted: the paper's final means)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def fmt_interval(point, lo, hi, digits=1):
+    return f"{point:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("folder", help="the folder of result files (docs/results/replication)")
+    parser.add_argument("--out", help="where to write report.md, summary.csv and curves.png (default: the folder)")
+    parser.add_argument("--reps", type=int, default=REPS, help="bootstrap replicates (pre-registered: 10000)")
+    parser.add_argument("--no-plots", action="store_true", help="skip curves.png")
+    args = parser.parse_args(argv)
+    if not os.path.isdir(args.folder):
+        print(f"replication.py: error: no folder {args.folder}", file=sys.stderr)
+        return 2
+    out = args.out or args.folder
+    os.makedirs(out, exist_ok=True)
+    arms, skipped = load(args.folder)
+    done = {arm: len(r) for arm, r in arms.items()}
+    complete = done["DA2C"] >= SEEDS and done["DSA2C"] >= SEEDS
+    lines = ["# Replication: DA2C vs DSA2C, LunarLanderContinuous-v3, N(0, 0.05²) reward noise", ""]
+    lines += [
+        "Written by `python benchmark/replication.py " + args.folder + "` from the committed result files; the "
+        "pre-registration is [docs/replication.md](../../replication.md).",
+        "",
+        "Runs with a result: " + ", ".join(f"{arm} {n} / {SEEDS}" for arm, n in done.items()) + ".",
+        "",
+    ]
+    if not complete:
+        lines += [
+            "**Interim: no verdict until both primary arms have all 30 seeds.** The numbers below are the runs "
+            "done so far; the sweep runs to 30 seeds per arm whatever they say.",
+            "",
+        ]
+    rows = []
+    verdict = None
+    for metric, label in METRICS:
+        lines += [
+            f"## {label[0].upper() + label[1:]}",
+            "",
+            "| arm | n | mean ± s.e. (ours) | paper (30 seeds) |",
+            "|---|---|---|---|",
+        ]
+        for arm, results in arms.items():
+            v = scores(results, metric)
+            if len(v) == 0:
+                continue
+            m, se = mean_se(v)
+            paper = f"{PAPER[arm][0]:.0f} ± {PAPER[arm][1]:.0f}" if arm in PAPER and metric == "last10" else "–"
+            lines.append(f"| {arm} | {len(v)} | {m:.1f} ± {se:.1f} | {paper} |")
+            rows.append(
+                {
+                    "metric": metric,
+                    "arm": arm,
+                    "n": len(v),
+                    "mean": m,
+                    "se": se,
+                    "seeds": " ".join(str(s) for s in sorted(results)),
+                }
+            )
+        lines += [""]
+        pairs = [("DSA2C", "DA2C"), ("DA2C_scaled", "DA2C"), ("DSA2C", "DA2C_scaled")]
+        table = []
+        for a, b in pairs:
+            x, y = scores(arms[a], metric), scores(arms[b], metric)
+            if len(x) < 2 or len(y) < 2:
+                continue
+            c = compare(x, y, reps=args.reps)
+            t, df, p = c["welch"]
+            diff, prob = fmt_interval(*c["diff"]), fmt_interval(*c["prob"], digits=2)
+            table.append(f"| {a} − {b} | {len(x)} / {len(y)} | {diff} | t {t:.2f}, df {df:.1f}, p {p:.3g} | {prob} |")
+            if metric == "last10" and (a, b) == ("DSA2C", "DA2C") and complete:
+                verdict = decide(c)
+        if table:
+            lines += [
+                "| comparison | n | difference of means [95 % bootstrap] | Welch's t-test (two-sided) | P(first > second) [95 % bootstrap] |",
+                "|---|---|---|---|---|",
+                *table,
+                "",
+            ]
+    lines += ["## Decision (pre-registered rule, primary metric, DSA2C − DA2C)", ""]
+    if verdict:
+        lines += [f"**{verdict[0]}**: {verdict[1]}.", ""]
+    else:
+        lines += ["None yet: not every primary run has a result.", ""]
+    if not args.no_plots and any(arms.values()):
+        plot_curves(arms, os.path.join(out, "curves.png"))
+        lines += ["![learning curves](curves.png)", ""]
+    if skipped:
+        lines += ["## Result files left out", ""] + [f"- `{name}`: {why}" for name, why in skipped] + [""]
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("\n".join(lines))
+    with open(os.path.join(out, "summary.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["metric", "arm", "n", "mean", "se", "seeds"])
+        w.writeheader()
+        w.writerows(rows)
+    print(
+        f"replication: {', '.join(f'{a} {n}/{SEEDS}' for a, n in done.items())}; "
+        f"decision: {verdict[0] if verdict else 'none yet (interim)'}; wrote {os.path.join(out, 'report.md')}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,177 @@
+"""The replication's machinery (docs/replication.md): the pre-registered statistics against scipy and closed cases,
+the decision rule's every branch, the result files of benchmark/results.py, and benchmark/run.sh --results skipping
+what already has a result (a sweep carried on on a new machine)."""
+
+import copy
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import replication  # noqa: E402
+import results  # noqa: E402
+
+RUN = os.path.join(ROOT, "benchmark", "run.sh")
+
+
+@pytest.mark.parametrize("df", [1.0, 2.5, 7.0, 29.3, 58.0, 400.0])
+def test_student_t_tail_matches_scipy(df):
+    scipy_stats = pytest.importorskip("scipy.stats")
+    for t in (-6.0, -2.0, -0.3, 0.0, 0.7, 1.96, 3.5, 12.0):
+        assert replication.student_t_sf(t, df) == pytest.approx(scipy_stats.t.sf(t, df), rel=1e-9, abs=1e-14)
+
+
+def test_welch_matches_scipy():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(3)
+    for n, m in ((30, 30), (30, 17), (5, 40)):
+        x, y = rng.normal(179, 66, n), rng.normal(106, 110, m)
+        t, df, p = replication.welch(x, y)
+        ref = scipy_stats.ttest_ind(x, y, equal_var=False)
+        assert t == pytest.approx(ref.statistic, rel=1e-12)
+        assert p == pytest.approx(ref.pvalue, rel=1e-9)
+        assert df == pytest.approx(ref.df, rel=1e-12)
+
+
+def test_compare_on_known_scores():
+    x, y = np.arange(10.0) + 100, np.arange(10.0)  # every x beats every y by 100
+    c = replication.compare(x, y, reps=500)
+    assert c["diff"][0] == pytest.approx(100.0)
+    assert c["diff"][1] > 95 and c["diff"][2] < 105  # the bootstrap of a constant shift stays near it
+    assert c["prob"] == (1.0, 1.0, 1.0)
+    tie = replication.compare(np.ones(5), np.ones(5), reps=100)
+    assert tie["prob"][0] == 0.5
+
+
+@pytest.mark.parametrize(
+    "diff, p, outcome",
+    [
+        ((80.0, 30.0, 130.0), 0.001, "replicated"),  # above 0, holds 73
+        ((20.0, 5.0, 40.0), 0.01, "replicated"),  # above 0, smaller than the paper's
+        ((5.0, -30.0, 40.0), 0.7, "not replicated"),  # rules out 73, holds 0
+        ((-60.0, -100.0, -20.0), 0.001, "not replicated"),  # the other way
+        ((40.0, -10.0, 90.0), 0.12, "inconclusive"),  # holds both 0 and 73
+        ((30.0, 1.0, 75.0), 0.06, "inconclusive"),  # the interval and Welch's test disagree
+    ],
+)
+def test_decision_rule_branches(diff, p, outcome):
+    verdict, why = replication.decide({"diff": diff, "welch": (0.0, 50.0, p), "prob": (0.5, 0.4, 0.6)})
+    assert verdict == outcome, why
+    if outcome == "replicated":
+        assert ("lies in the interval" in why) == (diff[1] <= 73 <= diff[2])
+
+
+def fake_result(arm, seed, last10, final_eval):
+    args = {**replication.COMMON, **replication.ARMS[arm], "seed": str(seed), "exp_name": arm}
+    return {
+        "method": arm,
+        "env": "LunarLanderContinuous-v3",
+        "noise": 0.05,
+        "seed": seed,
+        "last_step": replication.STEPS,
+        "episodes": 3000,
+        "last10": last10,
+        "final_eval": final_eval,
+        "curve": {"step": [0, 1_000_000, 2_000_000], "return_last10": [-200.0, 0.0, last10]},
+        "eval": {"step": [2_000_000], "return": [final_eval]},
+        "args": args,
+    }
+
+
+def write_results(folder, n_seeds, shift):
+    os.makedirs(folder, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for seed in range(1, n_seeds + 1):
+        for arm, mean in (("DA2C", 106.0), ("DSA2C", 106.0 + shift)):
+            r = fake_result(arm, seed, float(rng.normal(mean, 60)), float(rng.normal(mean, 60)))
+            with open(os.path.join(folder, f"{arm}__LunarLanderContinuous__n0.05__s{seed}.json"), "w") as f:
+                json.dump(r, f)
+
+
+def test_interim_report_draws_no_verdict(tmp_path):
+    write_results(tmp_path, 7, shift=200.0)
+    assert replication.main([str(tmp_path), "--reps", "200", "--no-plots"]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "DA2C 7 / 30, DSA2C 7 / 30" in md
+    assert "**Interim: no verdict" in md and "None yet" in md
+    assert "**replicated**" not in md
+
+
+def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path):
+    write_results(tmp_path, 30, shift=200.0)
+    wrong = fake_result("DSA2C", 31, 500.0, 500.0)
+    wrong["args"]["optimizer"] = "rmsprop"
+    (tmp_path / "wrong.json").write_text(json.dumps(wrong))
+    short = copy.deepcopy(fake_result("DA2C", 32, -50.0, -50.0))
+    short["last_step"] = 100_000
+    (tmp_path / "short.json").write_text(json.dumps(short))
+    (tmp_path / "broken.json").write_text("{")
+    assert replication.main([str(tmp_path), "--reps", "500"]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "DA2C 30 / 30, DSA2C 30 / 30" in md and "Interim" not in md
+    assert "**replicated**: the interval lies above 0" in md
+    assert "`wrong.json`: optimizer is 'rmsprop', not 'torch-rmsprop'" in md
+    assert "`short.json`: unfinished (step 100000)" in md
+    assert "`broken.json`: unreadable" in md
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    rows = (tmp_path / "summary.csv").read_text().splitlines()
+    assert rows[0] == "metric,arm,n,mean,se,seeds" and len(rows) == 5  # 2 metrics x 2 arms
+
+
+def test_the_preset_is_the_preregistered_job_list():
+    p = subprocess.run(
+        ["bash", RUN, "--preset", "replication_a2c_lunar", "--dry-run"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert lines[-1] == "90 jobs -> sweeps/replication_a2c_lunar"
+    common = "--total-timesteps 2000000 --optimizer torch-rmsprop --eval-every 200000 --eval-episodes 10"
+    assert lines[0] == (
+        "DA2C__LunarLanderContinuous__n0.05__s1: python sa2c_continuous_discrete.py --exp-name DA2C --env-id "
+        f"LunarLanderContinuous --seed 1 --reward-noise-std 0.05 --alpha 1 --beta 0 {common}"
+    )
+    assert lines[1].startswith("DSA2C__LunarLanderContinuous__n0.05__s1:") and "--alpha 0.5 --beta 5 " in lines[1]
+    assert [line.split(":")[0] for line in lines[:60:2]] == [
+        f"DA2C__LunarLanderContinuous__n0.05__s{s}" for s in range(1, 31)
+    ]
+    assert all(line.startswith("DA2C_scaled__") and "--alpha 5.5 --beta 0" in line for line in lines[60:90])
+
+
+@pytest.mark.slow
+def test_run_sh_results_are_written_then_skipped_on_a_new_machine(tmp_path):
+    """A tiny sweep with --results writes one result per job; a second sweep folder (a new machine: no runs, no
+    checkpoints) with the same results folder runs nothing."""
+    env = dict(os.environ, PYTHON=sys.executable)
+    res = tmp_path / "results"
+    argv = ["--script", "sa2c_continuous_discrete", "--envs", "LunarLanderContinuous", "--seeds", "1 2",
+            "--methods", "DA2C=1:0", "--noise", "0.05", "--results", str(res), "--workers", "2",
+            "--", "--total-timesteps", "1600", "--eval-every", "0", "--eval-episodes", "1"]  # fmt: skip
+    first = subprocess.run(["bash", RUN, "--sweep-dir", str(tmp_path / "a"), *argv], capture_output=True,
+                           text=True, env=env, cwd=ROOT, timeout=600)  # fmt: skip
+    assert first.returncode == 0, first.stdout + first.stderr
+    files = sorted(p.name for p in res.iterdir())
+    assert files == ["DA2C__LunarLanderContinuous__n0.05__s1.json", "DA2C__LunarLanderContinuous__n0.05__s2.json"]
+    data = json.loads((res / files[0]).read_text())
+    assert data["method"] == "DA2C" and data["seed"] == 1 and data["noise"] == 0.05
+    assert data["args"]["total_timesteps"] == "1600" and data["last_step"] == 1600
+    assert data["episodes"] >= 1 and np.isfinite(data["last10"]) and np.isfinite(data["final_eval"])
+    assert data["curve"]["step"][-1] <= 1600 and len(data["curve"]["step"]) <= results.CURVE_POINTS
+    assert len(data["code"]["commit"]) == 40
+    second = subprocess.run(["bash", RUN, "--sweep-dir", str(tmp_path / "b"), *argv], capture_output=True,
+                            text=True, env=env, cwd=ROOT, timeout=600)  # fmt: skip
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "0 done (0 resumed), 2 skipped" in second.stdout
+    assert not list((tmp_path / "b" / "jobs").glob("*/events.out.tfevents.*"))  # nothing ran
+
+
+def test_thin_keeps_the_ends():
+    steps, values = np.arange(1000) * 32, np.arange(1000.0)
+    s, v = results.thin(steps, values, points=50)
+    assert len(s) == 50 and s[0] == 0 and s[-1] == 999 * 32 and v[-1] == 999.0
+    s, v = results.thin(steps[:10], values[:10], points=50)
+    assert len(s) == 10
