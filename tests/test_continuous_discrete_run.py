@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import sa2c_continuous_discrete as sa2c
 import sppo_continuous_discrete as sppo
+from symrl_utils.run import load_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -161,7 +162,7 @@ def test_reward_noise_after_normalisation_statistics_and_logged_returns_clean(sc
             ]
         )
         run_dir = module.main(args)
-        ckpt = sppo.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
+        ckpt = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
         out[sigma] = (seen[0].squeeze(1).numpy().astype(np.float64), ckpt["normalizer"], scalars(run_dir))
     clean, noisy = out["0"][0], out["0.3"][0]
     noise = noisy - clean
@@ -334,7 +335,7 @@ def test_non_finite_loss_saves_a_checkpoint_and_stops(script, tmp_path, monkeypa
         module.main(args)
     assert exit_info.value.code == 3
     assert "non-finite loss" in capsys.readouterr().err
-    ckpt = sppo.load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
     assert ckpt["iteration"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
 
 
@@ -368,7 +369,7 @@ def test_sigterm_saves_a_checkpoint(script, tmp_path):
             break
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "interrupted; saved the state after update" in err, err
-    assert sppo.load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))["iteration"] >= 1
+    assert load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))["iteration"] >= 1
 
 
 @pytest.fixture(scope="module")

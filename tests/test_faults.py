@@ -28,6 +28,7 @@ import sppo_atari
 import sppo_continuous_discrete
 import sppo_rlhf_imdb
 import sppo_rlhf_tldr
+from symrl_utils.run import WriteError, load_checkpoint, quiet_writer_thread, save_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -224,7 +225,10 @@ def test_two_resumes_of_one_run_at_once_one_is_refused(tmp_path):
     cli(script, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--stop-after-updates", "1")
     run = str(tmp_path / "r")
     # every checkpoint of the first takes 6 s: it holds the run for longer than the second needs to start
-    slow = "import time; real = m.save_checkpoint\ndef slow(*a):\n    time.sleep(6.0); real(*a)\nm.save_checkpoint = slow\n"
+    slow = (
+        "import time, symrl_utils.run as r; real = r.save_checkpoint\n"
+        "def slow(*a):\n    time.sleep(6.0); real(*a)\nr.save_checkpoint = slow\n"
+    )
     first = subprocess.Popen(
         [
             sys.executable,
@@ -346,8 +350,7 @@ def test_a_disk_that_fills_during_a_checkpoint_keeps_the_last_one(script, tmp_pa
     one_line(p, 74, "error: cannot write checkpoint", "No space left on device", "previous checkpoint is unchanged")
     run = str(tmp_path / "r")
     assert sorted(os.listdir(run))[:2] == [".lock", "checkpoint.pt"] and not glob.glob(os.path.join(run, "*.tmp*"))
-    module = MODULES[script]
-    assert module.load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"] == 1  # intact, loads
+    assert load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"] == 1  # intact, loads
     done = cli(script, "--resume", run)  # and the run goes on from it
     assert done.returncode == 0, done.stderr
     assert steps(run) == [STEP[script] * i for i in range(1, UPDATES + 1)]
@@ -379,21 +382,21 @@ def test_a_log_write_failing_mid_run_is_one_line(script, tmp_path):
         "1024" if script == "sppo_atari" else "400",
     )
     one_line(p, 74, "cannot write to", "Input/output error")
-    assert MODULES[script].load_checkpoint(str(tmp_path / "r" / "checkpoint.pt"))["iteration"] >= 1
+    assert load_checkpoint(str(tmp_path / "r" / "checkpoint.pt"))["iteration"] >= 1
 
 
 def test_save_checkpoint_failure_removes_the_temporary_file_and_keeps_the_old(tmp_path, monkeypatch):
     path = str(tmp_path / "checkpoint.pt")
-    sppo_atari.save_checkpoint({"iteration": 1, "w": torch.ones(3)}, path)
+    save_checkpoint({"iteration": 1, "w": torch.ones(3)}, path)
 
     def full(*a):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(os, "fsync", full)
-    with pytest.raises(sppo_atari.WriteError, match="No space left on device"):
-        sppo_atari.save_checkpoint({"iteration": 2, "w": torch.zeros(3)}, path)
+    with pytest.raises(WriteError, match="No space left on device"):
+        save_checkpoint({"iteration": 2, "w": torch.zeros(3)}, path)
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
-    assert sppo_atari.load_checkpoint(path)["iteration"] == 1
+    assert load_checkpoint(path)["iteration"] == 1
 
 
 # ---- 3. float flags finite and in range; the weights checked after each update --------------------------------
@@ -450,7 +453,7 @@ def test_weights_that_become_non_finite_stop_the_run_with_a_finite_checkpoint(sc
     )
     line = one_line(p, 3, "non-finite weight", "at update 2")
     run = str(tmp_path / "r")
-    ckpt = MODULES[script].load_checkpoint(os.path.join(run, "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(run, "checkpoint.pt"))
     assert ckpt["iteration"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values()), line
 
 
@@ -465,7 +468,7 @@ def write_checkpoint(module, path, **change):
             del args[k]
         else:
             args[k] = v
-    module.save_checkpoint(state, path)
+    save_checkpoint(state, path)
 
 
 @pytest.mark.parametrize("script", MODULES)
@@ -524,13 +527,13 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
     program = textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {ROOT!r})
-        import {script} as m
-        real = m.save_checkpoint
+        import {script} as m, symrl_utils.run as r
+        real = r.save_checkpoint
         def slow(state, path):
             print("writing", flush=True)
             time.sleep(1.5)
             real(state, path)
-        m.save_checkpoint = slow
+        r.save_checkpoint = slow
         m.main(*m.parse_args(sys.argv[1:]))""")
     proc = subprocess.Popen(
         [
@@ -564,7 +567,7 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert "already stopping" in err and "interrupted; saved the state after update" in err
     run = str(tmp_path / "r")
-    done = MODULES[script].load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"]
+    done = load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"]
     assert done >= 2 and not glob.glob(os.path.join(run, "*.tmp*"))
     n = 64 if script == "sppo_atari" else 32
     assert steps(run) == [n * i for i in range(1, done + 1)]
@@ -702,8 +705,8 @@ def test_quiet_writer_thread_installs_one_hook_however_often_it_is_called(monkey
     import threading
 
     monkeypatch.setattr(threading, "excepthook", threading.__excepthook__)
-    sppo_atari.quiet_writer_thread()
+    quiet_writer_thread()
     first = threading.excepthook
-    sppo_atari.quiet_writer_thread()  # a second run in the same process
+    quiet_writer_thread()  # a second run in the same process
     assert threading.excepthook is first and first is not threading.__excepthook__
     assert first.__closure__[0].cell_contents is threading.__excepthook__  # it wraps the original, not itself

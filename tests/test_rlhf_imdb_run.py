@@ -19,6 +19,7 @@ from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sppo_rlhf_imdb
+from symrl_utils.run import load_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -162,7 +163,7 @@ def test_resume_continues_exactly(tiny, two_updates):
 def test_lora_trains_only_the_adapter_and_the_value_head(tiny):
     parent = os.path.join(tiny["root"], "lora")
     run(*tiny["flags"], "--num-updates", "1", "--lora-r", "4", "--run-dir", parent)
-    ckpt = sppo_rlhf_imdb.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
     keys = set(ckpt["model"])
     assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
     assert {"value_head.weight", "value_head.bias"} <= keys
@@ -225,7 +226,7 @@ def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
     assert e.value.code == 3
     err = capsys.readouterr().err
     assert "non-finite loss or gradient at update 1, epoch 1" in err
-    ckpt = sppo_rlhf_imdb.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
     assert ckpt["update"] == 0  # the state before the failing update
 
 
@@ -249,7 +250,7 @@ def test_weights_that_become_non_finite_stop_with_the_last_checkpoint_kept(tiny,
     assert "non-finite weight" in err and "after update 1" in err and "kept the last checkpoint, of update 0" in err, (
         err
     )
-    ckpt = sppo_rlhf_imdb.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
     assert ckpt["update"] == 0 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
 
 
@@ -272,7 +273,7 @@ def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "interrupted; saved the state after update" in err and "Traceback" not in err, err
     path = only_run(parent)
-    done = sppo_rlhf_imdb.load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
+    done = load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
     assert done >= 1
     p = run("--resume", path, "--stop-after-updates", "1")
     assert f"resuming {path} at update {done + 1}" in p.stdout

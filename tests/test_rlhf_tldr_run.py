@@ -20,6 +20,7 @@ from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sppo_rlhf_tldr
+from symrl_utils.run import load_checkpoint, save_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -272,7 +273,7 @@ def test_resume_continues_exactly(tiny, two_updates, judge):
 
 def test_lora_trains_only_the_adapter_and_the_reference_is_the_sft_policy(tiny, two_updates):
     path = two_updates[0]
-    keys = set(sppo_rlhf_tldr.load_checkpoint(os.path.join(path, "checkpoint.pt"))["model"])
+    keys = set(load_checkpoint(os.path.join(path, "checkpoint.pt"))["model"])
     assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
     # --value-model adapter (the default): the policy's adapter and the value function's own, both trained and kept
     assert any(".default." in k for k in keys) and any(".value." in k for k in keys), sorted(keys)[:5]
@@ -357,7 +358,7 @@ def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
         sppo_rlhf_tldr.main(args, ckpt)
     assert e.value.code == 3
     assert "non-finite loss or gradient at update 1, epoch 1" in capsys.readouterr().err
-    assert sppo_rlhf_tldr.load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))["update"] == 0
+    assert load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))["update"] == 0
 
 
 def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
@@ -379,7 +380,7 @@ def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "interrupted; saved the state after update" in err and "Traceback" not in err, err
     path = only_run(parent)
-    done = sppo_rlhf_tldr.load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
+    done = load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
     assert done >= 1
     p = run("--resume", path, "--stop-after-updates", "1")
     assert f"resuming {path} at update {done + 1}" in p.stdout
@@ -477,9 +478,9 @@ def test_a_checkpoint_from_before_value_model_resumes_with_the_shared_head(tiny)
     )
     path = only_run(parent)
     ckpt = os.path.join(path, "checkpoint.pt")
-    state = sppo_rlhf_tldr.load_checkpoint(ckpt)
+    state = load_checkpoint(ckpt)
     del state["args"]["value_model"]  # as written before the flag existed
-    sppo_rlhf_tldr.save_checkpoint(state, ckpt)
+    save_checkpoint(state, ckpt)
     p = run("--resume", path)
     assert "resuming" in p.stdout and "value_model" not in p.stderr
     assert os.path.exists(os.path.join(path, "summary.json"))

@@ -16,6 +16,7 @@ from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sa2c_atari
+from symrl_utils.run import load_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -88,7 +89,7 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     part = run(*TINY, "--run-dir", str(tmp_path / "part"), *noisy, "--stop-after-updates", "15")
     assert "update 10/60" in part.stdout and "update 20/60" not in part.stdout
     run_dir = only_run(tmp_path / "part")
-    ckpt = sa2c_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["iteration"] == 15 and ckpt["global_step"] == 300 and ckpt["window"]["updates"] == 5
     assert set(ckpt["optimizer"]["state"][0]) == {"square_avg"}  # the TF-style RMSprop's state
     shutil.copy(os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "at15.pt"))
@@ -124,7 +125,7 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
 def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_path):
     run(*TINY, "--run-dir", str(tmp_path), "--stop-after-updates", "15")  # the default backend: ale-vector
     run_dir = only_run(tmp_path)
-    ckpt = sa2c_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["window"]["updates"] == 5
     resumed = run("--resume", run_dir, "--stop-after-updates", "100")
     assert "resuming" in resumed.stdout and "update 60/60" in resumed.stdout
@@ -148,7 +149,7 @@ def test_same_seed_same_losses_plain_a2c_path_and_adam(tmp_path):
     run(*args, "--run-dir", str(tmp_path / "adam"), "--optimizer", "adam")
     adam = scalars(only_run(tmp_path / "adam"))[0]
     assert adam["losses/value_loss"] != a["losses/value_loss"]  # another optimiser, other steps
-    ckpt = sa2c_atari.load_checkpoint(os.path.join(only_run(tmp_path / "adam"), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(tmp_path / "adam"), "checkpoint.pt"))
     assert "exp_avg" in ckpt["optimizer"]["state"][0]
 
 
@@ -173,7 +174,7 @@ def test_non_finite_loss_or_gradient_saves_a_checkpoint_and_stops(poison, tmp_pa
     assert exit_info.value.code == 3
     err = capsys.readouterr().err
     assert f"non-finite {poison}" in err and "update 7" in err
-    ckpt = sa2c_atari.load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
     assert ckpt["iteration"] == 6 and ckpt["global_step"] == 120 and ckpt["window"]["updates"] == 6
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
 
@@ -241,7 +242,7 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_p
     assert proc.returncode == 130, err
     assert "interrupted; saved the state after update" in err
     run_dir = only_run(tmp_path)
-    done = sa2c_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
+    done = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
     assert 1 <= done < 60  # the last update whose state was complete
     run("--resume", run_dir)
     assert [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]] == STEPS

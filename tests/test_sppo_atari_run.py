@@ -15,6 +15,7 @@ from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sppo_atari
+from symrl_utils.run import load_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -135,7 +136,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     part = run(*TINY, "--run-dir", str(tmp_path / "part"), *noisy, "--stop-after-updates", "2")
     assert "update 2/4" in part.stdout and "update 3/4" not in part.stdout
     run_dir = only_run(tmp_path / "part")
-    ckpt = sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["iteration"] == 2 and ckpt["global_step"] == 512
     shutil.copy(os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "at2.pt"))
     resumed = run("--resume", run_dir)  # no other flags: the checkpoint's arguments are the defaults
@@ -159,7 +160,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     # a crash after the checkpoint at update 2 left events for updates 3-4; resuming from it again must
     # not duplicate them (purge_step) and must reproduce them
     # (a checkpoint from before the backends existed has no env_backend: it is the Python wrappers')
-    old = sppo_atari.load_checkpoint(os.path.join(run_dir, "at2.pt"))
+    old = load_checkpoint(os.path.join(run_dir, "at2.pt"))
     for key in ("env_backend", "env_threads", "bf16"):
         del old["args"][key]
     torch.save(old, os.path.join(run_dir, "at2.pt"))
@@ -176,7 +177,7 @@ def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_pa
     six = [*GEOMETRY, "--total-timesteps", "1536", "--run-dir", str(tmp_path)]
     run(*six, "--stop-after-updates", "2")  # the default backend: ale-vector
     run_dir = only_run(tmp_path)
-    ckpt = sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["iteration"] == 2
     before, _ = scalars(run_dir)
     resumed = run(
@@ -189,7 +190,7 @@ def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_pa
         assert after[tag][:2] == before[tag][:2]  # the first process's logs kept
     returns = after["charts/episodic_return"]
     assert [s for s, _ in returns] == sorted(s for s, _ in returns) and returns[-1][0] > 512  # games after the resume
-    assert sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["global_step"] == 1536
+    assert load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["global_step"] == 1536
 
 
 def test_bf16_is_an_opt_in_that_trains(tmp_path):
@@ -230,7 +231,7 @@ def test_non_finite_loss_or_gradient_saves_a_checkpoint_and_stops(poison, tmp_pa
     assert exit_info.value.code == 3
     err = capsys.readouterr().err
     assert f"non-finite {poison}" in err and "update 2" in err
-    ckpt = sppo_atari.load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
+    ckpt = load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))
     assert ckpt["iteration"] == 1 and ckpt["global_step"] == 256
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
 
@@ -300,7 +301,7 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_p
     assert proc.returncode == 130, err
     assert "interrupted; saved the state after update" in err
     run_dir = only_run(tmp_path)
-    done = sppo_atari.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
+    done = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
     assert 1 <= done < 4
     run("--resume", run_dir)
     steps = [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]]

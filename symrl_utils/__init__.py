@@ -1,0 +1,13 @@
+"""What every script of this project shares and that is not the algorithm: the run harness, written once and tested
+once (tests/test_symrl_utils.py), as CleanRL keeps `cleanrl_utils/`.
+
+Each script keeps its algorithm inline and in CleanRL's order: `Args`, the environment pipeline, the network, the
+rollout storage, advantage normalisation, the losses and the training loop. What lives here is the same in every
+script and changes nothing that is learned:
+
+  cli.py     the command line's one-line failures: tyro's errors condensed, `--resume` read and checked, flags a
+             resume may not change, finite floats, names that are plain folder names
+  run.py     the run directory: its writer lock, a default name unique below the second, checksummed atomic
+             checkpoints, SIGINT/SIGTERM as a request to stop at the next update, the non-finite check, exit codes
+  media.py   `--capture-video`'s recorder, `--track`'s W&B start-up, the saved model and `--eval-only`'s log
+"""

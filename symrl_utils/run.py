@@ -1,0 +1,281 @@
+"""The run directory and its checkpoints: one writer per run directory, checkpoints that carry their own checksum,
+a failed write as one line (never a traceback, never a damaged checkpoint), SIGINT/SIGTERM as a request to stop at
+the next update boundary, and the check that stops a run whose numbers are no longer finite.
+
+Guarantees (each tested in tests/test_symrl_utils.py and, against every script, in tests/test_faults.py):
+  - a second writer of a run directory is refused in one line naming the holder; a lock left by a killed process
+    never blocks (an OS lock, dropped by the OS however the holder dies);
+  - a checkpoint on disk is always whole: written to a temporary file, fsynced, renamed over the last one; its
+    bytes are checked on reading, so damage is refused in one line, never loaded;
+  - a signal only records a request, so none can interrupt a checkpoint write;
+  - the exit codes: 2 bad input (cli.py), 3 non-finite numbers, 74 an I/O error, 130 stopped by a signal (resumable).
+"""
+
+import contextlib
+import fcntl
+import hashlib
+import io
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+
+import torch
+
+from symrl_utils.cli import fail
+
+CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
+EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
+
+
+class WriteError(Exception):
+    """A write into the run directory failed; the message is the one line the user sees."""
+
+
+def lock_run_dir(script: str, path: str, flag: str):
+    """Create the run directory if needed and take its writer lock: an OS lock (flock) on `path/.lock`, which the
+    OS drops when the holder dies, however it dies, so a stale lock never blocks a resume. Returns the lock's fd."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd = os.open(os.path.join(path, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        fail(script, flag, f"cannot use {path!r} as a run directory: {e.strerror}")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        fail(script, flag, f"{path!r} is in use by {holder}: one writer per run directory")
+    except OSError as e:  # a filesystem without locks (some network mounts): go on, unprotected, and say so
+        print(f"warning: cannot lock {path!r} ({e.strerror}): nothing stops a second writer", file=sys.stderr)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    for name in os.listdir(path):  # a writer killed mid-checkpoint left its temporary file; nobody else can be writing
+        if name.startswith("checkpoint.pt.tmp"):
+            os.remove(os.path.join(path, name))
+    return fd
+
+
+def start_fresh(script: str, path: str):
+    """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
+    killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
+    if os.path.exists(os.path.join(path, "checkpoint.pt")):
+        fail(
+            script,
+            "--run-name",
+            f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name",
+        )
+    stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
+    for name in stale:
+        os.remove(os.path.join(path, name))
+    if stale:
+        print(
+            f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
+            file=sys.stderr,
+        )
+
+
+def save_checkpoint(state: dict, path: str):
+    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
+    file removed, the previous checkpoint untouched) when the disk says no."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    payload = buffer.getbuffer()
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(CHECKPOINT_HEADER + hashlib.sha256(payload).hexdigest().encode() + b"\n")
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before it replaces the last good one
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise WriteError(
+            f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged"
+        ) from None
+    with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
+        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def load_checkpoint(path: str) -> dict:
+    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
+    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if data.startswith(b"PK\x03\x04"):
+        payload, unchecked = data, True
+    else:
+        header, _, payload = data.partition(b"\n")
+        if not header.startswith(CHECKPOINT_HEADER):
+            raise ValueError("not a checkpoint of these scripts, or its header is damaged")
+        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER) :]:
+            raise ValueError("its bytes are damaged: the checksum does not match")
+        unchecked = False
+    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
+    if isinstance(checkpoint, dict) and unchecked:
+        checkpoint["unchecked"] = True
+    return checkpoint
+
+
+class StopRequest:
+    """SIGINT/SIGTERM (Ctrl-C, a cluster's preemption or time limit) as a request: the training loop looks at it at
+    each update boundary, writes a checkpoint and exits 130. The handler only records the signal, so no signal can
+    interrupt a checkpoint write; a second one says what is happening (SIGKILL still abandons the run, and then the
+    last checkpoint on disk is intact)."""
+
+    def __init__(self):
+        self.signals = []
+
+    def __enter__(self):
+        self.handlers = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.handlers.items():
+            signal.signal(sig, handler)
+
+    def __bool__(self):
+        return bool(self.signals)
+
+    def handle(self, signum, frame):
+        what = (
+            "stopping at the end of this update, with a checkpoint"
+            if not self.signals
+            else "already stopping: the checkpoint is written at the end of this update"
+        )
+        os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
+        self.signals.append(signum)
+
+
+def quiet_writer_thread():
+    """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
+    prints it as a traceback of its own: keep that one off the terminal. Idempotent: runs after the first in one
+    process (the tests, an evaluation after training) keep the one hook."""
+    if getattr(threading.excepthook, "quiet_writer_thread", False):
+        return
+    default = threading.excepthook
+
+    def hook(hook_args):
+        if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
+            default(hook_args)
+
+    hook.quiet_writer_thread = True
+    threading.excepthook = hook
+
+
+def first_non_finite(module, optimizer):
+    """The first trainable weight or optimizer-state tensor holding inf or nan (None if there is none). The fast path
+    is one sum per tensor and one host sync; only a non-finite sum (or an overflowing one) is looked at closely."""
+    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
+    names = {id(p): name for name, p in named}
+    named = [(f"weight {name}", p) for name, p in named] + [
+        (f"optimizer state {key} of {names.get(id(p), '?')}", v)
+        for p, state in optimizer.state.items()
+        for key, v in state.items()
+        if torch.is_tensor(v) and v.is_floating_point()
+    ]
+    with torch.no_grad():
+        if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
+            return None
+        return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
+
+
+def run_path(run_dir: str, run_name: str, task: str, exp_name: str, seed: int) -> str:
+    """The run directory of a fresh run: `run_dir/run_name`, or by default a new one, claimed at once: CleanRL's
+    `{task}__{exp_name}__{seed}__{unix time}`, with `-2`, `-3`, ... appended where that name is taken (two launches
+    within one second, a parallel test suite). The claim is an atomic mkdir: two processes never share a name."""
+    if run_name:
+        return os.path.join(run_dir, run_name)
+    base = f"{task.replace('/', '_')}__{exp_name}__{seed}__{int(time.time())}"
+    with contextlib.suppress(OSError):
+        os.makedirs(run_dir, exist_ok=True)  # an unusable --run-dir is refused by lock_run_dir, in one line
+    for k in range(1, 1000):
+        path = os.path.join(run_dir, base if k == 1 else f"{base}-{k}")
+        try:
+            os.mkdir(path)
+            return path
+        except FileExistsError:
+            continue
+        except OSError:
+            return path  # lock_run_dir says why, in one line
+    return os.path.join(run_dir, base)
+
+
+class RunDir:
+    """One training process's run directory: its writer lock (taken here, held until `close`), its `checkpoint.pt`
+    and the updates saved to it. A fresh run refuses a directory that already holds one. The checkpoints' own
+    bookkeeping (the script, its checkpoint version, the Args, the W&B run's id, the video recorder's episode) is
+    added here to the learning state the script hands to `save`."""
+
+    def __init__(self, script: str, version: int, args: dict, path: str, resuming_from: int | None = None):
+        self.script, self.version, self.args, self.path = script, version, args, path
+        self.lock = lock_run_dir(script, path, "--resume" if resuming_from is not None else "--run-dir")
+        self.checkpoint = os.path.join(path, "checkpoint.pt")
+        if resuming_from is None:
+            start_fresh(script, path)
+        self.saved = [] if resuming_from is None else [resuming_from]  # the updates on disk, the last one last
+        self.wandb_id, self.recorder = None, None  # set by the script once tracking and the recorder are started
+
+    def state(self, learning_state: dict) -> dict:
+        """A checkpoint: the run's bookkeeping and the script's learning state (`iteration`, `global_step`, ...)."""
+        video_episode = self.recorder.episode if self.recorder is not None else 0
+        head = {"script": self.script, "version": self.version, "args": self.args, "wandb_id": self.wandb_id}
+        return {**head, "video_episode": video_episode, **learning_state}
+
+    def save(self, learning_state: dict):
+        """Write a checkpoint (raises WriteError in one line when the disk says no)."""
+        state = self.state(learning_state)
+        save_checkpoint(state, self.checkpoint)
+        self.saved.append(state["iteration"])
+
+    def diverged(self, what: str, before: dict, global_step: int):
+        """Non-finite numbers: stop (exit 3), with the state before this update (finite weights) as the checkpoint."""
+        self.save(before)
+        print(
+            f"{self.script}.py: non-finite {what} at update {before['iteration'] + 1}, step {global_step}; saved the "
+            f"state before this update to {self.checkpoint}; stopping",
+            file=sys.stderr,
+        )
+        sys.exit(EXIT_NON_FINITE)
+
+    def interrupted(self, iteration: int):
+        """After a stop request, once the state after `iteration` is saved: say where it is, and exit 130."""
+        print(f"\ninterrupted; saved the state after update {iteration} to {self.checkpoint}", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+
+    @contextlib.contextmanager
+    def guard(self, writer, *resources, track: bool = False):
+        """The training loop's frame: yields the StopRequest it looks at after each update. A failed write (a full
+        disk, a failing or read-only mount) ends the run in one line, exit 74, the last checkpoint standing; the
+        writer is closed inside (its last flush can fail too), then `resources` (envs, the video recorder), the W&B
+        run and the lock, however the loop ends."""
+        quiet_writer_thread()
+        try:
+            with StopRequest() as stop:
+                yield stop
+                writer.close()
+        except (WriteError, OSError) as e:
+            why = e if isinstance(e, WriteError) else f"cannot write to {self.path!r}: {e.strerror or e}"
+            print(f"{self.script}.py: error: {why}", file=sys.stderr)
+            sys.exit(EXIT_IO_ERROR)
+        finally:
+            for resource in resources:
+                if resource is not None:
+                    resource.close()
+            with contextlib.suppress(OSError):
+                writer.close()
+            if track:
+                import wandb
+
+                wandb.finish()
+            self.close()
+
+    def close(self):
+        os.close(self.lock)
