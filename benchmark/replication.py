@@ -23,6 +23,7 @@ import json
 import math
 import os
 import sys
+import warnings
 
 import numpy as np
 
@@ -194,8 +195,9 @@ def plot_curves(arms, path):
             ys.append(np.where(idx >= 0, v[np.clip(idx, 0, None)], np.nan))
         y = np.array(ys)
         n = np.sum(~np.isnan(y), axis=0)
-        with np.errstate(invalid="ignore"):
-            m = np.nanmean(np.where(np.isnan(y), np.nan, y), axis=0) if len(ys) else grid * np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # grid points before a run's first episode, or one run
+            m = np.nanmean(y, axis=0)
             se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
         ax.plot(grid, m, label=f"{arm} ({len(results)} seeds)")
         ax.fill_between(grid, m - se, m + se, alpha=0.25)
@@ -258,7 +260,8 @@ def main(argv=None):
                 continue
             m, se = mean_se(v)
             paper = f"{PAPER[arm][0]:.0f} ± {PAPER[arm][1]:.0f}" if arm in PAPER and metric == "last10" else "–"
-            lines.append(f"| {arm} | {len(v)} | {m:.1f} ± {se:.1f} | {paper} |")
+            ours = f"{m:.1f} ± {se:.1f}" if len(v) > 1 else f"{m:.1f}"
+            lines.append(f"| {arm} | {len(v)} | {ours} | {paper} |")
             rows.append(
                 {
                     "metric": metric,

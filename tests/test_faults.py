@@ -110,12 +110,14 @@ STEP = {
     "sa2c_continuous_discrete": 32,
 }  # per update
 UPDATES = 4  # of each TINY run
-SHARED = [
+HARNESS = [  # symrl_utils' names: no script may carry its own copy of them again
     "CHECKPOINT_HEADER",
     "EXIT_NON_FINITE",
     "WriteError",
     "check_flags",
     "args_from_checkpoint",
+    "tyro_cli",
+    "find_checkpoint",
     "lock_run_dir",
     "start_fresh",
     "save_checkpoint",
@@ -123,6 +125,8 @@ SHARED = [
     "StopRequest",
     "quiet_writer_thread",
     "first_non_finite",
+    "VideoRecorder",
+    "start_tracking",
 ]
 
 
@@ -175,29 +179,15 @@ def parse_fails(module, argv, capsys):
     return err[0]
 
 
-# ---- the shared code is one text -------------------------------------------------------------------------------
-def test_the_run_directory_code_is_the_same_text_in_all_six_scripts():
-    texts = {}
+# ---- the harness is written once ---------------------------------------------------------------------------------
+def test_no_script_carries_a_copy_of_the_harness():
     for name in MODULES:
-        source = open(os.path.join(ROOT, f"{name}.py")).read()
-        nodes = {}
-        for node in ast.parse(source).body:
-            names = (
-                [t.id for t in node.targets]
-                if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name)
-                else [t.id for t in node.targets[0].elts]
-                if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple)
-                else [node.name]
-                if isinstance(node, (ast.FunctionDef, ast.ClassDef))
-                else []
-            )
-            for n in names:
-                nodes[n] = ast.get_source_segment(source, node)
-        texts[name] = [nodes[n] for n in SHARED]
-    first = texts["sppo_atari"]
-    for name, text in texts.items():
-        for n, a, b in zip(SHARED, first, text):
-            assert a == b, f"{name}.py's {n} differs from sppo_atari.py's"
+        tree = ast.parse(open(os.path.join(ROOT, f"{name}.py")).read())
+        defined = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        defined |= {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+        assert not defined & set(HARNESS), f"{name}.py defines {sorted(defined & set(HARNESS))}: use symrl_utils'"
+        imported = {n.module for n in tree.body if isinstance(n, ast.ImportFrom)}
+        assert {"symrl_utils", "symrl_utils.run"} <= imported, f"{name}.py does not import the harness"
 
 
 # ---- 1. one writer per run directory -----------------------------------------------------------------------------

@@ -118,7 +118,6 @@ def test_track_without_wandb_is_one_line_before_any_work(monkeypatch, capsys):
 
 
 def test_the_six_scripts_track_with_one_function():
-    import inspect
 
     import sa2c_atari
     import sa2c_continuous_discrete
@@ -134,4 +133,6 @@ def test_the_six_scripts_track_with_one_function():
         sppo_rlhf_imdb,
         sppo_rlhf_tldr,
     )
-    assert len({inspect.getsource(m.start_tracking) for m in modules}) == 1
+    from symrl_utils import media
+
+    assert all(m.start_tracking is media.start_tracking for m in modules)  # one W&B start-up, symrl_utils'

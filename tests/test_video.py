@@ -2,7 +2,6 @@
 on each script's default backend, and the training is the same with and without it (same seed, same losses)."""
 
 import glob
-import inspect
 import os
 import subprocess
 import sys
@@ -143,8 +142,7 @@ def test_mujoco_renders_for_a_video_where_it_can(tmp_path):
 
 
 def test_the_four_control_scripts_record_with_one_class():
-    texts = {
-        inspect.getsource(m.VideoRecorder)
-        for m in (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete)
-    }
-    assert len(texts) == 1
+    from symrl_utils import media
+
+    scripts = (sppo_atari, sa2c_atari, sppo_continuous_discrete, sa2c_continuous_discrete)
+    assert all(m.VideoRecorder is media.VideoRecorder for m in scripts)
