@@ -1,4 +1,8 @@
 #!/usr/bin/env bash
+#SBATCH --job-name=symrl_gpu_smoke
+#SBATCH --gres=gpu:1
+#SBATCH --cpus-per-task=4
+#SBATCH --time=00:45:00
 # A prepared GPU smoke test: a few updates of each of the six scripts with --cuda (and --bf16 where a script has it:
 # the Atari scripts; the RLHF scripts turn bf16 autocast on by themselves where the GPU supports it; the continuous
 # scripts have neither), on the offline defaults (no hub, no download). For each script it checks that the run exits
@@ -9,6 +13,7 @@
 #
 #   bash benchmark/gpu_smoke.sh                 # all six; about 5-10 min on one GPU the first time (below)
 #   bash benchmark/gpu_smoke.sh --only sppo_atari,sppo_rlhf_imdb --out /tmp/smoke
+#   sbatch --partition gpu benchmark/gpu_smoke.sh --require-gpu   # on Slurm, from the checkout: one GPU, 45 min
 #
 # Without a CUDA GPU (torch.cuda.is_available() false) it prints one line saying it skipped and why and exits 0
 # (exit 3 instead with --require-gpu). Exit 1: a script failed one of the checks (its log's last lines are
@@ -22,6 +27,8 @@
 # Status: written and tested without a GPU (the skip path; the checks under GPU_SMOKE_CPU=1); not yet run on a GPU.
 set -uo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+# under sbatch the script runs from Slurm's spool copy: the checkout is the folder it was submitted from
+[ -f "$HERE/run.sh" ] || HERE="${SLURM_SUBMIT_DIR:-$PWD}/benchmark"
 ROOT="$(dirname "$HERE")"
 PYTHON="${PYTHON:-python}"
 ALL="sppo_atari sa2c_atari sppo_continuous_discrete sa2c_continuous_discrete sppo_rlhf_imdb sppo_rlhf_tldr"

@@ -54,20 +54,52 @@ run_job() {
   [ -n "$ckpt" ] && resume=(--resume "$ckpt")
   echo running >"$status"
   {
-    echo "# $(date -u +%FT%TZ) $(hostname) job $index: $script ${flags[*]} ${resume[*]}"
+    echo "# $(date -u +%FT%TZ) $(hostname) job $index${SLURM_JOB_ID:+ (Slurm job $SLURM_JOB_ID)}: $script ${flags[*]} ${resume[*]}"
   } >>"$log"
-  if OMP_NUM_THREADS="${OMP_NUM_THREADS_JOB:-1}" "$PYTHON" "$ROOT/$script.py" "${flags[@]}" --run-dir "$sweep/jobs" \
-      --run-name "$name" "${resume[@]}" >>"$log" 2>&1; then
+  # the job runs in the background so that this shell can pass on a SIGTERM (Slurm's --signal=B:TERM@grace, a
+  # preemption, Ctrl-C): a foreground child would hold bash's trap until it exited. The script checkpoints at the end
+  # of its update and exits 130.
+  OMP_NUM_THREADS="${OMP_NUM_THREADS_JOB:-1}" "$PYTHON" "$ROOT/$script.py" "${flags[@]}" --run-dir "$sweep/jobs" \
+    --run-name "$name" "${resume[@]}" >>"$log" 2>&1 &
+  local child=$! rc=0 signalled=0
+  trap 'signalled=1; kill -TERM "$child" 2>/dev/null' TERM INT
+  wait "$child" || rc=$?
+  while kill -0 "$child" 2>/dev/null; do  # a trapped signal ends `wait` early: wait for the checkpoint
+    rc=0; wait "$child" || rc=$?
+  done
+  trap - TERM INT
+  # a signal that reached the job while it was still starting (before its handler: exit 143) stopped it all the same,
+  # with the last checkpoint intact
+  [ "$signalled" -eq 1 ] && [ "$rc" -eq 143 ] && rc=130
+  if [ "$rc" -eq 0 ]; then
     if tail -n 3 "$log" | grep -q "^stopped after"; then  # --stop-after-updates: resumable, not finished
       echo "stopped (resumable)" >"$status"
     else
       touch "$dir/DONE"; echo "done${ckpt:+ (resumed)}" >"$status"
       [ -z "$results" ] || export_result "$dir" "$results/$name.json" "$log"
     fi
+  elif [ "$rc" -eq 130 ]; then  # stopped by a signal (with a checkpoint, unless it came before the first): resumable
+    requeue_or_stop "$sweep" "$name" "$status" "$log"
   else
-    echo "failed (exit $?)" >"$status"
+    echo "failed (exit $rc)" >"$status"
   fi
   return 0
+}
+
+# requeue_or_stop SWEEP NAME STATUS LOG: a job stopped by a signal (a time limit's grace signal, a preemption) goes
+# back into the queue under Slurm while it has requeues left (--max-requeues); otherwise it stays stopped, resumable.
+requeue_or_stop() {
+  local sweep="$1" name="$2" status="$3" log="$4" count_file="$1/requeues/$2" n=0
+  [ -f "$count_file" ] && n="$(cat "$count_file")"
+  if [ -n "${SLURM_JOB_ID:-}" ] && [ "$n" -lt "${SYMRL_MAX_REQUEUES:-0}" ] && command -v scontrol >/dev/null; then
+    mkdir -p "$sweep/requeues"; echo $((n + 1)) >"$count_file"
+    echo "requeued ($((n + 1)) of ${SYMRL_MAX_REQUEUES})" >"$status"
+    echo "# $(date -u +%FT%TZ) stopped by a signal, with a checkpoint: requeue $((n + 1)) of $SYMRL_MAX_REQUEUES" >>"$log"
+    scontrol requeue "${SLURM_ARRAY_JOB_ID:-$SLURM_JOB_ID}${SLURM_ARRAY_TASK_ID:+_$SLURM_ARRAY_TASK_ID}" >>"$log" 2>&1 \
+      || { echo "stopped (requeue failed; resumable)" >"$status"; echo "# scontrol requeue failed" >>"$log"; }
+  else
+    echo "stopped (exit 130; resumable)" >"$status"
+  fi
 }
 
 # export_result RUN_DIR OUT.json LOG: the finished run's small result file (benchmark/results.py), written atomically
@@ -76,24 +108,59 @@ export_result() {
   "$PYTHON" "$HERE/results.py" "$1" "$2" >>"$3" 2>&1 || echo "run.sh: could not write the result file $2 (see $3)" >&2
 }
 
+# job_state SWEEP NAME: one job's state, from its status file, log, run directory and requeue count (reads only)
+job_state() {
+  local sweep="$1" name="$2" st log="$1/logs/$2.log" n=0 where total
+  st="$(cat "$sweep/status/$name" 2>/dev/null || true)"
+  [ -f "$sweep/requeues/$name" ] && n="$(cat "$sweep/requeues/$name")"
+  local requeued=""; [ "$n" -gt 0 ] && requeued=", requeued ${n}x"
+  # the update the last checkpoint holds (the script's own words), and the run's length from its progress lines
+  where="$(grep -Eo "saved the state after update [0-9]+|continue with --resume" "$log" 2>/dev/null | tail -n 1 \
+    | grep -Eo "[0-9]+$" || true)"
+  total="$(grep -Eo "^update [0-9]+/[0-9]+" "$log" 2>/dev/null | tail -n 1 | cut -d/ -f2 || true)"
+  local at="${where:+ at update $where${total:+ of $total}}"
+  case "$st" in
+    done*|skipped) echo "done${st#done}${requeued}" ;;
+    failed*) echo "failed (${st#failed (}: $(grep -v '^#' "$log" 2>/dev/null | grep -v '^\s*$' | tail -n 1 | cut -c1-200)${requeued}" ;;
+    requeued*) echo "requeued, waiting to resume$at${requeued}" ;;
+    stopped*) echo "stopped$at (${st#stopped (}${requeued}" ;;
+    running) echo "running${requeued}" ;;
+    *) if [ -f "$sweep/jobs/$name/checkpoint.pt" ]; then echo "pending (has a checkpoint)${requeued}"; else echo "pending${requeued}"; fi ;;
+  esac
+}
+
+# summary SWEEP [all|failed]: totals, and the failed jobs' log tails (all: every job's state; failed: only the jobs
+# that need a person: failed, or stopped with no requeue left). Exit 0 only when every job is done.
 summary() {
-  local sweep="$1" total done=0 resumed=0 skipped=0 failed=0 pending=0 name
+  local sweep="$1" mode="${2:-brief}" total done=0 resumed=0 skipped=0 failed=0 pending=0 stopped=0 running=0 name
+  local requeues=0 state
   total=$(wc -l <"$sweep/jobs.tsv")
   local failures=()
   while IFS=$'\t' read -r name _; do
+    state="$(job_state "$sweep" "$name")"
+    [ -f "$sweep/requeues/$name" ] && requeues=$((requeues + $(cat "$sweep/requeues/$name")))
     case "$(cat "$sweep/status/$name" 2>/dev/null || echo pending)" in
       "done (resumed)") done=$((done + 1)); resumed=$((resumed + 1)) ;;
       done*) done=$((done + 1)) ;;
       skipped) skipped=$((skipped + 1)) ;;
       failed*) failed=$((failed + 1)); failures+=("$name") ;;
+      stopped*) stopped=$((stopped + 1)); pending=$((pending + 1)); failures+=("$name") ;;
+      running|requeued*) running=$((running + 1)); pending=$((pending + 1)) ;;
       *) pending=$((pending + 1)) ;;
     esac
+    if [ "$mode" = all ] || { [ "$mode" = failed ] && [[ "$state" == failed* || "$state" == stopped* ]]; }; then
+      echo "$name: $state"
+    fi
   done <"$sweep/jobs.tsv"
-  echo "== $sweep: $total jobs: $done done ($resumed resumed), $skipped skipped (already complete), $failed failed, $pending pending or stopped"
-  for name in "${failures[@]}"; do
-    echo "-- failed: $name ($(cat "$sweep/status/$name")); last lines of $sweep/logs/$name.log:"
-    tail -n 8 "$sweep/logs/$name.log" | sed 's/^/   /'
-  done
+  echo "== $sweep: $total jobs: $done done ($resumed resumed), $skipped skipped (already complete), $failed failed," \
+    "$pending pending or stopped ($stopped stopped, $running running or requeued); $requeues requeues"
+  if [ "$mode" = brief ]; then
+    for name in "${failures[@]}"; do
+      [[ "$(cat "$sweep/status/$name")" == failed* ]] || continue
+      echo "-- failed: $name ($(cat "$sweep/status/$name")); last lines of $sweep/logs/$name.log:"
+      tail -n 8 "$sweep/logs/$name.log" | sed 's/^/   /'
+    done
+  fi
   [ "$failed" -eq 0 ] && [ "$pending" -eq 0 ]
 }
 
@@ -116,10 +183,22 @@ usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [option
   --partition NAME     with --slurm: the partition to submit to
   --time HH:MM:SS      with --slurm: each task's time limit
   --cpus N             with --slurm: CPUs per task, also each job's OMP_NUM_THREADS (default: 1)
+  --gpus N             with --slurm: N GPUs per task, as --gres=gpu:N (any Slurm version, one task per array
+                       element; --gpus-per-task needs select/cons_tres and task binding: pass it by --sbatch-arg)
+  --mem SIZE           with --slurm: memory per task (sbatch --mem, e.g. 8G)
+  --grace SECONDS      with --slurm: SIGTERM SECONDS before the time limit (--signal=B:TERM@SECONDS), passed to the
+                       job, which checkpoints at the end of its update and exits 130 (default: none)
+  --max-requeues K     with --slurm: a task stopped by a signal with a checkpoint on disk (a time limit's grace
+                       signal, a preemption) requeues itself (scontrol requeue) up to K times and resumes exactly;
+                       a task that failed (exit 2, 3, 74, a traceback) is never requeued (default: 0, no requeue)
+  --sbatch-arg "ARG"   with --slurm: one more #SBATCH line, verbatim (repeatable: --account, --qos, --constraint ...)
   --results DIR        write each finished job's result file DIR/<job>.json (scores, a thinned curve, the code's
                        commit: benchmark/results.py), and skip every job that already has one (a sweep carried on
                        from committed results on another machine)
-  --summary DIR        done / failed / pending of the sweep in DIR, and exit
+  --summary DIR [--failed]
+                       every job's state (done, running, requeued, stopped at update u of U, failed with its last
+                       line, pending), its requeue count, and the totals; --failed: only the jobs that need a person.
+                       Reads the sweep, never writes; exit 0 only when every job is done
   --run-job DIR I      (internal) run job I of the sweep in DIR: what the local pool and Slurm tasks call
   -h, --help           this list
 EOF
@@ -128,7 +207,11 @@ EOF
 # ---- internal entry points (used by the local pool and by Slurm array tasks) ---------------------------
 if [ "${1:-}" = "--run-job" ]; then run_job "$2" "$3"; exit 0; fi
 if [ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ]; then usage; exit 0; fi
-if [ "${1:-}" = "--summary" ]; then [ -f "${2:-}/jobs.tsv" ] || die "no sweep at ${2:-}"; summary "$2"; exit $?; fi
+if [ "${1:-}" = "--summary" ]; then
+  [ -f "${2:-}/jobs.tsv" ] || die "no sweep at ${2:-}"
+  case "${3:-}" in "") mode=all ;; --failed) mode=failed ;; *) die "--summary DIR takes only --failed after it (got $3)" ;; esac
+  summary "$2" "$mode"; exit $?
+fi
 
 # ---- the sweep's job list -------------------------------------------------------------------------------
 JOBS=()
@@ -165,7 +248,7 @@ prepare() {
 }
 
 PRESET="" SCRIPT="" ENVS="" SEEDS="1" METHODS="" NOISE="0" SWEEP="" WORKERS="$(nproc 2>/dev/null || echo 2)"
-DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=() RESULTS=""
+DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=() RESULTS="" GPUS="" MEM="" GRACE="" REQUEUES=0 SBATCH_ARGS=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --preset) need "$@"; PRESET="$2"; shift 2 ;;
@@ -183,6 +266,11 @@ while [ $# -gt 0 ]; do
     --partition) need "$@"; PARTITION="$2"; shift 2 ;;
     --time) need "$@"; TIME="$2"; shift 2 ;;
     --cpus) need "$@"; CPUS="$2"; shift 2 ;;
+    --gpus) need "$@"; GPUS="$2"; shift 2 ;;
+    --mem) need "$@"; MEM="$2"; shift 2 ;;
+    --grace) need "$@"; GRACE="$2"; shift 2 ;;
+    --max-requeues) need "$@"; REQUEUES="$2"; shift 2 ;;
+    --sbatch-arg) need "$@"; SBATCH_ARGS+=("$2"); shift 2 ;;
     --) shift; PASS=("$@"); break ;;
     -h|--help) usage; exit 0 ;;
     *) die "unknown option $1 (see --help)" ;;
@@ -191,6 +279,21 @@ done
 [[ "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer (got $WORKERS)"
 [[ "$MAXPAR" =~ ^[0-9]+$ ]] || die "--max-parallel must be a non-negative integer (got $MAXPAR)"
 [[ "$CPUS" =~ ^[1-9][0-9]*$ ]] || die "--cpus must be a positive integer (got $CPUS)"
+[ -z "$GPUS" ] || [[ "$GPUS" =~ ^[0-9]+$ ]] || die "--gpus must be a non-negative integer (got $GPUS)"
+[[ "$REQUEUES" =~ ^[0-9]+$ ]] || die "--max-requeues must be a non-negative integer (got $REQUEUES)"
+[ -z "$GRACE" ] || [[ "$GRACE" =~ ^[1-9][0-9]*$ ]] || die "--grace must be a positive number of seconds (got $GRACE)"
+[ -z "$MEM" ] || [[ "$MEM" =~ ^[0-9]+[KMGT]?$ ]] || die "--mem takes sbatch's form, e.g. 8G or 8000 (got $MEM)"
+if [ "$SLURM" -eq 0 ]; then
+  for opt in "GPUS:--gpus:" "MEM:--mem:" "GRACE:--grace:" "REQUEUES:--max-requeues:0"; do
+    IFS=: read -r var flag unset <<<"$opt"
+    [ "${!var}" = "$unset" ] || die "$flag needs --slurm (it sets the array's sbatch options)"
+  done
+  [ "${#SBATCH_ARGS[@]}" -eq 0 ] || die "--sbatch-arg needs --slurm"
+fi
+if [ "$REQUEUES" -gt 0 ] && [ -z "$GRACE" ]; then
+  echo "run.sh: note: --max-requeues without --grace: only a preemption's or an scancel's SIGTERM leaves a" \
+    "checkpoint to requeue from; a time limit's SIGTERM comes KillWait (often 30 s) before SIGKILL" >&2
+fi
 
 if [ -n "$PRESET" ]; then
   [ -f "$HERE/presets/$PRESET.sh" ] || die "no preset $PRESET (have: $(ls "$HERE/presets" | sed 's/\.sh$//' | tr '\n' ' '))"
@@ -253,7 +356,7 @@ if [ -f "$SWEEP/jobs.tsv" ] && ! cmp -s "$SWEEP/jobs.tsv" "$SWEEP/jobs.tsv.new";
 fi
 mv "$SWEEP/jobs.tsv.new" "$SWEEP/jobs.tsv"
 N=${#JOBS[@]}
-rm -f "$SWEEP"/status/*  # this invocation's statuses only
+rm -f "$SWEEP"/status/* "$SWEEP"/requeues/*  # this invocation's statuses and requeue counts only
 
 if [ "$SLURM" -eq 1 ]; then
   command -v sbatch >/dev/null || die "--slurm: sbatch not found"
@@ -263,6 +366,7 @@ if [ "$SLURM" -eq 1 ]; then
       "python ${f[0]}.py ${f[*]:1} --prepare-only" >&2
   done
   array="1-$N"; [ "$MAXPAR" -gt 0 ] && array+="%$MAXPAR"
+  GPUS="${GPUS:-${PRESET_GPUS:-0}}"  # a GPU preset (the RLHF ones) asks for its GPU unless told otherwise
   {
     echo "#!/usr/bin/env bash"
     echo "#SBATCH --job-name=symrl_$(basename "$SWEEP")"
@@ -271,7 +375,12 @@ if [ "$SLURM" -eq 1 ]; then
     echo "#SBATCH --output=$SWEEP/logs/slurm_%A_%a.out"
     [ -n "$PARTITION" ] && echo "#SBATCH --partition=$PARTITION"
     [ -n "$TIME" ] && echo "#SBATCH --time=$TIME"
-    echo "export PYTHON=\"$(command -v "$PYTHON")\" OMP_NUM_THREADS_JOB=$CPUS"
+    [ "$GPUS" -gt 0 ] && echo "#SBATCH --gres=gpu:$GPUS"
+    [ -n "$MEM" ] && echo "#SBATCH --mem=$MEM"
+    [ -n "$GRACE" ] && echo "#SBATCH --signal=B:TERM@$GRACE"  # B: the batch shell (run.sh after exec) passes it on
+    [ "$REQUEUES" -gt 0 ] && printf '%s\n' "#SBATCH --requeue" "#SBATCH --open-mode=append"
+    for a in "${SBATCH_ARGS[@]}"; do echo "#SBATCH $a"; done
+    echo "export PYTHON=\"$(command -v "$PYTHON")\" OMP_NUM_THREADS_JOB=$CPUS SYMRL_MAX_REQUEUES=$REQUEUES"
     [ -n "${SYMRL_RESULTS:-}" ] && echo "export SYMRL_RESULTS=\"$SYMRL_RESULTS\""
     echo "exec bash \"$HERE/run.sh\" --run-job \"$SWEEP\" \"\$SLURM_ARRAY_TASK_ID\""
   } >"$SWEEP/sbatch.sh"

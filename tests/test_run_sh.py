@@ -233,3 +233,173 @@ def test_slurm_array_runs_the_jobs(tmp_path):
     while sh("--summary", sweep).returncode != 0 and time.time() < deadline:
         time.sleep(2)
     assert "2 skipped" in sh("--summary", sweep).stdout
+
+
+# ---- Slurm: the sbatch options, requeue, the summary -------------------------------------------------------------
+def fake_sbatch(tmp_path):
+    """A PATH with an `sbatch` that accepts the array and prints a job id, as `sbatch --parsable` does."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text("#!/bin/sh\necho 4242\n")
+    (bin_dir / "sbatch").chmod(0o755)
+    return dict(os.environ, PYTHON=sys.executable, PATH=f"{bin_dir}:{os.environ['PATH']}")
+
+
+def test_slurm_options_become_sbatch_lines(tmp_path):
+    env = fake_sbatch(tmp_path)
+    sweep = str(tmp_path / "sweep")
+    argv = ["--preset", "rlhf_imdb", "--sweep-dir", sweep, "--slurm", "--time", "04:00:00", "--mem", "32G",
+            "--grace", "300", "--max-requeues", "3", "--sbatch-arg", "--account=rl", "--sbatch-arg", "--qos=long"]  # fmt: skip
+    p = subprocess.run(["bash", RUN, *argv], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert p.returncode == 0 and "submitted array job 4242" in p.stdout, p.stderr
+    script = open(os.path.join(sweep, "sbatch.sh")).read()
+    for line in ("#SBATCH --gres=gpu:1", "#SBATCH --mem=32G", "#SBATCH --signal=B:TERM@300", "#SBATCH --requeue",
+                 "#SBATCH --open-mode=append", "#SBATCH --account=rl", "#SBATCH --qos=long", "SYMRL_MAX_REQUEUES=3"):  # fmt: skip
+        assert line in script, line  # the RLHF preset asks for its GPU by itself
+    p = subprocess.run(["bash", RUN, *argv, "--gpus", "2"], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert "#SBATCH --gres=gpu:2" in open(os.path.join(sweep, "sbatch.sh")).read()
+    p = subprocess.run(["bash", RUN, "--preset", "cpu_smoke", "--sweep-dir", sweep, "--slurm"], capture_output=True,
+                       text=True, env=env, cwd=ROOT)  # fmt: skip
+    script = open(os.path.join(sweep, "sbatch.sh")).read()
+    assert "gres" not in script and "--requeue" not in script and "--signal" not in script  # safe defaults
+
+
+def test_slurm_options_are_refused_without_slurm_or_with_bad_values():
+    for argv, message in (
+        (["--gpus", "1"], "--gpus needs --slurm"),
+        (["--max-requeues", "2"], "--max-requeues needs --slurm"),
+        (["--sbatch-arg", "--qos=x"], "--sbatch-arg needs --slurm"),
+        (["--slurm", "--grace", "soon"], "--grace must be a positive number of seconds"),
+        (["--slurm", "--mem", "lots"], "--mem takes sbatch's form"),
+        (["--slurm", "--max-requeues", "-1"], "--max-requeues must be a non-negative integer"),
+    ):
+        p = sh("--preset", "cpu_smoke", *argv)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith(f"run.sh: error: {message}"), p.stderr
+
+
+def test_summary_states_each_job_and_failed_lists_what_needs_a_person(tmp_path):
+    sweep = tmp_path / "sweep"
+    for d in ("logs", "status", "jobs", "requeues"):
+        (sweep / d).mkdir(parents=True)
+    names = ["A__E__n0__s1", "B__E__n0__s1", "C__E__n0__s1", "D__E__n0__s1", "E__E__n0__s1", "F__E__n0__s1"]
+    (sweep / "jobs.tsv").write_text("".join(f"{n}\tsppo_atari\n" for n in names))
+    status = {"A": "done", "B": "failed (exit 2)", "C": "stopped (exit 130; resumable)", "D": "requeued (2 of 3)",
+              "E": "running"}  # fmt: skip
+    for n in names:
+        if n[0] in status:
+            (sweep / "status" / n).write_text(status[n[0]] + "\n")
+    (sweep / "requeues" / "C__E__n0__s1").write_text("3\n")
+    (sweep / "requeues" / "D__E__n0__s1").write_text("2\n")
+    (sweep / "logs" / "B__E__n0__s1.log").write_text(
+        "# header\nsppo_atari.py: error: --beta: must be >= 0 (got -1.0)\n"
+    )
+    (sweep / "logs" / "C__E__n0__s1.log").write_text(
+        "update 300/2441  step 1\nupdate 310/2441  step 2\n\ninterrupted; saved the state after update 310 to x\n"
+    )
+    before = {p: p.stat().st_mtime_ns for p in sweep.rglob("*")}
+    p = sh("--summary", str(sweep))
+    assert p.returncode == 1
+    lines = p.stdout.splitlines()
+    assert "A__E__n0__s1: done" in lines
+    assert "B__E__n0__s1: failed (exit 2): sppo_atari.py: error: --beta: must be >= 0 (got -1.0)" in lines
+    assert "C__E__n0__s1: stopped at update 310 of 2441 (exit 130; resumable), requeued 3x" in lines
+    assert "D__E__n0__s1: requeued, waiting to resume, requeued 2x" in lines
+    assert "E__E__n0__s1: running" in lines and "F__E__n0__s1: pending" in lines
+    assert lines[-1].endswith("6 jobs: 1 done (0 resumed), 0 skipped (already complete), 1 failed, 4 pending or "
+                              "stopped (1 stopped, 2 running or requeued); 5 requeues")  # fmt: skip
+    failed = sh("--summary", str(sweep), "--failed").stdout.splitlines()
+    assert [line.split(":")[0] for line in failed[:-1]] == ["B__E__n0__s1", "C__E__n0__s1"]
+    assert {p: p.stat().st_mtime_ns for p in sweep.rglob("*")} == before  # read only
+
+
+def start_slurm():
+    setup = subprocess.run(
+        ["bash", os.path.join(ROOT, "tests", "slurm_single_node.sh")], capture_output=True, text=True
+    )
+    if setup.returncode != 0:
+        pytest.skip(f"no single-node Slurm here: {setup.stdout.strip() or setup.stderr.strip()}")
+
+
+def wait_for_sweep(sweep, seconds, signal_after_updates=None):
+    """Poll the summary until every job is done, standing in for the clock where Slurm's is slow:
+    - with `signal_after_updates=N`, a running task that has logged N updates since it started gets the grace
+      signal from `scancel --batch --signal=TERM`: what `--signal=B:TERM@grace` sends, at a time the test chooses
+      (Slurm's own timer fires up to 60 s early, which on a loaded machine can land in a slice's start-up);
+    - a requeued task waits Slurm's requeue delay (BeginTime, about 2 min) before it may start again: the test moves
+      that start to now once it has waited 5 s (sooner, slurmd may still be cleaning up the task's last run)."""
+    deadline, waiting_since, signalled = time.time() + seconds, {}, set()
+    names = [line.split("\t")[0] for line in open(os.path.join(sweep, "jobs.tsv")).read().splitlines()]
+    while sh("--summary", sweep).returncode != 0:
+        queue = subprocess.run(["squeue", "-h", "-o", "%i %t %r %K"], capture_output=True, text=True).stdout
+        for job_id, state, reason, task in (line.split() for line in queue.splitlines() if line.strip()):
+            if state == "PD" and reason == "BeginTime":
+                if time.time() - waiting_since.setdefault(job_id, time.time()) > 5:
+                    subprocess.run(["scontrol", "update", f"jobid={job_id}", "StartTime=now"], capture_output=True)
+                    waiting_since.pop(job_id)
+            elif state == "R" and signal_after_updates:
+                log_path = os.path.join(sweep, "logs", f"{names[int(task) - 1]}.log")
+                log = open(log_path).read() if os.path.exists(log_path) else ""
+                starts = log.count("\n# ") + log.startswith("# ")
+                slice_ = log.rsplit("\n# ", 1)[-1]
+                if (job_id, starts) not in signalled and slice_.count("\nupdate ") >= signal_after_updates:
+                    subprocess.run(["scancel", "--batch", "--signal=TERM", job_id], capture_output=True)
+                    signalled.add((job_id, starts))
+        assert time.time() < deadline, sh("--summary", sweep).stdout + queue
+        time.sleep(1)
+
+
+def scalars(run_dir):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = [t for t in acc.Tags()["scalars"] if t != "charts/SPS"]  # wall-clock speed differs by nature
+    return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in tags}
+
+
+def test_slurm_array_finishes_through_grace_signals_and_requeues_exactly(tmp_path):
+    """An array that asks for a grace signal and requeues, for runs longer than a slice: each slice checkpoints on
+    the signal and requeues itself until the run is done, and the tensorboard view equals an uninterrupted run's.
+    The grace signal is delivered by the test (see wait_for_sweep), 12 updates into each slice."""
+    start_slurm()
+    sweep = str(tmp_path / "sweep")
+    flags = ["--env-backend", "gymnasium", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2",
+             "--update-epochs", "1", "--total-timesteps", "3200", "--env-threads", "1"]  # fmt: skip
+    argv = ["--script", "sppo_atari", "--envs", "Breakout", "--seeds", "1 2", "--methods", "PPO=1:0", "--sweep-dir",
+            sweep, "--slurm", "--time", "00:10:00", "--grace", "60", "--max-requeues", "20", "--", *flags]  # fmt: skip
+    p = sh(*argv, check=0)
+    assert "submitted array job" in p.stdout
+    assert "#SBATCH --signal=B:TERM@60" in open(os.path.join(sweep, "sbatch.sh")).read()
+    wait_for_sweep(sweep, 600, signal_after_updates=12)
+    summary = sh("--summary", sweep).stdout
+    assert "2 done (2 resumed)" in summary, summary  # both were stopped and resumed at least once
+    requeues = sum(int(open(f).read()) for f in glob.glob(os.path.join(sweep, "requeues", "*")))
+    assert requeues >= 6 and f"; {requeues} requeues" in summary  # 50 updates a run, a signal every 12
+    log = open(os.path.join(sweep, "logs", "PPO__Breakout__n0__s1.log")).read()
+    assert "SIGTERM: stopping at the end of this update" in log and "requeue 3 of 20" in log
+    plain = tmp_path / "plain"
+    subprocess.run(
+        [sys.executable, os.path.join(ROOT, "sppo_atari.py"), "--exp-name", "PPO", "--env-id", "Breakout", "--seed",
+         "1", "--bsc", "0", "--alpha", "1", "--beta", "0", *flags, "--run-dir", str(plain), "--run-name", "x"],
+        check=True, capture_output=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=600,
+    )  # fmt: skip
+    assert scalars(os.path.join(sweep, "jobs", "PPO__Breakout__n0__s1")) == scalars(str(plain / "x"))
+
+
+def test_slurm_a_job_with_a_bad_flag_fails_once_and_is_not_requeued(tmp_path):
+    start_slurm()
+    sweep = str(tmp_path / "sweep")
+    argv = ["--script", "sppo_continuous_discrete", "--envs", "InvertedDoublePendulum", "--methods", "BAD=1:-1",
+            "--sweep-dir", sweep, "--slurm", "--time", "00:05:00", "--grace", "30", "--max-requeues", "3", *TINY]  # fmt: skip
+    sh(*argv, check=0)
+    deadline = time.time() + 300
+    while " 1 failed," not in sh("--summary", sweep).stdout:
+        assert time.time() < deadline, sh("--summary", sweep).stdout
+        time.sleep(2)
+    time.sleep(5)  # a requeue, had there been one, would show by now
+    failed = sh("--summary", sweep, "--failed").stdout
+    assert "BAD__InvertedDoublePendulum__n0__s1: failed (exit 2): " in failed and "--beta: must be >= 0" in failed
+    assert not glob.glob(os.path.join(sweep, "requeues", "*"))
+    log = open(os.path.join(sweep, "logs", "BAD__InvertedDoublePendulum__n0__s1.log")).read()
+    assert log.count("# ") == 1  # started once

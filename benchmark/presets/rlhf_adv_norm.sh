@@ -20,3 +20,4 @@ for seed in 1 2 3 4; do
   rlhf_job PPO sppo_rlhf_tldr tldr_gptj "$seed" "${TLDR_HUB[@]}" --alpha 1 --beta 0
   rlhf_job PPO_no_norm_adv sppo_rlhf_tldr tldr_gptj "$seed" "${TLDR_HUB[@]}" --alpha 1 --beta 0 --no-norm-adv
 done
+PRESET_GPUS=1  # with --slurm, one GPU per task (--gres=gpu:1) unless --gpus says otherwise

@@ -17,3 +17,4 @@ for seed in 1 2 3 4; do
   rlhf_job PPO sppo_rlhf_imdb imdb_gpt2 "$seed" "${IMDB_HUB[@]}" --alpha 1 --beta 0
   rlhf_job SPPO sppo_rlhf_imdb imdb_gpt2 "$seed" "${IMDB_HUB[@]}" --alpha 0.5 --beta 0.4
 done
+PRESET_GPUS=1  # with --slurm, one GPU per task (--gres=gpu:1) unless --gpus says otherwise

@@ -32,3 +32,4 @@ for seed in 1 2 3 4; do
   rlhf_job SPPO sppo_rlhf_tldr tldr_qwen2 "$seed" "${TLDR_HUB[@]}" "${QWEN[@]}" --alpha 0.5 --beta 0.2
   rlhf_job SPPO_b20 sppo_rlhf_tldr tldr_qwen2 "$seed" "${TLDR_HUB[@]}" "${QWEN[@]}" --alpha 0.5 --beta 20
 done
+PRESET_GPUS=1  # with --slurm, one GPU per task (--gres=gpu:1) unless --gpus says otherwise
