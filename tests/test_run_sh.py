@@ -403,3 +403,23 @@ def test_slurm_a_job_with_a_bad_flag_fails_once_and_is_not_requeued(tmp_path):
     assert not glob.glob(os.path.join(sweep, "requeues", "*"))
     log = open(os.path.join(sweep, "logs", "BAD__InvertedDoublePendulum__n0__s1.log")).read()
     assert log.count("# ") == 1  # started once
+
+
+def test_the_documented_cluster_commands_submit(tmp_path):
+    """Every `run.sh ... --slurm` command in docs/sweeps.md and docs/rlhf.md parses and writes its array (a stand-in
+    sbatch: nothing is submitted), so the cluster docs cannot drift from the flags."""
+    env = fake_sbatch(tmp_path)
+    commands = []
+    for page in ("docs/sweeps.md", "docs/rlhf.md"):
+        text = open(os.path.join(ROOT, page)).read().replace("\\\n", " ")
+        commands += [
+            line.split("#")[0].split() for line in text.splitlines() if line.startswith("bash benchmark/run.sh")
+        ]
+    commands = [c for c in commands if "--slurm" in c]
+    assert len(commands) >= 5, commands
+    for i, argv in enumerate(commands):
+        rest = argv[2:]
+        cut = rest.index("--") if "--" in rest else len(rest)
+        rest[cut:cut] = ["--sweep-dir", str(tmp_path / f"s{i}")]
+        p = subprocess.run(["bash", RUN, *rest], capture_output=True, text=True, env=env, cwd=ROOT)
+        assert p.returncode == 0 and "submitted array job 4242" in p.stdout, (argv, p.stderr)
