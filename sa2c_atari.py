@@ -7,24 +7,15 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env wrappers -> network
   python sa2c_atari.py --env-id Alien --alpha 1 --beta 0      # plain A2C, through the same code
 """
 
-import contextlib
 import copy
 import difflib
-import fcntl
-import hashlib
-import importlib.util
-import io
-import math
+import functools
 import os
 import random
-import re
-import signal
-import socket
 import sys
-import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import ale_py
@@ -33,11 +24,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
 from ale_py.registration import rom_id_to_name
 from ale_py.vector_env import AtariVectorEnv
 from torch.distributions.categorical import Categorical
-from torch.utils.tensorboard import SummaryWriter
+
+from symrl_utils import cli
+from symrl_utils.media import VideoRecorder, log_evaluation, open_writer, save_model, start_tracking
+from symrl_utils.run import (
+    RunDir,
+    first_non_finite,
+    run_path,
+)
 
 gym.register_envs(ale_py)
 SCRIPT = "sa2c_atari"
@@ -157,8 +154,7 @@ RESUME_MAY_CHANGE = {
 
 def fail(flag: str, message: str):
     """One line on stderr, exit code 2 (as argparse does), before any work is started."""
-    print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
-    sys.exit(2)
+    cli.fail(SCRIPT, flag, message)
 
 
 def resolve_env_id(name: str) -> str:
@@ -175,83 +171,24 @@ def resolve_env_id(name: str) -> str:
     raise ValueError(f"unknown Atari game {name!r}{hint}")
 
 
-def find_checkpoint(path: str) -> str:
-    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
-
-
-def tyro_cli(argv, default):
-    """tyro's parser, with its boxed multi-line parse errors condensed to our one-line form."""
-    if "-h" in argv or "--help" in argv:
-        return tyro.cli(Args, args=argv, default=default, description=__doc__)
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
-            return tyro.cli(Args, args=argv, default=default, description=__doc__)
-    except SystemExit:
-        lines = [line.strip(" │|") for line in captured.getvalue().splitlines()]
-        lines = [line for line in lines[1:] if line.strip("─-╭╮╰╯+ ")]  # drop the title and the rules
-        message = lines[0] if lines else "cannot parse the arguments"
-        flag = re.search(r"--[\w-]+", message)
-        flag = flag.group(0) if flag else "arguments"
-        fail(flag, message.removeprefix(f"Error parsing {flag}: "))
-
-
 def parse_args(argv=None):
     """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
 
     Returns (args, checkpoint or None). Every input error exits with code 2 before an environment is made.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
-    checkpoint, default = None, Args()
-    for i, token in enumerate(argv):
-        if token == "--resume" or token.startswith("--resume="):
-            path = token.split("=", 1)[1] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
-            path = find_checkpoint(path)
-            if not os.path.isfile(path):
-                fail("--resume", f"no checkpoint at {path!r}")
-            try:
-                checkpoint = load_checkpoint(path)
-            except Exception as e:
-                fail(
-                    "--resume",
-                    f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}",
-                )
-            if not isinstance(checkpoint, dict) or "args" not in checkpoint:
-                fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
-            if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
-                fail(
-                    "--resume",
-                    f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one",
-                )
-            if checkpoint.pop("unchecked", False) and checkpoint.get("kind") != "model":
-                print(
-                    f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr
-                )
-            checkpoint["path"] = path
-            # checkpoints from before the ale-vector backend were made with the Python wrappers
-            checkpoint["args"] = args_from_checkpoint({"env_backend": "gymnasium", **checkpoint["args"]}, path)
-            default = Args(**checkpoint["args"])
-    args = tyro_cli(argv, default)
-    check_flags(args)
-    if args.track and importlib.util.find_spec("wandb") is None:
-        fail("--track", "needs wandb, which is not installed: pip install -r requirements-track.txt")
+    checkpoint, default = cli.read_resume(SCRIPT, CHECKPOINT_VERSION, argv), Args()
+    if checkpoint is not None:  # checkpoints from before the ale-vector backend were made with the Python wrappers
+        saved = {"env_backend": "gymnasium", **checkpoint["args"]}
+        checkpoint["args"] = cli.args_from_checkpoint(SCRIPT, Args, RESUME_MAY_CHANGE, saved, checkpoint["path"])
+        default = Args(**checkpoint["args"])
+    args = cli.tyro_cli(SCRIPT, Args, argv, default, __doc__)
+    cli.check_flags(SCRIPT, args)
     try:
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
         fail("--env-id", str(e))
-    if checkpoint is not None:
-        for f in fields(Args):
-            new, old = getattr(args, f.name), checkpoint["args"][f.name]
-            if f.name not in RESUME_MAY_CHANGE and new != old:
-                fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
-    if checkpoint is not None and checkpoint.get("kind") == "model" and not args.eval_only:
-        fail(
-            "--resume",
-            f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
-            "training from the run's checkpoint.pt",
-        )
-    if args.eval_only and checkpoint is None:
-        fail("--eval-only", "needs --resume CHECKPOINT: the agent to evaluate")
+    cli.check_resume(SCRIPT, args, checkpoint, RESUME_MAY_CHANGE, "the agent")
     if not args.alpha > 0:
         fail("--alpha", f"must be > 0 (got {args.alpha})")
     if not args.beta >= 0:
@@ -285,210 +222,6 @@ def parse_args(argv=None):
     if args.stop_after_updates is not None and args.stop_after_updates < 1:
         fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
     return args, checkpoint
-
-
-# ------------------------------------------------------------------------------------------------
-# Run directory and checkpoints: one writer per run directory, checkpoints that carry their own checksum, a
-# failed write as one line (never a traceback, never a damaged checkpoint), SIGINT/SIGTERM as a request to stop
-# at the next update boundary. The same text in all six scripts; tests/test_faults.py holds the copies equal.
-# ------------------------------------------------------------------------------------------------
-CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
-EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
-
-
-class WriteError(Exception):
-    """A write into the run directory failed; the message is the one line the user sees."""
-
-
-def check_flags(args):
-    """Before any work: every float flag is a finite number, every name that becomes a path is a plain name."""
-    for f in fields(args):
-        value = getattr(args, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
-    for name in ("exp_name", "run_name"):
-        value = getattr(args, name)
-        if (value or name == "exp_name") and (not value.strip() or "/" in value or ".." in value or "\0" in value):
-            fail(
-                f"--{name.replace('_', '-')}",
-                f"{value!r} must be a plain name (no path separator, no '..'): it names a folder",
-            )
-
-
-def args_from_checkpoint(saved: dict, path: str) -> dict:
-    """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
-    (named); a field this revision added since takes its default, with a one-line note where it shapes training."""
-    known = {f.name for f in fields(Args)}
-    unknown = sorted(set(saved) - known)
-    if unknown:
-        fail(
-            "--resume",
-            f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
-            f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it",
-        )
-    added = [f for f in fields(Args) if f.name not in saved and f.name not in RESUME_MAY_CHANGE]
-    if added and int(os.environ.get("RANK", "0")) == 0:
-        print(
-            f"note: {path!r} predates "
-            + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
-            + "; resuming with the default "
-            + ", ".join(repr(f.default) for f in added),
-            file=sys.stderr,
-        )
-    defaults = Args()
-    return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
-
-
-def lock_run_dir(path: str, flag: str):
-    """Create the run directory if needed and take its writer lock: an OS lock (flock) on `path/.lock`, which the
-    OS drops when the holder dies, however it dies, so a stale lock never blocks a resume. Returns the lock's fd."""
-    try:
-        os.makedirs(path, exist_ok=True)
-        fd = os.open(os.path.join(path, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as e:
-        fail(flag, f"cannot use {path!r} as a run directory: {e.strerror}")
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-        fail(flag, f"{path!r} is in use by {holder}: one writer per run directory")
-    except OSError as e:  # a filesystem without locks (some network mounts): go on, unprotected, and say so
-        print(f"warning: cannot lock {path!r} ({e.strerror}): nothing stops a second writer", file=sys.stderr)
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
-    for name in os.listdir(path):  # a writer killed mid-checkpoint left its temporary file; nobody else can be writing
-        if name.startswith("checkpoint.pt.tmp"):
-            os.remove(os.path.join(path, name))
-    return fd
-
-
-def start_fresh(path: str):
-    """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
-    killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
-    if os.path.exists(os.path.join(path, "checkpoint.pt")):
-        fail(
-            "--run-name",
-            f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name",
-        )
-    stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
-    for name in stale:
-        os.remove(os.path.join(path, name))
-    if stale:
-        print(
-            f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
-            file=sys.stderr,
-        )
-
-
-def save_checkpoint(state: dict, path: str):
-    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
-    file removed, the previous checkpoint untouched) when the disk says no."""
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    payload = buffer.getbuffer()
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            f.write(CHECKPOINT_HEADER + hashlib.sha256(payload).hexdigest().encode() + b"\n")
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())  # on disk before it replaces the last good one
-        os.replace(tmp, path)
-    except OSError as e:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise WriteError(
-            f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged"
-        ) from None
-    with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
-        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def load_checkpoint(path: str) -> dict:
-    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
-    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
-    with open(path, "rb") as f:
-        data = f.read()
-    if data.startswith(b"PK\x03\x04"):
-        payload, unchecked = data, True
-    else:
-        header, _, payload = data.partition(b"\n")
-        if not header.startswith(CHECKPOINT_HEADER):
-            raise ValueError("not a checkpoint of these scripts, or its header is damaged")
-        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER) :]:
-            raise ValueError("its bytes are damaged: the checksum does not match")
-        unchecked = False
-    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
-    if isinstance(checkpoint, dict) and unchecked:
-        checkpoint["unchecked"] = True
-    return checkpoint
-
-
-class StopRequest:
-    """SIGINT/SIGTERM (Ctrl-C, a cluster's preemption or time limit) as a request: the training loop looks at it at
-    each update boundary, writes a checkpoint and exits 130. The handler only records the signal, so no signal can
-    interrupt a checkpoint write; a second one says what is happening (SIGKILL still abandons the run, and then the
-    last checkpoint on disk is intact)."""
-
-    def __init__(self):
-        self.signals = []
-
-    def __enter__(self):
-        self.handlers = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc):
-        for sig, handler in self.handlers.items():
-            signal.signal(sig, handler)
-
-    def __bool__(self):
-        return bool(self.signals)
-
-    def handle(self, signum, frame):
-        what = (
-            "stopping at the end of this update, with a checkpoint"
-            if not self.signals
-            else "already stopping: the checkpoint is written at the end of this update"
-        )
-        os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
-        self.signals.append(signum)
-
-
-def quiet_writer_thread():
-    """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
-    prints it as a traceback of its own: keep that one off the terminal. Idempotent: runs after the first in one
-    process (the tests, an evaluation after training) keep the one hook."""
-    if getattr(threading.excepthook, "quiet_writer_thread", False):
-        return
-    default = threading.excepthook
-
-    def hook(hook_args):
-        if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
-            default(hook_args)
-
-    hook.quiet_writer_thread = True
-    threading.excepthook = hook
-
-
-def first_non_finite(module, optimizer):
-    """The first trainable weight or optimizer-state tensor holding inf or nan (None if there is none). The fast path
-    is one sum per tensor and one host sync; only a non-finite sum (or an overflowing one) is looked at closely."""
-    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
-    names = {id(p): name for name, p in named}
-    named = [(f"weight {name}", p) for name, p in named] + [
-        (f"optimizer state {key} of {names.get(id(p), '?')}", v)
-        for p, state in optimizer.state.items()
-        for key, v in state.items()
-        if torch.is_tensor(v) and v.is_floating_point()
-    ]
-    with torch.no_grad():
-        if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
-            return None
-        return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -961,6 +694,22 @@ def new_window():
     return {"updates": 0, "flips": 0, "sums": {}, "ev": np.zeros(5)}  # ev: n, sum y, sum y^2, sum e, sum e^2
 
 
+def add_to_window(window, stats, values, returns):
+    """One update into the window: its losses (summed on the device: no host sync per update) and the sums that the
+    explained variance of its value predictions needs. (The BSC flips are counted step by step, in main().)"""
+    for k, v in stats.items():
+        window["sums"][k] = window["sums"].get(k, 0.0) + v
+    window["updates"] += 1
+    y_pred, y_true = values.cpu().numpy().astype(np.float64), returns.cpu().numpy().astype(np.float64)
+    window["ev"] += [
+        len(y_true),
+        y_true.sum(),
+        (y_true**2).sum(),
+        (y_true - y_pred).sum(),
+        ((y_true - y_pred) ** 2).sum(),
+    ]
+
+
 @torch.inference_mode()
 def evaluate(agent, env_id, episodes, seed, backend, device, sample=False, recorder=None):
     """Full-game raw scores of `episodes` games: all lives, no reward noise, the training preprocessing and its
@@ -992,16 +741,9 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     agent = Agent(num_actions).to(device, memory_format=torch.channels_last)
     agent.load_state_dict(checkpoint["model"])
     agent.eval()
+    folder = os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval")
     recorder = (
-        VideoRecorder(
-            os.path.join(
-                os.path.dirname(os.path.abspath(checkpoint["path"])),
-                "eval",
-                "videos",
-                f"step-{checkpoint['global_step']}",
-            ),
-            15,
-        )
+        VideoRecorder(os.path.join(folder, "videos", f"step-{checkpoint['global_step']}"), 15)
         if args.capture_video
         else None
     )
@@ -1017,67 +759,66 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     )
     if recorder is not None:
         recorder.close()
-    step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "most probable actions"
-    writer = SummaryWriter(os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval"))
-    writer.add_scalar("eval/episodic_return", np.mean(returns), step)
-    writer.add_scalar("eval/episodic_return_std", np.std(returns), step)
-    writer.close()
-    print(
-        f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
-        f"{np.std(returns):.1f} over {len(returns)} full games"
-    )
+    how = "sampled actions" if args.eval_sample else "most probable actions"
+    log_evaluation(checkpoint, returns, how, "full games")
     return returns
 
 
-class VideoRecorder:
-    """`--capture-video`: the first environment's episodes as MP4 files (OpenCV's mp4v; nothing to install) in
-    `<run>/videos/episode-<n>.mp4`, at CleanRL's schedule (gymnasium's capped cubic one: episodes 0, 1, 8, 27, ...,
-    729, then every 1000th). It only watches: the training transitions are the same with and without it."""
-
-    def __init__(self, folder: str, fps: float, episode: int = 0):
-        self.folder, self.fps, self.episode, self.video = folder, fps, episode, None
-
-    def recording(self) -> bool:
-        e = self.episode
-        return self.video is not None or (round(e ** (1 / 3)) ** 3 == e if e < 1000 else e % 1000 == 0)
-
-    def frame(self, image):
-        """One frame of the current episode: HxW grey or HxWx3 RGB, uint8."""
-        image = np.ascontiguousarray(image)
-        if self.video is None:
-            os.makedirs(self.folder, exist_ok=True)
-            path = os.path.join(self.folder, f"episode-{self.episode}.mp4")
-            self.video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, image.shape[1::-1])
-        self.video.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR))
-
-    def end_episode(self):
-        self.close()
-        self.episode += 1
-
-    def close(self):
-        if self.video is not None:
-            self.video.release()
-            self.video = None
+# ------------------------------------------------------------------------------------------------
+# Training: the state a checkpoint holds and its restore, then main(): rollout -> n-step returns -> one A2C step
+# ------------------------------------------------------------------------------------------------
+def autocast(args: Args, device):
+    """--bf16: bfloat16 forward passes; otherwise a no-op."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
 
 
-def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
-    """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
-    saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
-    the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
-    import wandb
+@torch.inference_mode()
+def predict_value(agent, args: Args, device, x):
+    """V(x) for a batch of observations from the environments, as numpy (the truncation bootstrap's value_fn)."""
+    with autocast(args, device):
+        return agent.get_value(torch.as_tensor(x, device=device)).float().cpu().numpy()
 
-    wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
-    run = wandb.init(
-        project=args.wandb_project_name,
-        entity=args.wandb_entity,
-        config=vars(args),
-        dir=run_path,
-        name=os.path.basename(run_path),
-        id=wandb_id,
-        resume="allow",
-        save_code=True,
-    )
-    return run.id
+
+def checkpoint_state(args, iteration, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent):
+    """The learning state at an update boundary: what a resume continues from (RunDir.save adds the run's
+    bookkeeping). The weights and the optimizer are the live tensors (saved at once, no copy per update); everything
+    the rollout advances is copied."""
+    return {
+        "iteration": iteration,
+        "global_step": global_step,
+        "model": agent.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if args.cuda and torch.cuda.is_available() else None,
+            "noise": noise_rng.bit_generator.state,
+        },
+        "envs": [get_env_state(env) for env in envs.envs] if args.env_backend == "gymnasium" else None,
+        "next_obs": next_obs.copy(),
+        "next_done": next_done.copy(),
+        "recent_returns": list(recent),
+    }
+
+
+def restore(checkpoint: dict, args: Args, agent, optimizer, noise_rng, envs, device):
+    """Continue exactly where `checkpoint_state` left off. -> (next_obs, next_done), the environments' position."""
+    agent.load_state_dict(checkpoint["model"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    random.setstate(checkpoint["rng"]["python"])
+    np.random.set_state(checkpoint["rng"]["numpy"])
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:
+        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+    noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
+    if args.env_backend == "gymnasium":
+        for env, state in zip(envs.envs, checkpoint["envs"]):
+            set_env_state(env, state)
+        return checkpoint["next_obs"], checkpoint["next_done"]
+    # the C++ emulators' state cannot be saved: new games, seeded by the update the run is at
+    next_obs, _ = envs.reset(seed=args.seed + args.num_envs * checkpoint["iteration"])
+    return next_obs, np.ones(args.num_envs, dtype=bool)
 
 
 def main(args: Args, checkpoint: dict | None = None):
@@ -1086,15 +827,12 @@ def main(args: Args, checkpoint: dict | None = None):
 
     if args.eval_only:
         return evaluate_checkpoint(args, checkpoint)
-    if checkpoint is None:
-        run_name = args.run_name or f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_path = os.path.join(args.run_dir, run_name)
+    if checkpoint is None:  # the run directory and its lock before any work; held until we exit
+        path = run_path(args.run_dir, args.run_name, args.env_id, args.exp_name, args.seed)
+        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path)
     else:
-        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")  # before any work; held until we exit
-    ckpt_path = os.path.join(run_path, "checkpoint.pt")
-    if checkpoint is None:
-        start_fresh(run_path)
+        path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path, checkpoint["iteration"])
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -1110,14 +848,7 @@ def main(args: Args, checkpoint: dict | None = None):
     else:
         optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.optimizer_eps)
     noise_rng = np.random.default_rng(args.seed)
-
-    def autocast():  # --bf16: bfloat16 forward passes; otherwise a no-op
-        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
-
-    @torch.inference_mode()
-    def value_fn(x):
-        with autocast():
-            return agent.get_value(torch.as_tensor(x, device=device)).float().cpu().numpy()
+    value_fn = functools.partial(predict_value, agent, args, device)
 
     next_obs, _ = envs.reset(seed=args.seed)
     next_done = np.zeros(args.num_envs, dtype=bool)
@@ -1125,84 +856,28 @@ def main(args: Args, checkpoint: dict | None = None):
     recent_returns = deque(maxlen=10)
     window = new_window()
     if checkpoint is not None:
-        agent.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:
-            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
-        noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
-        if args.env_backend == "gymnasium":
-            for env, state in zip(envs.envs, checkpoint["envs"]):
-                set_env_state(env, state)
-            next_obs, next_done = checkpoint["next_obs"], checkpoint["next_done"]
-        else:  # the C++ emulators' state cannot be saved: new games, seeded by the update the run is at
-            next_obs, _ = envs.reset(seed=args.seed + args.num_envs * checkpoint["iteration"])
-            next_done = np.ones(args.num_envs, dtype=bool)
+        next_obs, next_done = restore(checkpoint, args, agent, optimizer, noise_rng, envs, device)
         start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
         recent_returns.extend(checkpoint["recent_returns"])
-        window = checkpoint["window"]
-        window["sums"] = {k: v.to(device) for k, v in window["sums"].items()}
-        print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
+        window = {**checkpoint["window"], "sums": {k: v.to(device) for k, v in checkpoint["window"]["sums"].items()}}
+        print(f"resuming {run.path} at update {start_iteration}, step {global_step}")
 
-    wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id")) if args.track else None
-    # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
-    writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        table = {**vars(args), "batch_size": batch_size, "num_iterations": num_iterations}
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items()))
+    if args.track:
+        run.wandb_id = start_tracking(args, run.path, checkpoint and checkpoint.get("wandb_id"))
+    resumed_at = checkpoint["global_step"] if checkpoint is not None else None
+    writer = open_writer(run.path, args, resumed_at, batch_size=batch_size, num_iterations=num_iterations)
     recorder = (
-        VideoRecorder(os.path.join(run_path, "videos"), 15, checkpoint.get("video_episode", 0) if checkpoint else 0)
+        VideoRecorder(os.path.join(run.path, "videos"), 15, checkpoint.get("video_episode", 0) if checkpoint else 0)
         if args.capture_video
         else None
     )  # 15 fps: 60 Hz emulation, 4 frames per step; the agent's 84x84 grey frames
     if recorder is not None and recorder.recording():
         recorder.frame(next_obs[0, -1])
+    run.recorder = recorder
     print(
-        f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+        f"{run.path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
         f"{args.optimizer}, {args.env_id}, {device}"
     )
-
-    def snapshot(iteration):
-        """The full state at an update boundary: what a resume continues from. The weights and the optimizer are
-        the live tensors (saved at once, no copy per update); everything the rollout advances is copied."""
-        return {
-            "script": SCRIPT,
-            "version": CHECKPOINT_VERSION,
-            "args": asdict(args),
-            "wandb_id": wandb_id,
-            "video_episode": recorder.episode if recorder is not None else 0,
-            "iteration": iteration,
-            "global_step": global_step,
-            "model": agent.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "rng": {
-                "python": random.getstate(),
-                "numpy": np.random.get_state(),
-                "torch": torch.get_rng_state(),
-                "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
-                "noise": noise_rng.bit_generator.state,
-            },
-            "envs": [get_env_state(env) for env in envs.envs] if args.env_backend == "gymnasium" else None,
-            "next_obs": next_obs.copy(),
-            "next_done": next_done.copy(),
-            "recent_returns": list(recent_returns),
-            "window": copy.deepcopy(window),
-        }
-
-    def save(state):
-        save_checkpoint(state, ckpt_path)
-        saved.append(state["iteration"])
-
-    saved = [checkpoint["iteration"]] if checkpoint is not None else []  # the updates on disk, the last one last
-
-    def diverged(what, kept):
-        print(
-            f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; {kept}; stopping",
-            file=sys.stderr,
-        )
-        sys.exit(EXIT_NON_FINITE)
 
     # the rollout lives on the device: one host->device copy of the observations per step
     obs = torch.zeros(
@@ -1217,189 +892,134 @@ def main(args: Args, checkpoint: dict | None = None):
     # an exception: the state to save is then the live one at an update boundary, with nothing copied per update.
     start_time, start_step = time.time(), global_step
     iteration = start_iteration - 1
-    quiet_writer_thread()
-    try:
-        with StopRequest() as stop:
-            for iteration in range(start_iteration, num_iterations + 1):
-                # what the NaN guard saves: the update's one optimizer step comes after the guard, so the live weights
-                # are still the ones from before it (no copy per update)
-                before = snapshot(iteration - 1)
-                frac = 1.0 - (iteration - 1.0) / num_iterations
-                lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
-                optimizer.param_groups[0]["lr"] = lr
+    with run.guard(writer, recorder, envs, track=args.track) as stop:
+        for iteration in range(start_iteration, num_iterations + 1):
+            # what the NaN guard saves: the update's one optimizer step comes after the guard, so the live weights
+            # are still the ones from before it (no copy per update)
+            before = checkpoint_state(
+                args, iteration - 1, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent_returns
+            )
+            before["window"] = copy.deepcopy(window)  # + the --log-every averages so far
+            frac = 1.0 - (iteration - 1.0) / num_iterations
+            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+            optimizer.param_groups[0]["lr"] = lr
 
-                for step in range(args.num_steps):
-                    global_step += args.num_envs
-                    obs[step] = torch.as_tensor(next_obs)
-                    dones[step] = torch.as_tensor(next_done)
-                    with torch.inference_mode(), autocast():
-                        logits, value = agent.get_logits_and_value(obs[step])
-                        action = Categorical(logits=logits.float()).sample()
-                        values[step], actions[step] = value.float(), action
+            for step in range(args.num_steps):
+                global_step += args.num_envs
+                obs[step] = torch.as_tensor(next_obs)
+                dones[step] = torch.as_tensor(next_done)
+                with torch.inference_mode(), autocast(args, device):
+                    logits, value = agent.get_logits_and_value(obs[step])
+                    action = Categorical(logits=logits.float()).sample()
+                    values[step], actions[step] = value.float(), action
 
-                    next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
-                    reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
-                    window["flips"] += int(flipped.sum())
-                    next_done = np.logical_or(terminations, truncations)
-                    if "final_info" in infos:
-                        reward = bootstrap_truncated(
-                            reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma
-                        )
-                        episode = infos["final_info"].get("episode")
-                        for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
-                            recent_returns.append(float(episode["r"][i]))
-                            writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
-                            writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
-                    if recorder is not None:  # the first env's frames, while one of its episodes is recorded
-                        if "final_info" in infos and infos["final_info"].get("_episode", [False])[0]:
-                            recorder.end_episode()
-                        if recorder.recording():
-                            recorder.frame(next_obs[0, -1])
-                    rewards[step] = torch.as_tensor(reward)
-
-                next_value = torch.as_tensor(value_fn(next_obs), device=device)
-                advantages, returns = gae(
-                    rewards,
-                    values,
-                    dones,
-                    next_value,
-                    torch.as_tensor(next_done, dtype=torch.float32, device=device),
-                    args.gamma,
-                    args.gae_lambda,
-                )
-
-                b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
-                b_actions, b_advantages, b_returns, b_values = (
-                    actions.reshape(-1),
-                    advantages.reshape(-1),
-                    returns.reshape(-1),
-                    values.reshape(-1),
-                )
-
-                # one gradient step on the whole rollout
-                with autocast():
-                    logits, newvalue = agent.get_logits_and_value(b_obs)
-                loss, stats = sa2c_loss(
-                    logits.float(),
-                    b_actions,
-                    b_advantages,
-                    newvalue.float(),
-                    b_returns,
-                    alpha=args.alpha,
-                    beta=args.beta,
-                    z=args.z,
-                    ent_coef=args.ent_coef,
-                    vf_coef=args.vf_coef,
-                    norm_adv=args.norm_adv,
-                )
-                optimizer.zero_grad()
-                what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
-                if what is None:
-                    loss.backward()
-                    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                    what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
-                if what is not None:  # checked before the step: the weights are still finite
-                    save(before)
-                    diverged(what, f"saved the state before this update to {ckpt_path}")
-                optimizer.step()
-                # a finite loss and gradient can still step to inf (a huge learning rate). The state before the step
-                # was not copied (that would cost every update), so the last checkpoint on disk stays the resume point.
-                if (bad := first_non_finite(agent, optimizer)) is not None:
-                    diverged(
-                        f"{bad} after the step",
-                        f"kept the last checkpoint, of update {saved[-1]}, in {ckpt_path}"
-                        if saved
-                        else "no checkpoint was written before it",
+                next_obs, raw_reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
+                reward, flipped = bsc(np.sign(raw_reward), args.bsc, noise_rng)  # clip to {-1,0,1}, then BSC(p)
+                window["flips"] += int(flipped.sum())
+                next_done = np.logical_or(terminations, truncations)
+                if "final_info" in infos:
+                    reward = bootstrap_truncated(
+                        reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma
                     )
+                    episode = infos["final_info"].get("episode")
+                    for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                        recent_returns.append(float(episode["r"][i]))
+                        writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                        writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                if recorder is not None:  # the first env's frames, while one of its episodes is recorded
+                    if "final_info" in infos and infos["final_info"].get("_episode", [False])[0]:
+                        recorder.end_episode()
+                    if recorder.recording():
+                        recorder.frame(next_obs[0, -1])
+                rewards[step] = torch.as_tensor(reward)
 
-                for k, v in stats.items():  # summed on the device: no host sync per update
-                    window["sums"][k] = window["sums"].get(k, 0.0) + v
-                window["updates"] += 1
-                y_pred, y_true = b_values.cpu().numpy().astype(np.float64), b_returns.cpu().numpy().astype(np.float64)
-                window["ev"] += [
-                    len(y_true),
-                    y_true.sum(),
-                    (y_true**2).sum(),
-                    (y_true - y_pred).sum(),
-                    ((y_true - y_pred) ** 2).sum(),
-                ]
+            next_value = torch.as_tensor(value_fn(next_obs), device=device)
+            advantages, returns = gae(
+                rewards,
+                values,
+                dones,
+                next_value,
+                torch.as_tensor(next_done, dtype=torch.float32, device=device),
+                args.gamma,
+                args.gae_lambda,
+            )
 
-                if iteration % args.log_every == 0 or iteration == num_iterations:
-                    sums, n = {k: float(v) for k, v in window["sums"].items()}, window["updates"]
-                    count, y_sum, y_sq, e_sum, e_sq = window["ev"]
-                    var_y, var_e = y_sq / count - (y_sum / count) ** 2, e_sq / count - (e_sum / count) ** 2
-                    explained_var = np.nan if var_y <= 0 else 1 - var_e / var_y
-                    sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
-                    sps = int((global_step - start_step) / (time.time() - start_time))
+            b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
+            b_actions = actions.reshape(-1)
+            b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
 
-                    writer.add_scalar("charts/learning_rate", lr, global_step)
-                    for k, v in sums.items():
-                        writer.add_scalar(f"losses/{k}", v / n, global_step)
-                    writer.add_scalar("losses/explained_variance", explained_var, global_step)
-                    writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
-                    writer.add_scalar("charts/bsc_flip_rate", window["flips"] / (n * batch_size), global_step)
-                    writer.add_scalar("charts/SPS", sps, global_step)
-                    writer.flush()
-                    mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                    print(
-                        f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                        f"actor {sums['actor_loss'] / n:.4f}  reverse {sums['reverse_loss'] / n:.4f}  "
-                        f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%",
-                        flush=True,
-                    )
-                    window = new_window()
+            # one gradient step on the whole rollout
+            with autocast(args, device):
+                logits, newvalue = agent.get_logits_and_value(b_obs)
+            loss, stats = sa2c_loss(
+                logits.float(),
+                b_actions,
+                b_advantages,
+                newvalue.float(),
+                b_returns,
+                alpha=args.alpha,
+                beta=args.beta,
+                z=args.z,
+                ent_coef=args.ent_coef,
+                vf_coef=args.vf_coef,
+                norm_adv=args.norm_adv,
+            )
+            optimizer.zero_grad()
+            what = None if torch.isfinite(loss) else f"loss ({loss.item()})"
+            if what is None:
+                loss.backward()
+                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+            if what is not None:  # checked before the step: the weights are still finite
+                run.diverged(what, before, global_step)
+            optimizer.step()
+            # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
+            if (bad := first_non_finite(agent, optimizer)) is not None:
+                run.stop_non_finite(f"{bad} after the step", iteration, global_step)
 
-                if args.checkpoint_every and iteration % args.checkpoint_every == 0:
-                    save(snapshot(iteration))
-                if stop:
-                    if saved[-1:] != [iteration]:
-                        save(snapshot(iteration))
-                    print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
-                    sys.exit(EXIT_INTERRUPTED)
-                if (
-                    args.stop_after_updates
-                    and iteration - start_iteration + 1 >= args.stop_after_updates
-                    and iteration < num_iterations
-                ):
-                    save(snapshot(iteration))
-                    print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
-                    break
-            if iteration == num_iterations:
-                save(snapshot(iteration))
-                if args.save_model:
-                    model_path = os.path.join(run_path, "model.pt")  # portable: torch.load(model_path)["model"]
-                    torch.save(
-                        {
-                            "script": SCRIPT,
-                            "version": CHECKPOINT_VERSION,
-                            "kind": "model",
-                            "args": asdict(args),
-                            "global_step": global_step,
-                            "model": agent.state_dict(),
-                        },
-                        model_path,
-                    )
-                    print(f"model saved to {model_path}")
-            writer.close()
-    except (
-        WriteError,
-        OSError,
-    ) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
-        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
-        print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
-        sys.exit(EXIT_IO_ERROR)
-    finally:
-        if recorder is not None:
-            recorder.close()
-        envs.close()
-        with contextlib.suppress(OSError):
-            writer.close()
-        if args.track:
-            import wandb
+            add_to_window(window, stats, b_values, b_returns)
 
-            wandb.finish()
-        os.close(lock)
-    return run_path
+            if iteration % args.log_every == 0 or iteration == num_iterations:
+                sums, n = {k: float(v) for k, v in window["sums"].items()}, window["updates"]
+                count, y_sum, y_sq, e_sum, e_sq = window["ev"]
+                var_y, var_e = y_sq / count - (y_sum / count) ** 2, e_sq / count - (e_sum / count) ** 2
+                explained_var = np.nan if var_y <= 0 else 1 - var_e / var_y
+                sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+                sps = int((global_step - start_step) / (time.time() - start_time))
+
+                writer.add_scalar("charts/learning_rate", lr, global_step)
+                for k, v in sums.items():
+                    writer.add_scalar(f"losses/{k}", v / n, global_step)
+                writer.add_scalar("losses/explained_variance", explained_var, global_step)
+                writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+                writer.add_scalar("charts/bsc_flip_rate", window["flips"] / (n * batch_size), global_step)
+                writer.add_scalar("charts/SPS", sps, global_step)
+                writer.flush()
+                mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                print(
+                    f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+                    f"actor {sums['actor_loss'] / n:.4f}  reverse {sums['reverse_loss'] / n:.4f}  "
+                    f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%",
+                    flush=True,
+                )
+                window = new_window()
+
+            done = iteration == num_iterations
+            pause = bool(args.stop_after_updates) and iteration - start_iteration + 1 >= args.stop_after_updates
+            pause = pause and not done  # --stop-after-updates: a time-limited cluster job's slice
+            if done or stop or pause or (args.checkpoint_every and iteration % args.checkpoint_every == 0):
+                state = checkpoint_state(
+                    args, iteration, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent_returns
+                )
+                run.save({**state, "window": copy.deepcopy(window)})  # + the --log-every averages, as in `before`
+            if stop:
+                run.interrupted(iteration)
+            if pause:
+                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {run.checkpoint}")
+                break
+        if iteration == num_iterations and args.save_model:
+            save_model(run.path, SCRIPT, CHECKPOINT_VERSION, asdict(args), global_step, model=agent.state_dict())
+    return run.path
 
 
 if __name__ == "__main__":

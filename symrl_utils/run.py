@@ -245,6 +245,20 @@ class RunDir:
         )
         sys.exit(EXIT_NON_FINITE)
 
+    def stop_non_finite(self, what: str, iteration: int, global_step: int):
+        """Non-finite numbers where the state before the update was not copied (A2C's one step: a copy would cost
+        every update): stop (exit 3), the last checkpoint on disk the resume point."""
+        kept = (
+            f"kept the last checkpoint, of update {self.saved[-1]}, in {self.checkpoint}"
+            if self.saved
+            else "no checkpoint was written before it"
+        )
+        print(
+            f"{self.script}.py: non-finite {what} at update {iteration}, step {global_step}; {kept}; stopping",
+            file=sys.stderr,
+        )
+        sys.exit(EXIT_NON_FINITE)
+
     def interrupted(self, iteration: int):
         """After a stop request, once the state after `iteration` is saved: say where it is, and exit 130."""
         print(f"\ninterrupted; saved the state after update {iteration} to {self.checkpoint}", file=sys.stderr)

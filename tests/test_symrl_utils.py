@@ -228,6 +228,12 @@ def test_run_dir_saves_with_its_bookkeeping_and_stops_as_promised(tmp_path, caps
         f"{rd.checkpoint}; stopping"
     )
     with pytest.raises(SystemExit) as e:
+        rd.stop_non_finite("weight w after the step", 5, 160)
+    assert e.value.code == run.EXIT_NON_FINITE and capsys.readouterr().err.strip() == (
+        f"demo.py: non-finite weight w after the step at update 5, step 160; kept the last checkpoint, of update 3, "
+        f"in {rd.checkpoint}; stopping"
+    )
+    with pytest.raises(SystemExit) as e:
         rd.interrupted(3)
     assert e.value.code == run.EXIT_INTERRUPTED and rd.saved == [3, 3]
     assert capsys.readouterr().err.strip() == f"interrupted; saved the state after update 3 to {rd.checkpoint}"
