@@ -285,7 +285,7 @@ def test_a_run_dir_that_is_a_file_is_one_line_before_any_work(script, tmp_path):
     one_line(p, 2, "--run-dir", "cannot use", "as a run directory", "Not a directory")
 
 
-@pytest.mark.parametrize("script", ["sppo_atari", "sppo_continuous_discrete", "sppo_rlhf_imdb"])
+@pytest.mark.parametrize("script", MODULES)
 def test_a_read_only_run_dir_is_one_line_before_any_work(script, tmp_path):
     # a read-only mount (EROFS), injected: root writes through a chmod, so a chmod alone proves nothing here
     p = driver(
@@ -346,7 +346,7 @@ def test_a_disk_that_fills_during_a_checkpoint_keeps_the_last_one(script, tmp_pa
     assert steps(run) == [STEP[script] * i for i in range(1, UPDATES + 1)]
 
 
-@pytest.mark.parametrize("script", ["sppo_atari", "sa2c_continuous_discrete"])
+@pytest.mark.parametrize("script", CONTROL)
 def test_a_log_write_failing_mid_run_is_one_line(script, tmp_path):
     p = driver(
         script,
@@ -511,7 +511,7 @@ def test_a_checkpoint_from_before_checksums_loads_with_a_note(tmp_path, capsys):
 
 
 # ---- 5. signals ----------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("script", ["sppo_atari", "sppo_continuous_discrete"])
+@pytest.mark.parametrize("script", CONTROL)
 def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_path):
     # the checkpoint write is slowed down so that the second and third signals land inside it
     program = textwrap.dedent(f"""
@@ -559,8 +559,7 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
     run = str(tmp_path / "r")
     done = load_checkpoint(os.path.join(run, "checkpoint.pt"))["iteration"]
     assert done >= 2 and not glob.glob(os.path.join(run, "*.tmp*"))
-    n = 64 if script == "sppo_atari" else 32
-    assert steps(run) == [n * i for i in range(1, done + 1)]
+    assert steps(run) == [STEP[script] * i for i in range(1, done + 1)]
 
 
 # ---- 6. sweeps count each job once; names that would escape the run directory ---------------------------------
@@ -580,7 +579,7 @@ def test_names_that_would_escape_the_run_directory_are_refused(script, flag, val
     assert line.startswith(f"{script}.py: error: {flag}: ") and "plain name" in line, line
 
 
-@pytest.mark.parametrize("script", CONTROL[2:])
+@pytest.mark.parametrize("script", CONTROL)
 def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(script, tmp_path):
     assert cli(script, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r").returncode == 0
     p = cli(script, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r")
