@@ -11,35 +11,33 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> n
 
 import contextlib
 import difflib
-import fcntl
-import hashlib
-import importlib.util
-import io
+import functools
 import math
 import os
 import random
-import re
-import signal
-import socket
 import sys
-import threading
 import time
 import warnings
 from collections import deque
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 if sys.platform.startswith("linux") and "DISPLAY" not in os.environ:  # headless: MuJoCo renders (--capture-video)
     os.environ.setdefault("MUJOCO_GL", "egl")  # through EGL, unless told otherwise
 
-import cv2
 import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
-from torch.utils.tensorboard import SummaryWriter
+
+from symrl_utils import cli
+from symrl_utils.media import VideoRecorder, log_evaluation, open_writer, save_model, start_tracking
+from symrl_utils.run import (
+    RunDir,
+    first_non_finite,
+    run_path,
+)
 
 SCRIPT = "sppo_continuous_discrete"
 CHECKPOINT_VERSION = 1
@@ -174,8 +172,7 @@ RESUME_MAY_CHANGE = {
 
 def fail(flag: str, message: str):
     """One line on stderr, exit code 2 (as argparse does), before any work is started."""
-    print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
-    sys.exit(2)
+    cli.fail(SCRIPT, flag, message)
 
 
 def resolve_env_id(name: str) -> str:
@@ -208,82 +205,25 @@ def cloned(state):
     return state.clone() if torch.is_tensor(state) else state.copy() if isinstance(state, np.ndarray) else state
 
 
-def find_checkpoint(path: str) -> str:
-    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
-
-
-def tyro_cli(argv, default):
-    """tyro's parser, with its boxed multi-line parse errors condensed to our one-line form."""
-    if "-h" in argv or "--help" in argv:
-        return tyro.cli(Args, args=argv, default=default, description=__doc__)
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
-            return tyro.cli(Args, args=argv, default=default, description=__doc__)
-    except SystemExit:
-        lines = [line.strip(" │|") for line in captured.getvalue().splitlines()]
-        lines = [line for line in lines[1:] if line.strip("─-╭╮╰╯+ ")]  # drop the title and the rules
-        message = lines[0] if lines else "cannot parse the arguments"
-        flag = re.search(r"--[\w-]+", message)
-        flag = flag.group(0) if flag else "arguments"
-        fail(flag, message.removeprefix(f"Error parsing {flag}: "))
-
-
 def parse_args(argv=None):
     """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
 
     Returns (args, checkpoint or None). Every input error exits with code 2 before training starts.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
-    checkpoint, default = None, Args()
-    for i, token in enumerate(argv):
-        if token == "--resume" or token.startswith("--resume="):
-            path = token.split("=", 1)[1] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
-            path = find_checkpoint(path)
-            if not os.path.isfile(path):
-                fail("--resume", f"no checkpoint at {path!r}")
-            try:
-                checkpoint = load_checkpoint(path)
-            except Exception as e:
-                fail(
-                    "--resume",
-                    f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}",
-                )
-            if not isinstance(checkpoint, dict) or "args" not in checkpoint:
-                fail("--resume", f"cannot read checkpoint {path!r} (not a checkpoint of these scripts)")
-            if checkpoint.get("script") != SCRIPT or checkpoint.get("version") != CHECKPOINT_VERSION:
-                fail(
-                    "--resume",
-                    f"{path!r} is a {checkpoint.get('script')} checkpoint, not a {SCRIPT} v{CHECKPOINT_VERSION} one",
-                )
-            if checkpoint.pop("unchecked", False) and checkpoint.get("kind") != "model":
-                print(
-                    f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr
-                )
-            checkpoint["path"] = path
-            checkpoint["args"] = args_from_checkpoint(checkpoint["args"], path)
-            default = Args(**checkpoint["args"])
-    args = tyro_cli(argv, default)
-    check_flags(args)
-    if args.track and importlib.util.find_spec("wandb") is None:
-        fail("--track", "needs wandb, which is not installed: pip install -r requirements-track.txt")
+    checkpoint, default = cli.read_resume(SCRIPT, CHECKPOINT_VERSION, argv), Args()
+    if checkpoint is not None:
+        checkpoint["args"] = cli.args_from_checkpoint(
+            SCRIPT, Args, RESUME_MAY_CHANGE, checkpoint["args"], checkpoint["path"]
+        )
+        default = Args(**checkpoint["args"])
+    args = cli.tyro_cli(SCRIPT, Args, argv, default, __doc__)
+    cli.check_flags(SCRIPT, args)
     try:  # makes the environment once, to check that it exists and has a bounded Box action space
         args.env_id = resolve_env_id(args.env_id)
     except ValueError as e:
         fail("--env-id", str(e))
-    if checkpoint is not None:
-        for f in fields(Args):
-            new, old = getattr(args, f.name), checkpoint["args"][f.name]
-            if f.name not in RESUME_MAY_CHANGE and new != old:
-                fail(f"--{f.name.replace('_', '-')}", f"is {new!r} but the checkpoint was trained with {old!r}")
-    if checkpoint is not None and checkpoint.get("kind") == "model" and not args.eval_only:
-        fail(
-            "--resume",
-            f"{checkpoint['path']!r} is a saved model (weights only): evaluate it with --eval-only, or resume "
-            "training from the run's checkpoint.pt",
-        )
-    if args.eval_only and checkpoint is None:
-        fail("--eval-only", "needs --resume CHECKPOINT: the policy to evaluate")
+    cli.check_resume(SCRIPT, args, checkpoint, RESUME_MAY_CHANGE, "the policy")
     if not args.alpha > 0:
         fail("--alpha", f"must be > 0 (got {args.alpha})")
     if not args.beta >= 0:
@@ -333,210 +273,6 @@ def parse_args(argv=None):
 
 
 # ------------------------------------------------------------------------------------------------
-# Run directory and checkpoints: one writer per run directory, checkpoints that carry their own checksum, a
-# failed write as one line (never a traceback, never a damaged checkpoint), SIGINT/SIGTERM as a request to stop
-# at the next update boundary. The same text in all six scripts; tests/test_faults.py holds the copies equal.
-# ------------------------------------------------------------------------------------------------
-CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
-EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
-
-
-class WriteError(Exception):
-    """A write into the run directory failed; the message is the one line the user sees."""
-
-
-def check_flags(args):
-    """Before any work: every float flag is a finite number, every name that becomes a path is a plain name."""
-    for f in fields(args):
-        value = getattr(args, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            fail(f"--{f.name.replace('_', '-')}", f"must be a finite number (got {value})")
-    for name in ("exp_name", "run_name"):
-        value = getattr(args, name)
-        if (value or name == "exp_name") and (not value.strip() or "/" in value or ".." in value or "\0" in value):
-            fail(
-                f"--{name.replace('_', '-')}",
-                f"{value!r} must be a plain name (no path separator, no '..'): it names a folder",
-            )
-
-
-def args_from_checkpoint(saved: dict, path: str) -> dict:
-    """The checkpoint's Args for this revision of the script: a field it has and this revision lacks is refused
-    (named); a field this revision added since takes its default, with a one-line note where it shapes training."""
-    known = {f.name for f in fields(Args)}
-    unknown = sorted(set(saved) - known)
-    if unknown:
-        fail(
-            "--resume",
-            f"{path!r} was written by another revision of {SCRIPT}.py: its Args have "
-            f"{', '.join(unknown)}, which this revision does not; resume it with the revision that wrote it",
-        )
-    added = [f for f in fields(Args) if f.name not in saved and f.name not in RESUME_MAY_CHANGE]
-    if added and int(os.environ.get("RANK", "0")) == 0:
-        print(
-            f"note: {path!r} predates "
-            + ", ".join(f"--{f.name.replace('_', '-')}" for f in added)
-            + "; resuming with the default "
-            + ", ".join(repr(f.default) for f in added),
-            file=sys.stderr,
-        )
-    defaults = Args()
-    return {f.name: saved[f.name] if f.name in saved else getattr(defaults, f.name) for f in fields(Args)}
-
-
-def lock_run_dir(path: str, flag: str):
-    """Create the run directory if needed and take its writer lock: an OS lock (flock) on `path/.lock`, which the
-    OS drops when the holder dies, however it dies, so a stale lock never blocks a resume. Returns the lock's fd."""
-    try:
-        os.makedirs(path, exist_ok=True)
-        fd = os.open(os.path.join(path, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as e:
-        fail(flag, f"cannot use {path!r} as a run directory: {e.strerror}")
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-        fail(flag, f"{path!r} is in use by {holder}: one writer per run directory")
-    except OSError as e:  # a filesystem without locks (some network mounts): go on, unprotected, and say so
-        print(f"warning: cannot lock {path!r} ({e.strerror}): nothing stops a second writer", file=sys.stderr)
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
-    for name in os.listdir(path):  # a writer killed mid-checkpoint left its temporary file; nobody else can be writing
-        if name.startswith("checkpoint.pt.tmp"):
-            os.remove(os.path.join(path, name))
-    return fd
-
-
-def start_fresh(path: str):
-    """A new run in `path` (under its lock): refuse a directory that holds a run; clear the event files of an attempt
-    killed before its first checkpoint (the same job, rerun, would otherwise show twice in tensorboard)."""
-    if os.path.exists(os.path.join(path, "checkpoint.pt")):
-        fail(
-            "--run-name",
-            f"{path!r} already holds a run: continue it with --resume {path}, or choose another --run-name",
-        )
-    stale = [name for name in os.listdir(path) if name.startswith("events.out.tfevents.")]
-    for name in stale:
-        os.remove(os.path.join(path, name))
-    if stale:
-        print(
-            f"note: {path!r} held the logs of an attempt that stopped before its first checkpoint: starting over",
-            file=sys.stderr,
-        )
-
-
-def save_checkpoint(state: dict, path: str):
-    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
-    file removed, the previous checkpoint untouched) when the disk says no."""
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    payload = buffer.getbuffer()
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            f.write(CHECKPOINT_HEADER + hashlib.sha256(payload).hexdigest().encode() + b"\n")
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())  # on disk before it replaces the last good one
-        os.replace(tmp, path)
-    except OSError as e:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise WriteError(
-            f"cannot write checkpoint {path!r}: {e.strerror or e}; the previous checkpoint is unchanged"
-        ) from None
-    with contextlib.suppress(OSError):  # the rename itself on disk (some filesystems refuse a directory fsync)
-        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def load_checkpoint(path: str) -> dict:
-    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
-    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
-    with open(path, "rb") as f:
-        data = f.read()
-    if data.startswith(b"PK\x03\x04"):
-        payload, unchecked = data, True
-    else:
-        header, _, payload = data.partition(b"\n")
-        if not header.startswith(CHECKPOINT_HEADER):
-            raise ValueError("not a checkpoint of these scripts, or its header is damaged")
-        if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER) :]:
-            raise ValueError("its bytes are damaged: the checksum does not match")
-        unchecked = False
-    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
-    if isinstance(checkpoint, dict) and unchecked:
-        checkpoint["unchecked"] = True
-    return checkpoint
-
-
-class StopRequest:
-    """SIGINT/SIGTERM (Ctrl-C, a cluster's preemption or time limit) as a request: the training loop looks at it at
-    each update boundary, writes a checkpoint and exits 130. The handler only records the signal, so no signal can
-    interrupt a checkpoint write; a second one says what is happening (SIGKILL still abandons the run, and then the
-    last checkpoint on disk is intact)."""
-
-    def __init__(self):
-        self.signals = []
-
-    def __enter__(self):
-        self.handlers = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc):
-        for sig, handler in self.handlers.items():
-            signal.signal(sig, handler)
-
-    def __bool__(self):
-        return bool(self.signals)
-
-    def handle(self, signum, frame):
-        what = (
-            "stopping at the end of this update, with a checkpoint"
-            if not self.signals
-            else "already stopping: the checkpoint is written at the end of this update"
-        )
-        os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
-        self.signals.append(signum)
-
-
-def quiet_writer_thread():
-    """tensorboard's writer thread hands an I/O error to the main thread, which reports it in one line, and also
-    prints it as a traceback of its own: keep that one off the terminal. Idempotent: runs after the first in one
-    process (the tests, an evaluation after training) keep the one hook."""
-    if getattr(threading.excepthook, "quiet_writer_thread", False):
-        return
-    default = threading.excepthook
-
-    def hook(hook_args):
-        if not (issubclass(hook_args.exc_type, OSError) and type(hook_args.thread).__name__ == "_AsyncWriterThread"):
-            default(hook_args)
-
-    hook.quiet_writer_thread = True
-    threading.excepthook = hook
-
-
-def first_non_finite(module, optimizer):
-    """The first trainable weight or optimizer-state tensor holding inf or nan (None if there is none). The fast path
-    is one sum per tensor and one host sync; only a non-finite sum (or an overflowing one) is looked at closely."""
-    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
-    names = {id(p): name for name, p in named}
-    named = [(f"weight {name}", p) for name, p in named] + [
-        (f"optimizer state {key} of {names.get(id(p), '?')}", v)
-        for p, state in optimizer.state.items()
-        for key, v in state.items()
-        if torch.is_tensor(v) and v.is_floating_point()
-    ]
-    with torch.no_grad():
-        if bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float32) for _, t in named]).sum())):
-            return None
-        return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
-
-
-# ------------------------------------------------------------------------------------------------
 # Environment. The env itself is gymnasium's (its 1000-step TimeLimit truncates, and is bootstrapped);
 # RecordEpisodeStatistics sees the raw reward. Action discretisation, normalisation and reward noise
 # happen in main(), where they are visible, so the logged return stays the raw, noise-free one.
@@ -569,6 +305,18 @@ def make_env(env_id, render=False):
         return gym.wrappers.RecordEpisodeStatistics(DropInfo(env))
 
     return thunk
+
+
+def make_vector_env(args):
+    """The training envs, the first one rendering for --capture-video. SAME_STEP autoreset: the step that ends an
+    episode returns the reset observation and puts the last one in info["final_obs"], so a truncated episode can be
+    bootstrapped from V(final_obs) in place. copy=False: the returned observations are normalised into a new array at
+    once, so no copy of them is needed."""
+    return gym.vector.SyncVectorEnv(
+        [make_env(args.env_id, render=args.capture_video and i == 0) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        copy=False,
+    )
 
 
 def bin_values(low, high, bins):
@@ -872,37 +620,6 @@ def bootstrap_truncated(reward, terminations, truncations, final_obs, value_fn, 
     return reward
 
 
-class VideoRecorder:
-    """`--capture-video`: the first environment's episodes as MP4 files (OpenCV's mp4v; nothing to install) in
-    `<run>/videos/episode-<n>.mp4`, at CleanRL's schedule (gymnasium's capped cubic one: episodes 0, 1, 8, 27, ...,
-    729, then every 1000th). It only watches: the training transitions are the same with and without it."""
-
-    def __init__(self, folder: str, fps: float, episode: int = 0):
-        self.folder, self.fps, self.episode, self.video = folder, fps, episode, None
-
-    def recording(self) -> bool:
-        e = self.episode
-        return self.video is not None or (round(e ** (1 / 3)) ** 3 == e if e < 1000 else e % 1000 == 0)
-
-    def frame(self, image):
-        """One frame of the current episode: HxW grey or HxWx3 RGB, uint8."""
-        image = np.ascontiguousarray(image)
-        if self.video is None:
-            os.makedirs(self.folder, exist_ok=True)
-            path = os.path.join(self.folder, f"episode-{self.episode}.mp4")
-            self.video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, image.shape[1::-1])
-        self.video.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR if image.ndim == 2 else cv2.COLOR_RGB2BGR))
-
-    def end_episode(self):
-        self.close()
-        self.episode += 1
-
-    def close(self):
-        if self.video is not None:
-            self.video.release()
-            self.video = None
-
-
 def evaluate_checkpoint(args: Args, checkpoint: dict):
     """`--eval-only`: the policy of a checkpoint.pt or a model.pt, evaluated as the run's evaluations are; the result
     printed and logged (`eval/episodic_return` at its step, in `<run dir>/eval`). Reads the file only: no lock, no
@@ -934,36 +651,95 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     )
     if recorder is not None:
         recorder.close()
-    step, how = checkpoint["global_step"], "sampled actions" if args.eval_sample else "deterministic actions"
-    writer = SummaryWriter(folder)
-    writer.add_scalar("eval/episodic_return", np.mean(returns), step)
-    writer.add_scalar("eval/episodic_return_std", np.std(returns), step)
-    writer.close()
-    print(
-        f"eval of {checkpoint['path']} (step {step}, {how}): mean return {np.mean(returns):.1f} +- "
-        f"{np.std(returns):.1f} over {len(returns)} episodes"
-    )
+    how = "sampled actions" if args.eval_sample else "deterministic actions"
+    log_evaluation(checkpoint, returns, how, "episodes")
     return returns
 
 
-def start_tracking(args: Args, run_path: str, wandb_id: str | None) -> str:
-    """`--track`: CleanRL's Weights & Biases run: the tensorboard scalars mirrored, the Args as its config, the code
-    saved, named like the run directory, kept in `<run>/wandb`. A resume continues the same W&B run (its id is in
-    the checkpoint). The event files are not copied into the W&B run (save=False), so tensorboard sees them once."""
-    import wandb
+# ------------------------------------------------------------------------------------------------
+# Training: the state a checkpoint holds and its restore, then main(): rollout -> GAE -> PPO epochs
+# ------------------------------------------------------------------------------------------------
+@torch.no_grad()
+def predict_value(agent, normalizer, device, x):
+    """V(x) for a batch of raw observations from the environments, as numpy (the truncation bootstrap's value_fn)."""
+    return agent.get_value(torch.as_tensor(normalizer.obs(x), device=device)).cpu().numpy()
 
-    wandb.tensorboard.patch(root_logdir=run_path, save=False)  # before the SummaryWriter exists
-    run = wandb.init(
-        project=args.wandb_project_name,
-        entity=args.wandb_entity,
-        config=vars(args),
-        dir=run_path,
-        name=os.path.basename(run_path),
-        id=wandb_id,
-        resume="allow",
-        save_code=True,
+
+def evaluate_and_log(policy, args: Args, seed: int, writer, global_step: int):
+    """The run's periodic evaluation (`evaluate`): `eval/episodic_return` and its std at `global_step`, one line."""
+    returns = evaluate(policy, args.env_id, args.eval_episodes, seed)
+    writer.add_scalar("eval/episodic_return", np.mean(returns), global_step)
+    writer.add_scalar("eval/episodic_return_std", np.std(returns), global_step)
+    print(
+        f"eval at step {global_step}: mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
+        f"over {len(returns)} episodes",
+        flush=True,
     )
-    return run.id
+
+
+def checkpoint_state(iteration, global_step, next_eval, agent, optimizer, normalizer, noise_rng, recent, **more):
+    """The full learning state at an update boundary: what a resume continues from (RunDir.save adds the run's
+    bookkeeping), `more` (an algorithm's own state) last. A copy (`cloned`): it is also what the NaN guard saves if
+    the next update diverges."""
+    return {
+        "iteration": iteration,
+        "global_step": global_step,
+        "next_eval": next_eval,
+        "model": cloned(agent.state_dict()),
+        "optimizer": cloned(optimizer.state_dict()),
+        "normalizer": cloned(normalizer.state_dict()),
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "noise": noise_rng.bit_generator.state,
+        },
+        "recent_returns": list(recent),
+        **cloned(more),
+    }
+
+
+def restore(checkpoint: dict, agent, optimizer, normalizer, noise_rng):
+    """Continue the learning state `checkpoint_state` saved (the environments start new episodes: see main)."""
+    agent.load_state_dict(checkpoint["model"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    normalizer.load_state_dict(checkpoint["normalizer"])
+    random.setstate(checkpoint["rng"]["python"])
+    np.random.set_state(checkpoint["rng"]["numpy"])
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
+
+
+def reset_envs(envs, normalizer, seed: int):
+    """New episodes in every env, their first observations normalised (updating the statistics) -> (next_obs,
+    next_done). MuJoCo and Box2D states cannot be saved and restored exactly, so a resumed run starts new episodes
+    too (from seeds that depend on the step); the episode in flight at the checkpoint is dropped. What learns (model,
+    optimiser, normalisation statistics, RNGs, step counters) continues exactly."""
+    next_obs, _ = envs.reset(seed=seed)
+    normalizer.returns[:] = 0.0
+    return normalizer.obs(next_obs, update=True), np.zeros(envs.num_envs, dtype=bool)
+
+
+def log_update(writer, agent, iteration, num_iterations, global_step, lr, sums, n, explained_var, sps, recent):
+    """The losses (each the mean over `n` steps of its sum in `sums`) and the charts at `global_step`, and one line."""
+    sums = {k: float(v) for k, v in sums.items()}
+    if not agent.bins:
+        sums.pop("reverse_loss")  # a Gaussian has densities, not probabilities: no reverse loss
+    sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+    writer.add_scalar("charts/learning_rate", lr, global_step)
+    for k, v in sums.items():
+        writer.add_scalar(f"losses/{k}", v / n, global_step)
+    writer.add_scalar("losses/explained_variance", explained_var, global_step)
+    writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+    writer.add_scalar("charts/SPS", sps, global_step)
+    if not agent.bins:
+        writer.add_scalar("charts/action_std", agent.log_std.exp().mean().item(), global_step)
+    mean10 = f"{np.mean(recent):.1f}" if recent else "n/a"
+    print(
+        f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+        f"actor {sums['actor_loss'] / n:.4f}  value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%",
+        flush=True,
+    )
 
 
 def main(args: Args, checkpoint: dict | None = None):
@@ -974,15 +750,12 @@ def main(args: Args, checkpoint: dict | None = None):
 
     if args.eval_only:
         return evaluate_checkpoint(args, checkpoint)
-    if checkpoint is None:
-        run_name = args.run_name or f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_path = os.path.join(args.run_dir, run_name)
+    if checkpoint is None:  # the run directory and its lock before any work; held until we exit
+        path = run_path(args.run_dir, args.run_name, args.env_id, args.exp_name, args.seed)
+        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path)
     else:
-        run_path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    lock = lock_run_dir(run_path, "--resume" if checkpoint else "--run-dir")  # before any work; held until we exit
-    ckpt_path = os.path.join(run_path, "checkpoint.pt")
-    if checkpoint is None:
-        start_fresh(run_path)
+        path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path, checkpoint["iteration"])
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -990,129 +763,45 @@ def main(args: Args, checkpoint: dict | None = None):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    # SAME_STEP autoreset: the step that ends an episode returns the reset observation and puts the last
-    # one in info["final_obs"], so a truncated episode can be bootstrapped from V(final_obs) in place.
-    # copy=False: the returned observations are normalised into a new array at once, so no copy of them is needed.
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, render=args.capture_video and i == 0) for i in range(args.num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-        copy=False,
-    )
+    envs = make_vector_env(args)
     space = envs.single_action_space
     obs_dim, action_dim = envs.single_observation_space.shape[0], space.shape[0]
     agent = Agent(obs_dim, action_dim, bins).to(device)
-    optimizer = torch.optim.Adam(
-        agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True
-    )  # same bits, fewer ops
+    # foreach: the same bits, fewer ops
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
     normalizer = Normalizer(envs.single_observation_space.shape, args.num_envs, args)
     policy = Policy(agent, normalizer, space, bins, device)
     noise_rng = np.random.default_rng(args.seed)
     eval_seed = 1_000_000 + 1000 * args.seed  # apart from the training envs' seeds
-
-    @torch.no_grad()
-    def value_fn(x):
-        return agent.get_value(torch.as_tensor(normalizer.obs(x), device=device)).cpu().numpy()
+    value_fn = functools.partial(predict_value, agent, normalizer, device)
 
     start_iteration, global_step = 1, 0
     next_eval = args.eval_every or None
-    recent_returns = deque(maxlen=10)
+    recent = deque(maxlen=10)
     if checkpoint is not None:
-        agent.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        normalizer.load_state_dict(checkpoint["normalizer"])
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        noise_rng.bit_generator.state = checkpoint["rng"]["noise"]
+        restore(checkpoint, agent, optimizer, normalizer, noise_rng)
         start_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
         next_eval = checkpoint["next_eval"]
-        recent_returns.extend(checkpoint["recent_returns"])
-        print(f"resuming {run_path} at update {start_iteration}, step {global_step}")
-    # MuJoCo and Box2D states cannot be saved and restored exactly, so a resumed run starts new episodes (from
-    # seeds that depend on the step); the episode in flight at the checkpoint is dropped. What learns (model,
-    # optimiser, normalisation statistics, RNGs, step counters) continues exactly.
-    next_obs, _ = envs.reset(seed=args.seed + global_step)
-    normalizer.returns[:] = 0.0
-    next_obs = normalizer.obs(next_obs, update=True)
-    next_done = np.zeros(args.num_envs, dtype=bool)
+        recent.extend(checkpoint["recent_returns"])
+        print(f"resuming {run.path} at update {start_iteration}, step {global_step}")
+    next_obs, next_done = reset_envs(envs, normalizer, args.seed + global_step)  # a resume too: new episodes
 
-    wandb_id = start_tracking(args, run_path, checkpoint and checkpoint.get("wandb_id")) if args.track else None
-    # purge_step hides any events a crashed process wrote after the checkpoint: no duplicated steps
-    writer = SummaryWriter(run_path, purge_step=global_step + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        table = {
-            **vars(args),
-            "batch_size": batch_size,
-            "minibatch_size": minibatch_size,
-            "num_iterations": num_iterations,
-        }
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in table.items()))
-    recorder = (
-        VideoRecorder(
-            os.path.join(run_path, "videos"),
-            envs.envs[0].metadata.get("render_fps", 30),
-            checkpoint.get("video_episode", 0) if checkpoint else 0,
-        )
-        if args.capture_video
-        else None
+    if args.track:
+        run.wandb_id = start_tracking(args, run.path, checkpoint and checkpoint.get("wandb_id"))
+    resumed_at = checkpoint["global_step"] if checkpoint is not None else None
+    writer = open_writer(
+        run.path, args, resumed_at, batch_size=batch_size, minibatch_size=minibatch_size, num_iterations=num_iterations
     )
+    video_episode = checkpoint.get("video_episode", 0) if checkpoint else 0
+    fps = envs.envs[0].metadata.get("render_fps", 30)
+    recorder = VideoRecorder(os.path.join(run.path, "videos"), fps, video_episode) if args.capture_video else None
     if recorder is not None and recorder.recording():
         recorder.frame(envs.envs[0].render())
+    run.recorder = recorder
     print(
-        f"{run_path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
+        f"{run.path}: {num_iterations} updates x {batch_size} steps = {num_iterations * batch_size} steps, "
         f"minibatch {minibatch_size}, {args.env_id}, {args.actions} actions{f' ({bins} bins)' if bins else ''}, {device}"
     )
-
-    def run_evaluation():
-        returns = evaluate(policy, args.env_id, args.eval_episodes, eval_seed)
-        writer.add_scalar("eval/episodic_return", np.mean(returns), global_step)
-        writer.add_scalar("eval/episodic_return_std", np.std(returns), global_step)
-        print(
-            f"eval at step {global_step}: mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
-            f"over {len(returns)} episodes",
-            flush=True,
-        )
-
-    args_dict = asdict(args)
-
-    def snapshot(iteration):
-        """The full learning state at an update boundary: what a resume continues from."""
-        return {
-            "script": SCRIPT,
-            "version": CHECKPOINT_VERSION,
-            "args": args_dict,
-            "wandb_id": wandb_id,
-            "video_episode": recorder.episode if recorder is not None else 0,
-            "iteration": iteration,
-            "global_step": global_step,
-            "next_eval": next_eval,
-            "model": cloned(agent.state_dict()),
-            "optimizer": cloned(optimizer.state_dict()),
-            "normalizer": cloned(normalizer.state_dict()),
-            "rng": {
-                "python": random.getstate(),
-                "numpy": np.random.get_state(),
-                "torch": torch.get_rng_state(),
-                "noise": noise_rng.bit_generator.state,
-            },
-            "recent_returns": list(recent_returns),
-        }
-
-    def save(state):
-        save_checkpoint(state, ckpt_path)
-        saved.append(state["iteration"])
-
-    saved = [checkpoint["iteration"]] if checkpoint is not None else []  # the updates on disk, the last one last
-
-    def diverged(what):
-        """Non-finite numbers: stop, with the state before this update (finite weights) as the checkpoint."""
-        save(state)
-        print(
-            f"{SCRIPT}.py: non-finite {what} at update {iteration}, step {global_step}; saved the state before this "
-            f"update to {ckpt_path}; stopping",
-            file=sys.stderr,
-        )
-        sys.exit(EXIT_NON_FINITE)
 
     # rollout storage in numpy (a numpy row write costs a fraction of a torch one), seen as tensors without a copy
     obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)
@@ -1121,194 +810,131 @@ def main(args: Args, checkpoint: dict | None = None):
 
     # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
     start_time, start_step = time.time(), global_step
-    state = snapshot(start_iteration - 1)
+    state = checkpoint_state(
+        start_iteration - 1, global_step, next_eval, agent, optimizer, normalizer, noise_rng, recent
+    )
     iteration = start_iteration - 1
-    quiet_writer_thread()
-    try:
-        with StopRequest() as stop:
-            for iteration in range(start_iteration, num_iterations + 1):
-                frac = 1.0 - (iteration - 1.0) / num_iterations
-                lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
-                optimizer.param_groups[0]["lr"] = lr
+    with run.guard(writer, recorder, envs, track=args.track) as stop:
+        for iteration in range(start_iteration, num_iterations + 1):
+            frac = 1.0 - (iteration - 1.0) / num_iterations
+            lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
+            optimizer.param_groups[0]["lr"] = lr
 
-                with (
-                    torch.inference_mode()
-                ):  # the rollout's forward passes are data, not graph: no autograd bookkeeping
-                    for step in range(args.num_steps):
-                        global_step += args.num_envs
-                        obs[step], dones[step] = next_obs, next_done
-                        x = torch.from_numpy(next_obs).to(device)
-                        action, logprob = agent.act(x)
-                        values[step] = agent.get_value(x).cpu().numpy()
-                        actions[step], logprobs[step] = action.cpu().numpy(), logprob.cpu().numpy()
+            with torch.inference_mode():  # the rollout's forward passes are data, not graph: no autograd bookkeeping
+                for step in range(args.num_steps):
+                    global_step += args.num_envs
+                    obs[step], dones[step] = next_obs, next_done
+                    x = torch.from_numpy(next_obs).to(device)
+                    action, logprob = agent.act(x)
+                    values[step] = agent.get_value(x).cpu().numpy()
+                    actions[step], logprobs[step] = action.cpu().numpy(), logprob.cpu().numpy()
 
-                        raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
-                        next_done = np.logical_or(terminations, truncations)
-                        # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
-                        # noise on top of the normalised reward (the paper's placement)
-                        reward = normalizer.reward(raw_reward, next_done)
-                        if args.reward_noise_std > 0:
-                            reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
-                        next_obs = normalizer.obs(raw_obs, update=True)
-                        if "final_info" in infos:
-                            reward = bootstrap_truncated(
-                                reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma
-                            )
-                            episode = infos["final_info"].get("episode")
-                            for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
-                                recent_returns.append(float(episode["r"][i]))
-                                writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
-                                writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
-                        if recorder is not None:  # the first env's frames, while one of its episodes is recorded
-                            if "final_info" in infos and infos["final_info"].get("_episode", [False])[0]:
-                                recorder.end_episode()
-                            if recorder.recording():
-                                recorder.frame(envs.envs[0].render())
-                        rewards[step] = reward
-                    next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
-                advantages, returns = gae(
-                    torch.from_numpy(rewards),
-                    torch.from_numpy(values),
-                    torch.from_numpy(dones),
-                    next_value,
-                    torch.from_numpy(next_done.astype(np.float32)),
-                    args.gamma,
-                    args.gae_lambda,
-                )
-
-                b_obs, b_actions = (
-                    torch.from_numpy(obs).reshape(-1, obs_dim),
-                    torch.from_numpy(actions).reshape(-1, action_dim),
-                )
-                b_logprobs, b_advantages = torch.from_numpy(logprobs).reshape(-1), advantages.reshape(-1)
-                b_returns, b_values = returns.reshape(-1), torch.from_numpy(values).reshape(-1)
-
-                sums, n_minibatches = {}, 0
-                b_inds = np.arange(batch_size)
-                for epoch in range(args.update_epochs):
-                    np.random.shuffle(b_inds)
-                    for start in range(0, batch_size, minibatch_size):
-                        mb = torch.as_tensor(b_inds[start : start + minibatch_size])
-                        newlogprob, entropy, newvalue = agent.evaluate(b_obs[mb].to(device), b_actions[mb].to(device))
-                        loss, stats = sppo_loss(
-                            newlogprob,
-                            entropy,
-                            b_logprobs[mb].to(device),
-                            b_advantages[mb].to(device),
-                            newvalue,
-                            b_returns[mb].to(device),
-                            b_values[mb].to(device),
-                            alpha=args.alpha,
-                            beta=args.beta,
-                            z=args.z,
-                            clip_coef=args.clip_coef,
-                            ent_coef=args.ent_coef,
-                            vf_coef=args.vf_coef,
-                            norm_adv=args.norm_adv,
-                            clip_vloss=args.clip_vloss,
+                    raw_obs, raw_reward, terminations, truncations, infos = envs.step(policy.to_env(action))
+                    next_done = np.logical_or(terminations, truncations)
+                    # VecNormalize order: statistics from the clean reward and the new observation, then N(0, sigma^2)
+                    # noise on top of the normalised reward (the paper's placement)
+                    reward = normalizer.reward(raw_reward, next_done)
+                    if args.reward_noise_std > 0:
+                        reward = reward + noise_rng.normal(0.0, args.reward_noise_std, size=reward.shape)
+                    next_obs = normalizer.obs(raw_obs, update=True)
+                    if "final_info" in infos:
+                        reward = bootstrap_truncated(
+                            reward, terminations, truncations, infos["final_obs"], value_fn, args.gamma
                         )
-                        optimizer.zero_grad()
-                        what = (
-                            None
-                            if torch.isfinite(loss)
-                            else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
-                        )
-                        if what is None:
-                            loss.backward()
-                            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                            what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
-                        if what is not None:  # checked before the step: the weights are still finite
-                            diverged(f"{what} in epoch {epoch + 1}")
-                        optimizer.step()
-                        for k, v in stats.items():  # summed on the device: no host sync per minibatch
-                            sums[k] = sums.get(k, 0.0) + v
-                        n_minibatches += 1
-                # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
-                if (bad := first_non_finite(agent, optimizer)) is not None:
-                    diverged(f"{bad} after the update's last step")
-                sums = {k: float(v) for k, v in sums.items()}
-                if not bins:
-                    sums.pop("reverse_loss")  # a Gaussian has densities, not probabilities: no reverse loss
+                        episode = infos["final_info"].get("episode")
+                        for i in np.flatnonzero(infos["final_info"].get("_episode", [])):
+                            recent.append(float(episode["r"][i]))
+                            writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
+                            writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)
+                    if recorder is not None:  # the first env's frames, while one of its episodes is recorded
+                        if "final_info" in infos and infos["final_info"].get("_episode", [False])[0]:
+                            recorder.end_episode()
+                        if recorder.recording():
+                            recorder.frame(envs.envs[0].render())
+                    rewards[step] = reward
+                next_value = agent.get_value(torch.from_numpy(next_obs).to(device)).cpu()
+            advantages, returns = gae(
+                torch.from_numpy(rewards),
+                torch.from_numpy(values),
+                torch.from_numpy(dones),
+                next_value,
+                torch.from_numpy(next_done.astype(np.float32)),
+                args.gamma,
+                args.gae_lambda,
+            )
 
-                y_pred, y_true = b_values.numpy(), b_returns.numpy()
-                var_y = np.var(y_true)
-                explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-                sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
-                sps = int((global_step - start_step) / (time.time() - start_time))
+            b_obs = torch.from_numpy(obs).reshape(-1, obs_dim)
+            b_actions = torch.from_numpy(actions).reshape(-1, action_dim)
+            b_logprobs, b_advantages = torch.from_numpy(logprobs).reshape(-1), advantages.reshape(-1)
+            b_returns, b_values = returns.reshape(-1), torch.from_numpy(values).reshape(-1)
 
-                writer.add_scalar("charts/learning_rate", lr, global_step)
-                for k, v in sums.items():
-                    writer.add_scalar(f"losses/{k}", v / n_minibatches, global_step)
-                writer.add_scalar("losses/explained_variance", explained_var, global_step)
-                writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
-                writer.add_scalar("charts/SPS", sps, global_step)
-                if not bins:
-                    writer.add_scalar("charts/action_std", agent.log_std.exp().mean().item(), global_step)
-                mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                print(
-                    f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                    f"actor {sums['actor_loss'] / n_minibatches:.4f}  value {sums['value_loss'] / n_minibatches:.4f}  "
-                    f"sign-change {sign_change_rate:.1f}%",
-                    flush=True,
-                )
-                if iteration == num_iterations or (next_eval is not None and global_step >= next_eval):
-                    run_evaluation()
-                    next_eval = next_eval and (global_step // args.eval_every + 1) * args.eval_every
-                writer.flush()
-
-                state = snapshot(iteration)
-                if args.checkpoint_every and iteration % args.checkpoint_every == 0:
-                    save(state)
-                if stop:
-                    if saved[-1:] != [iteration]:
-                        save(state)
-                    print(f"\ninterrupted; saved the state after update {iteration} to {ckpt_path}", file=sys.stderr)
-                    sys.exit(EXIT_INTERRUPTED)
-                if (
-                    args.stop_after_updates
-                    and iteration - start_iteration + 1 >= args.stop_after_updates
-                    and iteration < num_iterations
-                ):
-                    save(state)
-                    print(f"stopped after {args.stop_after_updates} updates; continue with --resume {ckpt_path}")
-                    break
-            if iteration == num_iterations:
-                save(state)
-                if args.save_model:
-                    model_path = os.path.join(run_path, "model.pt")  # portable: torch.load(model_path)["model"]
-                    torch.save(
-                        {
-                            "script": SCRIPT,
-                            "version": CHECKPOINT_VERSION,
-                            "kind": "model",
-                            "args": asdict(args),
-                            "global_step": global_step,
-                            "model": agent.state_dict(),
-                            "normalizer": normalizer.state_dict(),
-                        },
-                        model_path,
+            sums, n = {}, 0
+            b_inds = np.arange(batch_size)
+            for epoch in range(args.update_epochs):
+                np.random.shuffle(b_inds)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = torch.as_tensor(b_inds[start : start + minibatch_size])
+                    newlogprob, entropy, newvalue = agent.evaluate(b_obs[mb].to(device), b_actions[mb].to(device))
+                    loss, stats = sppo_loss(
+                        newlogprob,
+                        entropy,
+                        b_logprobs[mb].to(device),
+                        b_advantages[mb].to(device),
+                        newvalue,
+                        b_returns[mb].to(device),
+                        b_values[mb].to(device),
+                        alpha=args.alpha,
+                        beta=args.beta,
+                        z=args.z,
+                        clip_coef=args.clip_coef,
+                        ent_coef=args.ent_coef,
+                        vf_coef=args.vf_coef,
+                        norm_adv=args.norm_adv,
+                        clip_vloss=args.clip_vloss,
                     )
-                    print(f"model saved to {model_path}")
-            writer.close()
-    except (
-        WriteError,
-        OSError,
-    ) as e:  # a full disk, a failing or read-only mount: one line; the last checkpoint stands
-        why = e if isinstance(e, WriteError) else f"cannot write to {run_path!r}: {e.strerror or e}"
-        print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
-        sys.exit(EXIT_IO_ERROR)
-    finally:
-        if recorder is not None:
-            recorder.close()
-        envs.close()
-        with contextlib.suppress(OSError):
-            writer.close()
-        if args.track:
-            import wandb
+                    optimizer.zero_grad()
+                    what = (
+                        None if torch.isfinite(loss) else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                    )
+                    if what is None:
+                        loss.backward()
+                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                        what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+                    if what is not None:  # checked before the step: the weights are still finite
+                        run.diverged(f"{what} in epoch {epoch + 1}", state, global_step)
+                    optimizer.step()
+                    for k, v in stats.items():  # summed on the device: no host sync per minibatch
+                        sums[k] = sums.get(k, 0.0) + v
+                    n += 1
+            # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
+            if (bad := first_non_finite(agent, optimizer)) is not None:
+                run.diverged(f"{bad} after the update's last step", state, global_step)
 
-            wandb.finish()
-        os.close(lock)
-    return run_path
+            y_pred, y_true = b_values.numpy(), b_returns.numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            log_update(writer, agent, iteration, num_iterations, global_step, lr, sums, n, explained_var, sps, recent)
+            if iteration == num_iterations or (next_eval is not None and global_step >= next_eval):
+                evaluate_and_log(policy, args, eval_seed, writer, global_step)
+                next_eval = next_eval and (global_step // args.eval_every + 1) * args.eval_every
+            writer.flush()
+
+            state = checkpoint_state(iteration, global_step, next_eval, agent, optimizer, normalizer, noise_rng, recent)
+            done = iteration == num_iterations
+            pause = bool(args.stop_after_updates) and iteration - start_iteration + 1 >= args.stop_after_updates
+            pause = pause and not done  # --stop-after-updates: a time-limited cluster job's slice
+            if done or stop or pause or (args.checkpoint_every and iteration % args.checkpoint_every == 0):
+                run.save(state)
+            if stop:
+                run.interrupted(iteration)
+            if pause:
+                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {run.checkpoint}")
+                break
+        if iteration == num_iterations and args.save_model:
+            saved = {"model": agent.state_dict(), "normalizer": normalizer.state_dict()}  # what evaluating needs
+            save_model(run.path, SCRIPT, CHECKPOINT_VERSION, asdict(args), global_step, **saved)
+    return run.path
 
 
 if __name__ == "__main__":

@@ -241,7 +241,10 @@ def test_same_seed_same_losses(script, tmp_path):
 
 # Each arm's first updates, as the code before the speed-ups (commit 985792d) logged them on an x86-64 (AVX-512) CPU with
 # one torch thread: the optimisations changed no bit of what the scripts learn there. Another thread count or CPU
-# may round differently in the last bits (about 1e-5 of the reverse loss over an update for 2 threads vs 1).
+# may round differently in the last bits (about 1e-5 of the reverse loss over an update for 2 threads vs 1). The first
+# update's values come before any step and hold to 1e-5; the second's follow one update, which carries last-bit
+# differences forward: on an AMD EPYC, dsppo's second reverse loss moves by 3e-5 relative, its policy loss (a
+# near-cancellation of terms of order 1e-2) by 6e-8 absolute. A change to the algorithm moves them by far more.
 FIRST_UPDATES = {
     "dsppo": {
         "policy_loss": [-0.00642954092, -0.00236782199],
@@ -302,7 +305,9 @@ def test_first_updates_match_the_values_recorded_before_the_speedups(arm, tmp_pa
     finally:
         torch.set_num_threads(threads)
     for name, expected in FIRST_UPDATES[arm].items():
-        assert [v for _, v in logged[f"losses/{name}"]] == pytest.approx(expected, rel=1e-5, abs=1e-9), name
+        got = [v for _, v in logged[f"losses/{name}"]]
+        assert got[0] == pytest.approx(expected[0], rel=1e-5, abs=1e-9), name
+        assert got[1:] == pytest.approx(expected[1:], rel=1e-4, abs=1e-7), name
 
 
 @pytest.mark.parametrize("script", MODULES)

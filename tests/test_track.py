@@ -102,9 +102,11 @@ def test_track_writes_an_offline_wandb_run_with_our_tags_and_a_resume_continues_
 
 
 def test_track_without_wandb_is_one_line_before_any_work(monkeypatch, capsys):
-    real = sppo_continuous_discrete.importlib.util.find_spec
+    import importlib.util  # symrl_utils.cli asks it whether wandb is installed
+
+    real = importlib.util.find_spec
     monkeypatch.setattr(
-        sppo_continuous_discrete.importlib.util,
+        importlib.util,
         "find_spec",
         lambda name, *a: None if name == "wandb" else real(name, *a),
     )
