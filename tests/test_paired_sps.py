@@ -2,6 +2,7 @@
 --dry-run, the SPS-from-logs arithmetic, bad input as one line, and a tiny --profile run (no side venv is built)."""
 
 import os
+import subprocess
 import sys
 import time
 
@@ -155,3 +156,14 @@ def test_profile_categories_sum_to_the_wall_time():
         torch.nn.utils.clip_grad_norm_,
     ]
     assert all(a is b for a, b in zip(before, after))
+
+
+def test_ab_sps_refuses_bad_input_in_one_line(tmp_path):
+    ab = os.path.join(ROOT, "benchmark", "ab_sps.py")
+    for argv, message in (
+        (["--before", ROOT, "--rounds", "2"], "--rounds must be >= 3"),
+        (["--before", ROOT, "--only", "nope"], "unknown script 'nope'"),
+        (["--before", str(tmp_path)], f"no sppo_atari.py in {tmp_path}"),
+    ):
+        p = subprocess.run([sys.executable, ab, *argv], capture_output=True, text=True)
+        assert p.returncode == 2 and message in p.stderr.strip().splitlines()[-1], p.stderr
