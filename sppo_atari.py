@@ -799,6 +799,30 @@ def restore(checkpoint: dict, args: Args, agent, optimizer, noise_rng, envs, dev
     return next_obs, np.ones(args.num_envs, dtype=bool)
 
 
+def log_update(writer, iteration, num_iterations, global_step, lr, clip_coef, sums, n, explained_var, flip_rate, sps,
+               recent):  # fmt: skip
+    """The losses (each the mean over `n` minibatches of its sum in `sums`) and the charts at `global_step`, and one
+    progress line."""
+    sums = {k: float(v) for k, v in sums.items()}  # the one host sync of the update's statistics
+    sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
+    writer.add_scalar("charts/learning_rate", lr, global_step)
+    writer.add_scalar("charts/clip_coef", clip_coef, global_step)
+    for k, v in sums.items():
+        writer.add_scalar(f"losses/{k}", v / n, global_step)
+    writer.add_scalar("losses/explained_variance", explained_var, global_step)
+    writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
+    writer.add_scalar("charts/bsc_flip_rate", flip_rate, global_step)
+    writer.add_scalar("charts/SPS", sps, global_step)
+    writer.flush()
+    mean10 = f"{np.mean(recent):.1f}" if recent else "n/a"
+    print(
+        f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
+        f"actor {sums['actor_loss'] / n:.4f}  reverse {sums['reverse_loss'] / n:.4f}  "
+        f"value {sums['value_loss'] / n:.4f}  sign-change {sign_change_rate:.1f}%",
+        flush=True,
+    )
+
+
 def main(args: Args, checkpoint: dict | None = None):
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
@@ -970,30 +994,13 @@ def main(args: Args, checkpoint: dict | None = None):
             # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
             if (bad := first_non_finite(agent, optimizer)) is not None:
                 run.diverged(f"{bad} after the update's last step", before, global_step)
-            sums = {k: float(v) for k, v in sums.items()}
 
             y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
             var_y = np.var(y_true)
             explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-            sign_change_rate = 100.0 * sums.pop("sign_changes") / max(sums.pop("nonzero_advantages"), 1)
             sps = int((global_step - start_step) / (time.time() - start_time))
-
-            writer.add_scalar("charts/learning_rate", lr, global_step)
-            writer.add_scalar("charts/clip_coef", clip_coef, global_step)
-            for k, v in sums.items():
-                writer.add_scalar(f"losses/{k}", v / n_minibatches, global_step)
-            writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/adv_sign_change_rate", sign_change_rate, global_step)
-            writer.add_scalar("charts/bsc_flip_rate", flips / batch_size, global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
-            writer.flush()
-            mean10 = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-            print(
-                f"update {iteration}/{num_iterations}  step {global_step}  SPS {sps}  return(last 10) {mean10}  "
-                f"actor {sums['actor_loss'] / n_minibatches:.4f}  reverse {sums['reverse_loss'] / n_minibatches:.4f}  "
-                f"value {sums['value_loss'] / n_minibatches:.4f}  sign-change {sign_change_rate:.1f}%",
-                flush=True,
-            )
+            log_update(writer, iteration, num_iterations, global_step, lr, clip_coef, sums, n_minibatches,
+                       explained_var, flips / batch_size, sps, recent_returns)  # fmt: skip
 
             done = iteration == num_iterations
             pause = bool(args.stop_after_updates) and iteration - start_iteration + 1 >= args.stop_after_updates

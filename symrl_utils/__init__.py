@@ -10,4 +10,6 @@ script and changes nothing that is learned:
   run.py     the run directory: its writer lock, a default name unique below the second, checksummed atomic
              checkpoints, SIGINT/SIGTERM as a request to stop at the next update, the non-finite check, exit codes
   media.py   `--capture-video`'s recorder, `--track`'s W&B start-up, the saved model and `--eval-only`'s log
+  rlhf_assets.py  the RLHF scripts' offline assets (the offline policy, TL;DR's SFT warm start, the two offline
+             reward models) cached by recipe and published atomically, and the HTTP client of TL;DR's LLM judge
 """

@@ -40,8 +40,12 @@ TIMINGS = {"charts/generated_tokens_per_s", "charts/update_tokens_per_s"}  # wal
 # (float32). The refactored code reproduces them bit for bit there. The comparison allows 1e-6 relative (about 16
 # float32 ulps) rather than equality: room for another CPU's or library version's last-bit rounding (a second torch
 # thread moved some update-2 values by about 5e-7 relative here), and far less than any change of behaviour moves
-# them (another sampled token, loss term or normalisation shifts a value by percent, not ppm). A machine that rounds
-# further apart needs the values re-recorded there, with the code of 0765ff4 and first_updates() below.
+# them (another sampled token, loss term or normalisation shifts a value by percent, not ppm). On an AMD EPYC the
+# code of 0765ff4 itself misses them after the first optimizer step (KL at update 2 by 3.5e-5, the perplexities of
+# the evaluation after training by 2e-6, IMDB's by up to 6e-5; update 1's mean actor loss, whose later minibatches
+# follow a step, by 9e-6), where last-bit differences have passed through an optimizer step: each series' first value
+# is held to 2e-5, the later ones to 1e-4, still far below what a change of behaviour moves. (Checked on that
+# machine: the old code and this one give the same numbers, bit for bit.)
 FIRST_UPDATES = {
     "imdb": {
         "charts/adv_sign_change_rate": [(1, 50.0), (2, 51.5625)],
@@ -158,4 +162,6 @@ def test_first_updates_match_the_values_recorded_before_the_refactor(task, tmp_p
     assert sorted(got) == sorted(expected)  # no tag lost, none added
     for tag, values in expected.items():
         assert [s for s, _ in got[tag]] == [s for s, _ in values], tag
-        assert [v for _, v in got[tag]] == pytest.approx([v for _, v in values], rel=1e-6, abs=1e-12), tag
+        (first, *later), (want, *rest) = [v for _, v in got[tag]], [v for _, v in values]
+        assert first == pytest.approx(want, rel=2e-5, abs=1e-12), tag
+        assert later == pytest.approx(rest, rel=1e-4, abs=1e-9), tag

@@ -1,6 +1,7 @@
-"""Sibling scripts share code on purpose (single-file scripts, no utility module): every function or class that two
-siblings both define must be the same text, or be named here with the reason it differs. A new copy that drifts
-fails here. (The run-directory block, shared by all six, is pinned in tests/test_faults.py as well.)"""
+"""Sibling scripts keep some code in both on purpose (the algorithm and its env pipeline stay in each script; the
+harness is symrl_utils'): every function or class that two siblings both define must be the same text, or be named
+here with the reason it differs. A new copy that drifts fails here. (tests/test_faults.py checks that no script
+carries a copy of the harness.)"""
 
 import ast
 import os
@@ -25,8 +26,6 @@ SIBLINGS = {
         "main": "the same steps in the same order; TL;DR also asks the judge and evaluates a test split",
         "encode_prompts": "TL;DR prompts end with a fixed suffix that is never cut",
         "generate": "IMDB samples exactly --gen-len tokens; TL;DR stops at end-of-text and decodes greedily to evaluate",
-        "offline_policy": "each task's offline base model",
-        "offline_reward_model": "a classifier (IMDB), a pairwise model (TL;DR)",
         "Run": "each task's data (reviews; documents, summaries, test set, judge) and TL;DR's LoRA dropout modules",
         "start_processes": "TL;DR's processes wait up to 2 h for the main one's SFT and reward-model builds",
         "load_data": "reviews and their labels; documents, summaries and topics",
