@@ -27,14 +27,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # per script: a setting that logs every update for long enough to measure (a few seconds a run on one core)
 SETTINGS = {
     "sppo_atari": ["--env-id", "Breakout", "--num-envs", "8", "--num-steps", "128", "--num-minibatches", "4",
-                   "--update-epochs", "2", "--total-timesteps", "8192", "--env-threads", "1"],
-    "sa2c_atari": ["--env-id", "Breakout", "--num-envs", "16", "--num-steps", "5", "--total-timesteps", "16000",
+                   "--update-epochs", "2", "--total-timesteps", "4096", "--env-threads", "1"],
+    "sa2c_atari": ["--env-id", "Breakout", "--num-envs", "16", "--num-steps", "5", "--total-timesteps", "4000",
                    "--log-every", "20", "--env-threads", "1"],
     "sppo_continuous_discrete": ["--env-id", "Hopper", "--num-envs", "1", "--num-steps", "512",
-                                 "--num-minibatches", "8", "--update-epochs", "4", "--total-timesteps", "6144",
+                                 "--num-minibatches", "8", "--update-epochs", "4", "--total-timesteps", "3072",
                                  "--eval-every", "0", "--eval-episodes", "1"],
-    "sa2c_continuous_discrete": ["--env-id", "HalfCheetah", "--total-timesteps", "64000", "--eval-every", "0",
-                                 "--eval-episodes", "1", "--log-every", "100"],
+    "sa2c_continuous_discrete": ["--env-id", "HalfCheetah", "--total-timesteps", "16000", "--eval-every", "0",
+                                 "--eval-episodes", "1", "--log-every", "20"],
 }  # fmt: skip
 
 
