@@ -1102,8 +1102,11 @@ def instrument(prof, module):
     if hasattr(module, "get_env_state"):
         prof.patch(module, "get_env_state", "checkpoint (state copies, torch.save)")
     # the checksummed, fsynced write around torch.save; and the NaN guard's look at the weights after each update
-    prof.patch(module, "save_checkpoint", "checkpoint (state copies, torch.save)")
-    prof.patch(module, "first_non_finite", "optimizer (zero_grad, grad clip, step)")
+    import symrl_utils.run  # the scripts write checkpoints through symrl_utils.run.RunDir
+
+    prof.patch(symrl_utils.run, "save_checkpoint", "checkpoint (state copies, torch.save)")
+    if hasattr(module, "first_non_finite"):
+        prof.patch(module, "first_non_finite", "optimizer (zero_grad, grad clip, step)")
     if callable(getattr(module, "evaluate", None)):
         prof.patch(module, "evaluate", "evaluation")
 
