@@ -44,9 +44,11 @@ run_job() {
     [ -z "$results" ] || export_result "$dir" "$results/$name.json" "$log"
     echo skipped >"$status"; return 0
   fi
-  if command -v flock >/dev/null; then  # a second task on the same job (a resubmitted sweep) leaves it to the first
+  # a second task on the same job (a resubmitted sweep) leaves it to the first. It waits a few seconds first: a task
+  # just killed (kill -9, scancel) holds the lock until its large Python process has finished exiting
+  if command -v flock >/dev/null; then
     exec {jobfd}>"$dir/.job.lock"
-    flock -n "$jobfd" || { echo "run.sh: job $name is running elsewhere; leaving it to that task" >&2; return 0; }
+    flock -w "${SYMRL_JOB_LOCK_WAIT:-5}" "$jobfd" || { echo "run.sh: job $name is running elsewhere; leaving it to that task" >&2; return 0; }
   fi
   local ckpt="" resume=()
   [ -f "$dir/checkpoint.pt" ] && ckpt="$dir/checkpoint.pt"

@@ -627,6 +627,17 @@ def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)  # no checkpoint yet: --checkpoint-every 0
     proc.wait()
     run = os.path.join(sweep, "jobs", "DPPO__InvertedDoublePendulum__n0__s1")
+    # the killed job is dead once the OS drops its lock (a large process takes a moment to exit; CI once saw the
+    # rerun find the job still "running elsewhere")
+    fd = os.open(os.path.join(run, ".job.lock"), os.O_RDWR)
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            assert time.time() < deadline, "the killed job never exited"
+            time.sleep(0.1)
+    os.close(fd)
     assert not os.path.exists(os.path.join(run, "checkpoint.pt")) and glob.glob(os.path.join(run, "events.*"))
     p = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert "1 done (0 resumed)" in p.stdout, p.stdout + p.stderr
