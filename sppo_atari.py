@@ -19,22 +19,28 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 import ale_py
-import cv2
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 from ale_py.registration import rom_id_to_name
-from ale_py.vector_env import AtariVectorEnv
 from torch.distributions.categorical import Categorical
 
 from symrl_utils import cli
-from symrl_utils.media import VideoRecorder, log_evaluation, open_writer, save_model, start_tracking
-from symrl_utils.run import (
-    RunDir,
-    first_non_finite,
-    run_path,
+from symrl_utils.atari import (
+    AleVectorEnv,
+    EpisodeScore,
+    EpisodicLife,
+    FireReset,
+    FrameStack,
+    GreyResize,
+    MaxAndSkip,
+    NoopReset,
+    get_env_state,
+    set_env_state,
 )
+from symrl_utils.media import VideoRecorder, log_evaluation, open_writer, save_model, start_evaluation, start_tracking
+from symrl_utils.run import RunDir, first_non_finite
 
 gym.register_envs(ale_py)
 SCRIPT = "sppo_atari"
@@ -189,28 +195,27 @@ def parse_args(argv=None):
     except ValueError as e:
         fail("--env-id", str(e))
     cli.check_resume(SCRIPT, args, checkpoint, RESUME_MAY_CHANGE, "the agent")
-    if not args.alpha > 0:
-        fail("--alpha", f"must be > 0 (got {args.alpha})")
-    if not args.beta >= 0:
-        fail("--beta", f"must be >= 0 (got {args.beta})")
-    if not args.z < 0:
-        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
-    if not 0 <= args.bsc <= 1:
-        fail("--bsc", f"is a probability, must be in [0, 1] (got {args.bsc})")
-    for name in ("eval_episodes", "num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps"):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (
-        ("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"),
-        ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
-        ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"),
-        ("clip_coef", args.clip_coef > 0, "> 0"),
-        ("ent_coef", args.ent_coef >= 0, ">= 0"),
-        ("vf_coef", args.vf_coef >= 0, ">= 0"),
-        ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
-    ):
-        if not ok:
-            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
+    cli.check_ranges(
+        SCRIPT,
+        args,
+        alpha="must be > 0",
+        beta="must be >= 0",
+        z="must be < 0: it stands for log 0",
+        bsc="is a probability, must be in [0, 1]",
+        eval_episodes="must be >= 1",
+        num_envs="must be >= 1",
+        num_steps="must be >= 1",
+        num_minibatches="must be >= 1",
+        update_epochs="must be >= 1",
+        total_timesteps="must be >= 1",
+        learning_rate="must be in (0, 1]",
+        gamma="must be in (0, 1]",
+        gae_lambda="must be in [0, 1]",
+        clip_coef="must be > 0",
+        ent_coef="must be >= 0",
+        vf_coef="must be >= 0",
+        max_grad_norm="must be > 0",
+    )
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         fail(
@@ -219,177 +224,20 @@ def parse_args(argv=None):
         )
     if args.total_timesteps < batch_size:
         fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
-    if args.checkpoint_every < 0:
-        fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
-    if args.env_threads < 0:
-        fail("--env-threads", f"must be >= 0 (got {args.env_threads})")
-    if args.stop_after_updates is not None and args.stop_after_updates < 1:
-        fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
+    cli.check_ranges(
+        SCRIPT, args, checkpoint_every="must be >= 0", env_threads="must be >= 0", stop_after_updates="must be >= 1"
+    )
     return args, checkpoint
 
 
 # ------------------------------------------------------------------------------------------------
-# Environment: the SB3 AtariWrapper pipeline the paper used, written out so that every wrapper's state
-# can be checkpointed. Inner to outer: raw score -> no-op starts -> skip 4 + max-pool -> episodic life
-# -> FIRE on reset -> 84x84 grey -> 4-frame stack. Reward clipping and BSC noise happen in main(),
-# where they are visible, so the logged score stays the raw one. Frames come grey from the ALE (its
-# palette's luminance, max-pooled in grey, as gymnasium's AtariPreprocessing does); SB3 max-pools RGB
+# Environment: the SB3 AtariWrapper pipeline the paper used, its wrappers written out (in symrl_utils/atari.py)
+# so that every wrapper's state can be checkpointed. Inner to outer: raw score -> no-op starts -> skip 4 +
+# max-pool -> episodic life -> FIRE on reset -> 84x84 grey -> 4-frame stack. Reward clipping and BSC noise
+# happen in main(), where they are visible, so the logged score stays the raw one. Frames come grey from the
+# ALE (its palette's luminance, max-pooled in grey, as gymnasium's AtariPreprocessing does); SB3 max-pools RGB
 # and converts with OpenCV's weights, which gives slightly different pixel values.
 # ------------------------------------------------------------------------------------------------
-class Stateful:
-    """Mixin: the attributes named in `state_keys` are what a checkpoint needs to continue this wrapper."""
-
-    state_keys: tuple = ()
-
-    def get_state(self):
-        return {k: copy.deepcopy(getattr(self, k)) for k in self.state_keys}
-
-    def set_state(self, state):
-        for k, v in state.items():
-            setattr(self, k, copy.deepcopy(v))
-
-
-class EpisodeScore(Stateful, gym.Wrapper):
-    """Innermost: sums the raw, unclipped, noise-free reward over a whole game (all lives).
-
-    On game over (or the 108k-frame truncation) it puts {"r": score, "l": frames} in info["episode"];
-    the length is in emulator frames (4 per agent step), as in CleanRL.
-    """
-
-    state_keys = ("score", "frames")
-
-    def reset(self, **kwargs):
-        self.score, self.frames = 0.0, 0
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.score += float(reward)
-        self.frames += 1
-        if terminated or truncated:
-            info["episode"] = {"r": self.score, "l": self.frames}
-        return obs, reward, terminated, truncated, info
-
-
-class NoopReset(gym.Wrapper):
-    """After a real reset, take U{1..noop_max} no-ops (drawn from the game's own seeded RNG)."""
-
-    def __init__(self, env, noop_max=30):
-        super().__init__(env)
-        self.noop_max = noop_max
-        assert env.unwrapped.get_action_meanings()[0] == "NOOP"
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        for _ in range(self.unwrapped.np_random.integers(1, self.noop_max + 1)):
-            obs, _, terminated, truncated, info = self.env.step(0)
-            if terminated or truncated:
-                obs, info = self.env.reset()
-        return obs, info
-
-
-class MaxAndSkip(Stateful, gym.Wrapper):
-    """Repeat the action `skip` frames, sum the rewards, max-pool the last two frames (flicker)."""
-
-    state_keys = ("frames",)  # an early game over pools with the previous step's frame
-
-    def __init__(self, env, skip=4):
-        super().__init__(env)
-        self.skip = skip
-        self.frames = np.zeros((2, *env.observation_space.shape), dtype=np.uint8)
-
-    def step(self, action):
-        total, terminated, truncated, info = 0.0, False, False, {}
-        for i in range(self.skip):
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            if i >= self.skip - 2:
-                self.frames[i - (self.skip - 2)] = obs
-            total += float(reward)
-            if terminated or truncated:
-                break
-        # on an early stop the last frame is paired with a stale one, as in SB3/baselines
-        return self.frames.max(axis=0), total, terminated, truncated, info
-
-
-class EpisodicLife(Stateful, gym.Wrapper):
-    """A lost life ends the *training* episode (terminated, no bootstrap); the game resets only at game over."""
-
-    state_keys = ("lives", "game_over")
-
-    def __init__(self, env):
-        super().__init__(env)
-        self.lives, self.game_over = 0, True
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.game_over = terminated or truncated
-        lives = self.unwrapped.ale.lives()
-        if 0 < lives < self.lives:
-            terminated = True
-        self.lives = lives
-        return obs, reward, terminated, truncated, info
-
-    def reset(self, **kwargs):
-        if self.game_over:
-            obs, info = self.env.reset(**kwargs)
-        else:  # continue the same game from the state after the lost life
-            obs, _, terminated, truncated, info = self.env.step(0)
-            if terminated or truncated:  # rare: the no-op itself ended the game (its score is not logged)
-                obs, info = self.env.reset(**kwargs)
-        self.game_over = False
-        self.lives = self.unwrapped.ale.lives()
-        return obs, info
-
-
-class FireReset(gym.Wrapper):
-    """Press FIRE after every reset (real or life loss) in games that need it to start."""
-
-    def __init__(self, env):
-        super().__init__(env)
-        assert env.unwrapped.get_action_meanings()[1] == "FIRE" and env.action_space.n >= 3
-
-    def reset(self, **kwargs):
-        self.env.reset(**kwargs)
-        for action in (1, 2):  # FIRE, then another action, as in SB3/baselines
-            obs, _, terminated, truncated, info = self.env.step(action)
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        return obs, info
-
-
-class GreyResize(gym.ObservationWrapper):
-    def __init__(self, env, size=84):
-        super().__init__(env)
-        self.size = size
-        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
-
-    def observation(self, obs):
-        return cv2.resize(obs, (self.size, self.size), interpolation=cv2.INTER_AREA)
-
-
-class FrameStack(Stateful, gym.Wrapper):
-    """Last `k` frames, channel-first; zero-padded after a reset, like SB3's VecFrameStack."""
-
-    state_keys = ("stack",)
-
-    def __init__(self, env, k=4):
-        super().__init__(env)
-        self.stack = np.zeros((k, *env.observation_space.shape), dtype=np.uint8)
-        self.observation_space = gym.spaces.Box(0, 255, self.stack.shape, np.uint8)
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self.stack[:] = 0
-        self.stack[-1] = obs
-        return self.stack.copy(), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.stack[:-1] = self.stack[1:]
-        self.stack[-1] = obs
-        return self.stack.copy(), reward, terminated, truncated, info
-
-
 def make_env(env_id, noop_max=30):
     def thunk():
         # frameskip=1: MaxAndSkip does the skipping. A v5 id keeps its sticky actions (0.25); v4 has none.
@@ -405,111 +253,6 @@ def make_env(env_id, noop_max=30):
         return FrameStack(env, 4)
 
     return thunk
-
-
-def get_env_state(env) -> dict:
-    """Everything needed to continue one environment exactly: emulator + its RNG, and each wrapper's state."""
-    state = {
-        "ale": env.unwrapped.clone_state(include_rng=True),
-        "np_random": env.unwrapped.np_random.bit_generator.state,
-    }
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, Stateful):
-            state[type(env).__name__] = env.get_state()
-        env = env.env
-    return state
-
-
-def set_env_state(env, state: dict):
-    env.unwrapped.restore_state(state["ale"])
-    env.unwrapped.np_random.bit_generator.state = state["np_random"]
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, Stateful):
-            env.set_state(state[type(env).__name__])
-        env = env.env
-
-
-class AleVectorEnv:
-    """`--env-backend ale-vector`: the pipeline above, stepped by ale-py's C++ vector env (a thread pool that
-    emulates, skips 4 with max-pool, converts to grey, resizes 84x84 with OpenCV's INTER_AREA and stacks 4 frames).
-
-    Its step returns what SyncVectorEnv returns over the wrappers (SAME_STEP autoreset, `final_obs`, the raw
-    score in `final_info["episode"]`). What the C++ env does not do the way SB3's wrappers do is kept here:
-    - episodic life: ALE's own `episodic_life` resets the whole *game* on a life loss; SB3's ends the training
-      episode and plays on. So it runs with `episodic_life=False`, and a lost life is marked as a termination
-      here, with the frame stack zero-padded after it as FrameStack's reset does.
-    - the full-game raw score (all lives) and length: `reward_clipping=False`, summed here.
-    What cannot be matched, and docs/usage.md lists: ALE presses FIRE for one frame *before* U{0..28} no-op frames
-    on a real reset (SB3: U{1..30} no-ops, then FIRE and action 2 as two skipped steps), and after a lost life
-    it does not press anything (SB3: NOOP, FIRE, 2, unseen by the agent): the agent presses FIRE itself. Its
-    108k-frame limit counts from after the reset's no-ops, and the emulator state cannot be saved (a resume
-    restarts the games).
-    """
-
-    def __init__(self, env_id, num_envs, threads=0, noop_max=30, fire_reset=True):  # (the test pins the no-ops)
-        spec = gym.registry[env_id].kwargs  # the id's game, sticky actions, action set and frame limit
-        self.envs = AtariVectorEnv(
-            spec["game"],
-            num_envs,
-            num_threads=threads,
-            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-            repeat_action_probability=spec["repeat_action_probability"],
-            full_action_space=spec["full_action_space"],
-            max_num_frames_per_episode=spec["max_num_frames_per_episode"],
-            frameskip=4,
-            maxpool=True,
-            grayscale=True,
-            img_height=84,
-            img_width=84,
-            stack_num=4,
-            noop_max=noop_max,
-            use_fire_reset=fire_reset,
-            episodic_life=False,
-            reward_clipping=False,
-        )
-        self.num_envs = num_envs
-        self.single_observation_space = self.envs.single_observation_space
-        self.single_action_space = self.envs.single_action_space
-        self.score = np.zeros(num_envs)
-        self.lives = np.zeros(num_envs, dtype=np.int32)
-        self.start = np.zeros(num_envs, dtype=np.int64)  # emulator frame at which each game began
-        self.fresh = np.zeros(num_envs, dtype=np.int64)  # frames in the stack since the training episode began
-
-    def _new_games(self, info, mask):
-        self.score[mask] = 0.0
-        self.start[mask] = (info["frame_number"] - info["episode_frame_number"])[mask]
-        self.fresh[mask] = 1
-
-    def reset(self, seed=None):
-        obs, info = self.envs.reset(seed=seed)
-        self.lives = info["lives"].copy()
-        self._new_games(info, np.ones(self.num_envs, dtype=bool))
-        return obs, {}
-
-    def step(self, actions):
-        obs, reward, game_over, truncated, info = self.envs.step(actions)
-        self.score += reward
-        lives = info["lives"]  # after a game over: the new game's
-        done = game_over | truncated
-        lost_life = ~done & (0 < lives) & (lives < self.lives)
-        self.lives = lives.copy()
-        self.fresh += 1
-        infos = {}
-        if done.any():
-            start = info["frame_number"] - info["episode_frame_number"]
-            infos["final_obs"] = np.array(
-                [info["final_obs"][i] if d else None for i, d in enumerate(done)], dtype=object
-            )
-            infos["final_info"] = {"episode": {"r": self.score.copy(), "l": start - self.start}, "_episode": done}
-            self._new_games(info, done)
-        self.fresh[lost_life] = 1
-        pad = self.fresh < 4
-        if pad.any():  # frames from before a lost life are zeros, as after FrameStack's reset
-            obs[pad] *= (np.arange(4) >= 4 - self.fresh[pad, None])[:, :, None, None].astype(np.uint8)
-        return obs, reward.astype(np.float64), game_over | lost_life, truncated, infos
-
-    def close(self):
-        self.envs.close()
 
 
 def make_vector_env(env_id, num_envs, backend="ale-vector", threads=0):
@@ -703,7 +446,7 @@ def evaluate(agent, env_id, episodes, seed, backend, device, sample=False, recor
         logits = agent.get_logits_and_value(torch.as_tensor(obs, device=device))[0].float()
         action = Categorical(logits=logits).sample() if sample else logits.argmax(-1)
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
-        if "final_info" in infos:
+        if "final_info" in infos and "_episode" in infos["final_info"]:  # a lost life alone ends no game
             first = infos["final_info"]["_episode"] & np.isnan(scores)
             scores[first] = infos["final_info"]["episode"]["r"][first]
     envs.close()
@@ -713,18 +456,11 @@ def evaluate(agent, env_id, episodes, seed, backend, device, sample=False, recor
 def evaluate_checkpoint(args: Args, checkpoint: dict):
     """`--eval-only`: the checkpoint's agent, evaluated; the result printed and logged (`eval/episodic_return` at the
     checkpoint's step, in `<run dir>/eval`). Reads the run directory's checkpoint only: no lock, no training."""
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    torch.manual_seed(args.seed)  # --eval-sample: the same draws every time
+    device, recorder = start_evaluation(args, checkpoint, fps=15)  # (seeds torch: --eval-sample draws the same)
     num_actions = gym.make(args.env_id).action_space.n
     agent = Agent(num_actions).to(device, memory_format=torch.channels_last)
     agent.load_state_dict(checkpoint["model"])
     agent.eval()
-    folder = os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval")
-    recorder = (
-        VideoRecorder(os.path.join(folder, "videos", f"step-{checkpoint['global_step']}"), 15)
-        if args.capture_video
-        else None
-    )
     returns = evaluate(
         agent,
         args.env_id,
@@ -735,10 +471,8 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
         sample=args.eval_sample,
         recorder=recorder,
     )
-    if recorder is not None:
-        recorder.close()
     how = "sampled actions" if args.eval_sample else "most probable actions"
-    log_evaluation(checkpoint, returns, how, "full games")
+    log_evaluation(checkpoint, returns, how, "full games", recorder)
     return returns
 
 
@@ -830,12 +564,8 @@ def main(args: Args, checkpoint: dict | None = None):
 
     if args.eval_only:
         return evaluate_checkpoint(args, checkpoint)
-    if checkpoint is None:  # the run directory and its lock before any work; held until we exit
-        path = run_path(args.run_dir, args.run_name, args.env_id, args.exp_name, args.seed)
-        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path)
-    else:
-        path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path, checkpoint["iteration"])
+    # the run directory and its lock before any work (a new one, or the resumed run's); held until we exit
+    run = RunDir.open(SCRIPT, CHECKPOINT_VERSION, args, checkpoint, args.env_id)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -893,13 +623,13 @@ def main(args: Args, checkpoint: dict | None = None):
     # an exception: the state to save is then the live one at an update boundary, with nothing copied per update.
     start_time, start_step = time.time(), global_step
     iteration = start_iteration - 1
+    state = checkpoint_state(
+        args, iteration, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent_returns
+    )
     with run.guard(writer, recorder, envs, track=args.track) as stop:
         for iteration in range(start_iteration, num_iterations + 1):
-            # what the NaN guard saves; the weights change in this update, so copy them
-            before = checkpoint_state(
-                args, iteration - 1, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent_returns
-            )
-            before["model"], before["optimizer"] = copy.deepcopy(before["model"]), copy.deepcopy(before["optimizer"])
+            # what the NaN guard saves: the state after the last update; the weights change in this one, so copy them
+            before = {**state, "model": copy.deepcopy(state["model"]), "optimizer": copy.deepcopy(state["optimizer"])}
             frac = 1.0 - (iteration - 1.0) / num_iterations
             lr = frac * args.learning_rate if args.anneal_lr else args.learning_rate
             clip_coef = frac * args.clip_coef if args.anneal_clip else args.clip_coef
@@ -978,15 +708,10 @@ def main(args: Args, checkpoint: dict | None = None):
                         clip_vloss=args.clip_vloss,
                     )
                     optimizer.zero_grad()
-                    what = (
-                        None if torch.isfinite(loss) else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                    # the NaN guard: a non-finite loss or gradient norm stops the run here, before the step
+                    run.checked_backward(
+                        loss, agent, optimizer, args.max_grad_norm, before, global_step, f"in epoch {epoch + 1}"
                     )
-                    if what is None:
-                        loss.backward()
-                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                        what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
-                    if what is not None:  # checked before the step: the weights are still finite
-                        run.diverged(f"{what} in epoch {epoch + 1}", before, global_step)
                     optimizer.step()
                     for k, v in stats.items():  # summed on the device: no host sync per minibatch
                         sums[k] = sums.get(k, 0.0) + v
@@ -1002,18 +727,11 @@ def main(args: Args, checkpoint: dict | None = None):
             log_update(writer, iteration, num_iterations, global_step, lr, clip_coef, sums, n_minibatches,
                        explained_var, flips / batch_size, sps, recent_returns)  # fmt: skip
 
-            done = iteration == num_iterations
-            pause = bool(args.stop_after_updates) and iteration - start_iteration + 1 >= args.stop_after_updates
-            pause = pause and not done  # --stop-after-updates: a time-limited cluster job's slice
-            if done or stop or pause or (args.checkpoint_every and iteration % args.checkpoint_every == 0):
-                state = checkpoint_state(
-                    args, iteration, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent_returns
-                )
-                run.save(state)
-            if stop:
-                run.interrupted(iteration)
-            if pause:
-                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {run.checkpoint}")
+            state = checkpoint_state(
+                args, iteration, global_step, agent, optimizer, noise_rng, envs, next_obs, next_done, recent_returns
+            )
+            # saved when done, every --checkpoint-every updates, on Ctrl-C / SIGTERM (exit 130), at --stop-after-updates
+            if run.end_update(iteration, num_iterations, stop, state):
                 break
         if iteration == num_iterations and args.save_model:
             save_model(run.path, SCRIPT, CHECKPOINT_VERSION, asdict(args), global_step, model=agent.state_dict())

@@ -10,7 +10,6 @@ Single-file, CleanRL-style; reads top to bottom: Args -> env, normalisation -> n
 """
 
 import contextlib
-import difflib
 import functools
 import math
 import os
@@ -26,33 +25,17 @@ if sys.platform.startswith("linux") and "DISPLAY" not in os.environ:  # headless
     os.environ.setdefault("MUJOCO_GL", "egl")  # through EGL, unless told otherwise
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
 
 from symrl_utils import cli
-from symrl_utils.media import VideoRecorder, log_evaluation, open_writer, save_model, start_tracking
-from symrl_utils.run import (
-    RunDir,
-    first_non_finite,
-    run_path,
-)
+from symrl_utils.continuous import DropInfo, Normalizer, resolve_env_id
+from symrl_utils.media import VideoRecorder, log_evaluation, open_writer, save_model, start_evaluation, start_tracking
+from symrl_utils.run import RunDir, cloned, first_non_finite
 
 SCRIPT = "sppo_continuous_discrete"
 CHECKPOINT_VERSION = 1
-# the paper's environments: short name -> the id it used (-v5 MuJoCo ids and other full ids are accepted too)
-PAPER_ENVS = {
-    "Ant": "Ant-v4",
-    "HalfCheetah": "HalfCheetah-v4",
-    "Hopper": "Hopper-v4",
-    "HumanoidStandup": "HumanoidStandup-v4",
-    "InvertedDoublePendulum": "InvertedDoublePendulum-v4",
-    "Swimmer": "Swimmer-v4",
-    "Walker2d": "Walker2d-v4",
-    "BipedalWalker": "BipedalWalker-v3",
-    "LunarLanderContinuous": "LunarLanderContinuous-v3",
-}
 
 
 @dataclass
@@ -175,36 +158,6 @@ def fail(flag: str, message: str):
     cli.fail(SCRIPT, flag, message)
 
 
-def resolve_env_id(name: str) -> str:
-    """`Hopper`/`hopper` -> Hopper-v4 (the paper's ids); a registered id with a bounded Box action space passes."""
-    short = {k.lower(): v for k, v in PAPER_ENVS.items()}
-    env_id = short.get(name.replace("_", "").replace("-", "").lower(), name)
-    if env_id not in gym.registry:
-        close = difflib.get_close_matches(name, list(PAPER_ENVS) + list(PAPER_ENVS.values()), n=3)
-        hint = f" (did you mean {', '.join(close)}?)" if close else ""
-        raise ValueError(f"unknown environment {name!r}{hint}")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            env = gym.make(env_id)
-        except Exception as e:  # e.g. MuJoCo or Box2D not installed
-            raise ValueError(f"cannot make {env_id!r}: {type(e).__name__}: {e}") from None
-    space = env.action_space
-    env.close()
-    if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-        raise ValueError(f"{env_id!r} has action space {space}, not a bounded Box")
-    return env_id
-
-
-def cloned(state):
-    """A copy of a state dict whose tensors and arrays are cloned: what copy.deepcopy gives, at a fraction of its cost."""
-    if isinstance(state, dict):
-        return {k: cloned(v) for k, v in state.items()}
-    if isinstance(state, list):
-        return [cloned(v) for v in state]
-    return state.clone() if torch.is_tensor(state) else state.copy() if isinstance(state, np.ndarray) else state
-
-
 def parse_args(argv=None):
     """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
 
@@ -224,39 +177,36 @@ def parse_args(argv=None):
     except ValueError as e:
         fail("--env-id", str(e))
     cli.check_resume(SCRIPT, args, checkpoint, RESUME_MAY_CHANGE, "the policy")
-    if not args.alpha > 0:
-        fail("--alpha", f"must be > 0 (got {args.alpha})")
-    if not args.beta >= 0:
-        fail("--beta", f"must be >= 0 (got {args.beta})")
+    cli.check_ranges(SCRIPT, args, alpha="must be > 0", beta="must be >= 0")
     if args.actions == "gaussian" and args.beta != 0:
         fail(
             "--beta",
             f"must be 0 with --actions gaussian: the reverse loss needs action probabilities, a Gaussian "
             f"has densities (got {args.beta})",
         )
-    if not args.z < 0:
-        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
-    if args.bins < 2:
-        fail("--bins", f"must be >= 2: the two bounds of each dimension (got {args.bins})")
-    if not args.reward_noise_std >= 0:
-        fail("--reward-noise-std", f"must be >= 0 (got {args.reward_noise_std})")
-    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps", "eval_episodes"):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (
-        ("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"),
-        ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
-        ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"),
-        ("clip_coef", args.clip_coef > 0, "> 0"),
-        ("ent_coef", args.ent_coef >= 0, ">= 0"),
-        ("vf_coef", args.vf_coef >= 0, ">= 0"),
-        ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
-        ("clip_obs", args.clip_obs > 0, "> 0"),
-        ("clip_reward", args.clip_reward > 0, "> 0"),
-        ("eval_every", args.eval_every >= 0, ">= 0"),
-    ):
-        if not ok:
-            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
+    cli.check_ranges(
+        SCRIPT,
+        args,
+        z="must be < 0: it stands for log 0",
+        bins="must be >= 2: the two bounds of each dimension",
+        reward_noise_std="must be >= 0",
+        num_envs="must be >= 1",
+        num_steps="must be >= 1",
+        num_minibatches="must be >= 1",
+        update_epochs="must be >= 1",
+        total_timesteps="must be >= 1",
+        eval_episodes="must be >= 1",
+        learning_rate="must be in (0, 1]",
+        gamma="must be in (0, 1]",
+        gae_lambda="must be in [0, 1]",
+        clip_coef="must be > 0",
+        ent_coef="must be >= 0",
+        vf_coef="must be >= 0",
+        max_grad_norm="must be > 0",
+        clip_obs="must be > 0",
+        clip_reward="must be > 0",
+        eval_every="must be >= 0",
+    )
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         fail(
@@ -265,38 +215,16 @@ def parse_args(argv=None):
         )
     if args.total_timesteps < batch_size:
         fail("--total-timesteps", f"{args.total_timesteps} is less than one batch ({batch_size} steps)")
-    if args.checkpoint_every < 0:
-        fail("--checkpoint-every", f"must be >= 0 (got {args.checkpoint_every})")
-    if args.stop_after_updates is not None and args.stop_after_updates < 1:
-        fail("--stop-after-updates", f"must be >= 1 (got {args.stop_after_updates})")
+    cli.check_ranges(SCRIPT, args, checkpoint_every="must be >= 0", stop_after_updates="must be >= 1")
     return args, checkpoint
 
 
 # ------------------------------------------------------------------------------------------------
 # Environment. The env itself is gymnasium's (its 1000-step TimeLimit truncates, and is bootstrapped);
-# RecordEpisodeStatistics sees the raw reward. Action discretisation, normalisation and reward noise
-# happen in main(), where they are visible, so the logged return stays the raw, noise-free one.
+# RecordEpisodeStatistics sees the raw reward. Action discretisation, normalisation (VecNormalize's, in
+# symrl_utils/continuous.py) and reward noise happen in main(), where they are visible, so the logged return
+# stays the raw, noise-free one.
 # ------------------------------------------------------------------------------------------------
-class DropInfo(gym.Wrapper):
-    """Steps without the env's info dict (MuJoCo's positions and reward terms): nothing here reads it, and the
-    vector env would stack every key of it into arrays at every step."""
-
-    def step(self, action):
-        obs, reward, terminated, truncated, _ = self.env.step(action)
-        return obs, reward, terminated, truncated, {}
-
-
-def mujoco_warning(message):
-    """mujoco 4 writes its warnings to MUJOCO_LOG.TXT in the current directory. The one the paper's -v4 models raise
-    (their `settotalmass` attribute is deprecated) is gymnasium's to fix, not the user's: dropped. Any other goes to
-    Python's warnings, on stderr. Nothing is written outside the run directory."""
-    if "settotalmass" not in message:
-        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
-
-
-mujoco.set_mju_user_warning(mujoco_warning)
-
-
 def make_env(env_id, render=False):
     def thunk():
         with warnings.catch_warnings():
@@ -322,68 +250,6 @@ def make_vector_env(args):
 def bin_values(low, high, bins):
     """(d, bins) table: for each action dimension, `bins` evenly spaced values from low to high inclusive."""
     return np.linspace(low, high, bins, axis=-1).astype(np.asarray(low).dtype)
-
-
-class RunningMeanStd:
-    """Running mean and variance over batches (Chan et al.'s parallel update), as in SB3's VecNormalize."""
-
-    def __init__(self, shape=()):
-        self.mean, self.var, self.count = np.zeros(shape, np.float64), np.ones(shape, np.float64), 1e-4
-
-    def update(self, x):
-        # x.mean(0) and x.var(0) as numpy computes them (the same bits), sharing the sum: numpy's own mean and var
-        # cost more than the arithmetic on a few envs' observations. New arrays, never in place: a snapshot shares them.
-        n = x.shape[0]
-        batch_mean = x.sum(axis=0) / n
-        centred = x - batch_mean
-        batch_var = (centred * centred).sum(axis=0) / n
-        delta, total = batch_mean - self.mean, self.count + n
-        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
-        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
-
-
-class Normalizer:
-    """VecNormalize's semantics: obs <- clip((obs - mean) / sqrt(var + 1e-8)); reward <- clip(r / sqrt(var_R + 1e-8))
-    with var_R the running variance of the discounted return R <- gamma R + r (reset at episode ends). Statistics
-    are updated only from the training envs' clean rewards and observations; evaluation uses them frozen."""
-
-    def __init__(self, obs_shape, num_envs, args):
-        self.obs_rms, self.ret_rms = RunningMeanStd(obs_shape), RunningMeanStd()
-        self.returns = np.zeros(num_envs)
-        self.gamma, self.norm_obs, self.norm_reward = args.gamma, args.norm_obs, args.norm_reward
-        self.clip_obs, self.clip_reward = args.clip_obs, args.clip_reward
-
-    def obs(self, obs, update=False):
-        if not self.norm_obs:
-            return obs.astype(np.float32)
-        if update:
-            self.obs_rms.update(obs)
-        return (
-            ((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8))
-            .clip(-self.clip_obs, self.clip_obs)
-            .astype(np.float32)
-        )
-
-    def reward(self, reward, dones):
-        """Update the return statistics with this step's clean rewards, then scale them."""
-        self.returns = self.returns * self.gamma + reward
-        self.ret_rms.update(self.returns)
-        self.returns[dones] = 0.0
-        if not self.norm_reward:
-            return reward
-        return (reward / np.sqrt(self.ret_rms.var + 1e-8)).clip(-self.clip_reward, self.clip_reward)
-
-    def state_dict(self):
-        return {
-            "obs_rms": vars(self.obs_rms).copy(),
-            "ret_rms": vars(self.ret_rms).copy(),
-            "returns": self.returns.copy(),
-        }
-
-    def load_state_dict(self, state):
-        vars(self.obs_rms).update(state["obs_rms"])
-        vars(self.ret_rms).update(state["ret_rms"])
-        self.returns = state["returns"].copy()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -624,23 +490,14 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
     """`--eval-only`: the policy of a checkpoint.pt or a model.pt, evaluated as the run's evaluations are; the result
     printed and logged (`eval/episodic_return` at its step, in `<run dir>/eval`). Reads the file only: no lock, no
     training."""
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    torch.manual_seed(args.seed)  # --eval-sample: the same draws every time
     env = make_env(args.env_id)()
+    device, recorder = start_evaluation(args, checkpoint, env.metadata.get("render_fps", 30))  # (seeds torch)
     space, bins = env.action_space, args.bins if args.actions == "discrete" else None
     agent = Agent(env.observation_space.shape[0], space.shape[0], bins).to(device)
     agent.load_state_dict(checkpoint["model"])
     normalizer = Normalizer(env.observation_space.shape, 1, args)
     normalizer.load_state_dict(checkpoint["normalizer"])
     env.close()
-    folder = os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval")
-    recorder = (
-        VideoRecorder(
-            os.path.join(folder, "videos", f"step-{checkpoint['global_step']}"), env.metadata.get("render_fps", 30)
-        )
-        if args.capture_video
-        else None
-    )
     returns = evaluate(
         Policy(agent, normalizer, space, bins, device),
         args.env_id,
@@ -649,10 +506,8 @@ def evaluate_checkpoint(args: Args, checkpoint: dict):
         sample=args.eval_sample,
         recorder=recorder,
     )
-    if recorder is not None:
-        recorder.close()
     how = "sampled actions" if args.eval_sample else "deterministic actions"
-    log_evaluation(checkpoint, returns, how, "episodes")
+    log_evaluation(checkpoint, returns, how, "episodes", recorder)
     return returns
 
 
@@ -750,12 +605,8 @@ def main(args: Args, checkpoint: dict | None = None):
 
     if args.eval_only:
         return evaluate_checkpoint(args, checkpoint)
-    if checkpoint is None:  # the run directory and its lock before any work; held until we exit
-        path = run_path(args.run_dir, args.run_name, args.env_id, args.exp_name, args.seed)
-        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path)
-    else:
-        path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-        run = RunDir(SCRIPT, CHECKPOINT_VERSION, asdict(args), path, checkpoint["iteration"])
+    # the run directory and its lock before any work (a new one, or the resumed run's); held until we exit
+    run = RunDir.open(SCRIPT, CHECKPOINT_VERSION, args, checkpoint, args.env_id)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -893,15 +744,10 @@ def main(args: Args, checkpoint: dict | None = None):
                         clip_vloss=args.clip_vloss,
                     )
                     optimizer.zero_grad()
-                    what = (
-                        None if torch.isfinite(loss) else first_non_finite(agent, optimizer) or f"loss ({loss.item()})"
+                    # the NaN guard: a non-finite loss or gradient norm stops the run here, before the step
+                    run.checked_backward(
+                        loss, agent, optimizer, args.max_grad_norm, state, global_step, f"in epoch {epoch + 1}"
                     )
-                    if what is None:
-                        loss.backward()
-                        grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                        what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
-                    if what is not None:  # checked before the step: the weights are still finite
-                        run.diverged(f"{what} in epoch {epoch + 1}", state, global_step)
                     optimizer.step()
                     for k, v in stats.items():  # summed on the device: no host sync per minibatch
                         sums[k] = sums.get(k, 0.0) + v
@@ -921,15 +767,8 @@ def main(args: Args, checkpoint: dict | None = None):
             writer.flush()
 
             state = checkpoint_state(iteration, global_step, next_eval, agent, optimizer, normalizer, noise_rng, recent)
-            done = iteration == num_iterations
-            pause = bool(args.stop_after_updates) and iteration - start_iteration + 1 >= args.stop_after_updates
-            pause = pause and not done  # --stop-after-updates: a time-limited cluster job's slice
-            if done or stop or pause or (args.checkpoint_every and iteration % args.checkpoint_every == 0):
-                run.save(state)
-            if stop:
-                run.interrupted(iteration)
-            if pause:
-                print(f"stopped after {args.stop_after_updates} updates; continue with --resume {run.checkpoint}")
+            # saved when done, every --checkpoint-every updates, on Ctrl-C / SIGTERM (exit 130), at --stop-after-updates
+            if run.end_update(iteration, num_iterations, stop, state):
                 break
         if iteration == num_iterations and args.save_model:
             saved = {"model": agent.state_dict(), "normalizer": normalizer.state_dict()}  # what evaluating needs

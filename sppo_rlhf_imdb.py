@@ -28,7 +28,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
@@ -40,6 +40,17 @@ from symrl_utils import cli
 from symrl_utils.media import open_writer, start_tracking
 from symrl_utils.rlhf_assets import OFFLINE_POLICY, offline_policy, reward_model_accuracy
 from symrl_utils.rlhf_assets import sentiment_reward_model as offline_reward_model
+from symrl_utils.rlhf_run import (
+    Dist,
+    NonFinite,
+    check_processes,
+    checkpoint_due,
+    evaluation_due,
+    first_line,
+    kept,
+    open_run_dir,
+    pausing,
+)
 from symrl_utils.run import (
     EXIT_INTERRUPTED,
     EXIT_IO_ERROR,
@@ -47,12 +58,8 @@ from symrl_utils.run import (
     StopRequest,
     WriteError,
     first_non_finite,
-    load_checkpoint,
-    lock_run_dir,
     quiet_writer_thread,
-    run_path,
     save_checkpoint,
-    start_fresh,
 )
 
 SCRIPT = "sppo_rlhf_imdb"
@@ -222,35 +229,12 @@ def parse_args(argv=None):
     Returns (args, checkpoint or None). Every input error exits with code 2 before a model is loaded.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
-    checkpoint, default = None, Args()
-    # the checkpoint, read as cli.read_resume reads it, but refused in these scripts' words where it is not theirs
-    for i, token in enumerate(argv):
-        if token == "--resume" or token.startswith("--resume="):
-            path = token.split("=", 1)[1] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
-            path = cli.find_checkpoint(path)
-            if not os.path.isfile(path):
-                fail("--resume", f"no checkpoint at {path!r}")
-            try:
-                checkpoint = load_checkpoint(path)
-            except Exception as e:
-                fail(
-                    "--resume",
-                    f"cannot read checkpoint {path!r}: {e if isinstance(e, ValueError) else type(e).__name__}",
-                )
-            if (
-                not isinstance(checkpoint, dict)
-                or checkpoint.get("script") != SCRIPT
-                or checkpoint.get("version") != CHECKPOINT_VERSION
-            ):
-                fail("--resume", f"{path!r} is not a {SCRIPT} v{CHECKPOINT_VERSION} checkpoint")
-            if checkpoint.pop("unchecked", False):
-                print(
-                    f"note: {path!r} predates checkpoint checksums: loaded without verifying its bytes", file=sys.stderr
-                )
-            checkpoint["path"] = path
-            checkpoint["args"].setdefault("value_model", "shared")  # what runs before --value-model trained
-            checkpoint["args"] = cli.args_from_checkpoint(SCRIPT, Args, RESUME_MAY_CHANGE, checkpoint["args"], path)
-            default = Args(**checkpoint["args"])
+    checkpoint, default = cli.read_resume(SCRIPT, CHECKPOINT_VERSION, argv), Args()
+    if checkpoint is not None:
+        checkpoint["args"].setdefault("value_model", "shared")  # what runs before --value-model trained
+        path = checkpoint["path"]
+        checkpoint["args"] = cli.args_from_checkpoint(SCRIPT, Args, RESUME_MAY_CHANGE, checkpoint["args"], path)
+        default = Args(**checkpoint["args"])
     args = cli.tyro_cli(SCRIPT, Args, argv, default, __doc__)
     cli.check_flags(SCRIPT, args)  # finite floats, plain names, wandb for --track
     cli.check_resume(SCRIPT, args, checkpoint, RESUME_MAY_CHANGE, "the policy")  # no flag contradicts the checkpoint
@@ -676,12 +660,6 @@ def reference_logprobs(policy, reference_lm, input_ids, attention_mask, response
     return token_logprobs(logits, responses)[0]
 
 
-class NonFinite(Exception):
-    def __init__(self, epoch):
-        super().__init__(f"non-finite loss or gradient in epoch {epoch}")
-        self.epoch = epoch
-
-
 # ppo_update's per-token sums that the logs show as means (`losses/<name>`), in their order there
 LOSS_SUMS = (
     "policy_loss",
@@ -773,55 +751,8 @@ def ppo_update(ddp_policy, optimizer, params, b, args: Args, accelerator, all_re
 # policy and its resume, logs), then per update rollout -> score -> advantages -> update -> log ->
 # evaluate -> checkpoint -> stop, then the summary. Every process runs every step, because the
 # collectives inside must be joined by all; only the main process prints, builds caches and writes.
+# The processes (Dist), their checks, the run directory and the loop's schedule are symrl_utils/rlhf_run.py's.
 # ------------------------------------------------------------------------------------------------
-@dataclass
-class Dist:
-    """This run's processes (one, or one per `accelerate launch` rank) and the few collectives the steps use; with one
-    process each collective is the identity."""
-
-    accelerator: object  # accelerate.Accelerator
-    device: torch.device
-    rank: int
-    world: int
-    is_main: bool
-    bf16: bool
-    made: list = field(default_factory=list)  # folders created before the inputs were checked: die() removes them
-
-    def all_reduce(self, t):
-        """A sum over processes (the identity with one)."""
-        if self.world > 1:
-            t = t.to(self.device)
-            torch.distributed.all_reduce(t)
-        return t
-
-    def anywhere(self, flag: bool) -> bool:
-        """True on every process if it is true on one."""
-        return bool(self.all_reduce(torch.tensor([float(flag)], dtype=torch.float64)).item())
-
-    def sum_named(self, sums: dict) -> dict:
-        """Named statistics, each summed over processes, in one all-reduce: stacked as float64 in the dict's key order,
-        which is the same on every process (the same code built it). Values are Python floats."""
-        total = self.all_reduce(torch.stack([torch.as_tensor(v, dtype=torch.float64).cpu() for v in sums.values()]))
-        return dict(zip(sums, total.cpu().tolist()))
-
-    def broadcast(self, objects: list) -> list:
-        """The main process's `objects` (a list, filled in place) on every process."""
-        if self.world > 1:
-            torch.distributed.broadcast_object_list(objects, src=0)
-        return objects
-
-    def die(self, flag: str, message: str):
-        """fail() from the main process only (one line, however many processes), leaving no folder this run made."""
-        if self.is_main:
-            print(f"{SCRIPT}.py: error: {flag}: {message}", file=sys.stderr)
-            with contextlib.suppress(OSError):
-                if self.made:
-                    os.remove(os.path.join(self.made[0], ".lock"))
-                for folder in self.made:  # the run directory, then the parents it needed, while they stay empty
-                    os.rmdir(folder)
-        sys.exit(2)
-
-
 @dataclass
 class Run:
     """What the training loop's steps share, built once by set_up_training()."""
@@ -855,10 +786,6 @@ class Run:
         return os.path.join(self.path, "checkpoint.pt")
 
 
-def first_line(e: Exception) -> str:
-    return str(e).splitlines()[0] if str(e) else type(e).__name__
-
-
 def start_processes(args: Args) -> Dist:
     """The Accelerator: this process's place among those of `accelerate launch` (or the only one), its device and
     precision. Quiets transformers: our lines are the log."""
@@ -876,58 +803,8 @@ def start_processes(args: Args) -> Dist:
         accelerator.num_processes,
         accelerator.is_main_process,
         bf16,
+        SCRIPT,
     )
-
-
-def check_processes(args: Args, checkpoint: dict | None, dist: Dist):
-    """The flag checks that need the process count: a checkpoint resumes with as many processes as wrote it (each
-    holds its own RNG state), and every batch divides evenly among them."""
-    world = dist.world
-    if checkpoint is not None and checkpoint["processes"] != world:
-        dist.die(
-            "--resume", f"the checkpoint was written by {checkpoint['processes']} process(es), this run has {world}"
-        )
-    if args.trajectories_per_update % world or args.minibatch_size % world:
-        dist.die(
-            "--minibatch-size",
-            f"--trajectories-per-update {args.trajectories_per_update} and --minibatch-size "
-            f"{args.minibatch_size} must both divide among the {world} processes",
-        )
-    if args.micro_batch_size and (args.minibatch_size // world) % args.micro_batch_size:
-        dist.die(
-            "--micro-batch-size",
-            f"{args.micro_batch_size} does not divide the per-process minibatch of {args.minibatch_size // world}",
-        )
-
-
-def open_run_dir(args: Args, checkpoint: dict | None, dist: Dist, task: str):
-    """The run directory (a new one, or the checkpoint's), created and locked by the main process before any work;
-    its name and the verdict go to every process, so all stop together when it is refused. Returns (path, the lock's
-    fd or None)."""
-    lock, verdict = None, [None, 0]  # the run directory, and the exit code of its refusal (0: none)
-    if checkpoint is not None:
-        verdict[0] = os.path.dirname(os.path.abspath(checkpoint["path"]))
-    if dist.is_main and not args.prepare_only:
-        if checkpoint is None:  # a new run directory; die() removes the folders this run creates, deepest first
-            folder = os.path.abspath(args.run_dir)
-            while not os.path.exists(folder):
-                dist.made.append(folder)
-                folder = os.path.dirname(folder)
-            named = os.path.join(args.run_dir, args.run_name)
-            new = not args.run_name or not os.path.exists(named)  # run_path claims a default name as a new folder
-            verdict[0] = run_path(args.run_dir, args.run_name, task, args.exp_name, args.seed)
-            if new:
-                dist.made.insert(0, os.path.abspath(verdict[0]))
-        try:
-            lock = lock_run_dir(SCRIPT, verdict[0], "--resume" if checkpoint else "--run-dir")
-            if checkpoint is None:
-                start_fresh(SCRIPT, verdict[0])
-        except SystemExit as e:  # its one line is printed: every process leaves with its code
-            verdict[1] = e.code
-    path, code = dist.broadcast(verdict)
-    if code:
-        sys.exit(code)
-    return path, lock
 
 
 def load_data(args: Args, dist: Dist):
@@ -1316,31 +1193,6 @@ def save_run(run: Run, update: int):
             print(f"{SCRIPT}.py: error: {error}", file=sys.stderr)
         sys.exit(EXIT_IO_ERROR)
     run.saved.append(update)
-
-
-def kept(run: Run) -> str:
-    if run.saved:
-        return f"kept the last checkpoint, of update {run.saved[-1]}, in {run.ckpt_path}"
-    return "no checkpoint was written"
-
-
-def evaluation_due(args: Args, update: int) -> bool:
-    """Every --eval-every updates, and after the last (the one before the first is main's)."""
-    return bool(args.eval_every and update % args.eval_every == 0) or update == args.num_updates
-
-
-def checkpoint_due(args: Args, update: int) -> bool:
-    """Every --checkpoint-every updates, and after the last."""
-    return update == args.num_updates or bool(args.checkpoint_every and update % args.checkpoint_every == 0)
-
-
-def pausing(args: Args, update: int, start_update: int) -> bool:
-    """--stop-after-updates reached before the last update: checkpoint and stop, to be resumed."""
-    return (
-        bool(args.stop_after_updates)
-        and update - start_update + 1 >= args.stop_after_updates
-        and update < args.num_updates
-    )
 
 
 def exit_if_interrupted(run: Run, update: int, stop: StopRequest):

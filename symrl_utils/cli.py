@@ -9,6 +9,7 @@ import contextlib
 import importlib.util
 import io
 import math
+import operator
 import os
 import re
 import sys
@@ -125,6 +126,28 @@ def check_flags(script: str, args):
             )
     if args.track and importlib.util.find_spec("wandb") is None:
         fail(script, "--track", "needs wandb, which is not installed: pip install -r requirements-track.txt")
+
+
+RANGE_TESTS = {">": operator.gt, ">=": operator.ge, "<": operator.lt, "<=": operator.le}
+RANGE_TESTS |= {"(": operator.gt, "[": operator.ge, ")": operator.lt, "]": operator.le}  # an interval's two ends
+
+
+def check_ranges(script: str, args, **rules: str):
+    """Each flag's range, written as the message that refuses it: `gamma="must be in (0, 1]"`, `z="must be < 0: it
+    stands for log 0"`, `bsc="is a probability, must be in [0, 1]"`. In order, the first flag outside its range fails
+    as `--flag: <message> (got <value>)`; an unset optional flag (None) passes."""
+    for name, message in rules.items():
+        value, rule = getattr(args, name), message.split("must be ", 1)[1].split(":")[0]  # `> 0`, `in (0, 1]`
+        if value is None:
+            continue
+        if rule.startswith("in "):
+            low, high = (float(bound) for bound in rule[4:-1].split(", "))
+            ok = RANGE_TESTS[rule[3]](value, low) and RANGE_TESTS[rule[-1]](value, high)
+        else:
+            op, bound = rule.split(" ")
+            ok = RANGE_TESTS[op](value, float(bound))
+        if not ok:
+            fail(script, f"--{name.replace('_', '-')}", f"{message} (got {value})")
 
 
 def check_resume(script: str, args, checkpoint: dict | None, may_change, what: str):

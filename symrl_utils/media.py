@@ -1,5 +1,5 @@
 """What a run shows beyond its tensorboard scalars: `--capture-video`'s recorder, `--track`'s W&B run, the saved
-model (`--save-model`) and the log of `--eval-only`. None of it changes what is learned: the recorder only watches,
+model (`--save-model`), `--eval-only`'s start and log. None of it changes what is learned: the recorder only watches,
 W&B mirrors the scalars, and the saved model is written after the last checkpoint.
 """
 
@@ -85,9 +85,24 @@ def save_model(run_path: str, script: str, version: int, args: dict, global_step
     return path
 
 
-def log_evaluation(checkpoint: dict, returns, how: str, unit: str):
+def start_evaluation(args, checkpoint: dict, fps: float):
+    """`--eval-only`'s start: the device (`--cuda`), the seed of its sampled actions (the same draws every time), and
+    with `--capture-video` the recorder of `<run dir>/eval/videos/step-<step>` (else None)."""
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    torch.manual_seed(args.seed)
+    folder = os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval", "videos")
+    recorder = (
+        VideoRecorder(os.path.join(folder, f"step-{checkpoint['global_step']}"), fps) if args.capture_video else None
+    )
+    return device, recorder
+
+
+def log_evaluation(checkpoint: dict, returns, how: str, unit: str, recorder: VideoRecorder | None = None):
     """`--eval-only`'s result: `eval/episodic_return` (and its std) at the checkpoint's step in `<run dir>/eval`, and
-    one line on stdout. `how` names the actions (`most probable actions`), `unit` what was played (`full games`)."""
+    one line on stdout. `how` names the actions (`most probable actions`), `unit` what was played (`full games`); the
+    `recorder` of `start_evaluation`, if any, is closed first."""
+    if recorder is not None:
+        recorder.close()
     step = checkpoint["global_step"]
     writer = SummaryWriter(os.path.join(os.path.dirname(os.path.abspath(checkpoint["path"])), "eval"))
     writer.add_scalar("eval/episodic_return", np.mean(returns), step)

@@ -21,7 +21,9 @@ import socket
 import sys
 import threading
 import time
+from dataclasses import asdict
 
+import numpy as np
 import torch
 
 from symrl_utils.cli import fail
@@ -187,6 +189,15 @@ def first_non_finite(module, optimizer):
         return next((name for name, t in named if not bool(torch.isfinite(t).all())), None)
 
 
+def cloned(state):
+    """A copy of a state dict whose tensors and arrays are cloned: what copy.deepcopy gives, at a fraction of its cost."""
+    if isinstance(state, dict):
+        return {k: cloned(v) for k, v in state.items()}
+    if isinstance(state, list):
+        return [cloned(v) for v in state]
+    return state.clone() if torch.is_tensor(state) else state.copy() if isinstance(state, np.ndarray) else state
+
+
 def run_path(run_dir: str, run_name: str, task: str, exp_name: str, seed: int) -> str:
     """The run directory of a fresh run: `run_dir/run_name`, or by default a new one, claimed at once: CleanRL's
     `{task}__{exp_name}__{seed}__{unix time}`, with `-2`, `-3`, ... appended where that name is taken (two launches
@@ -221,7 +232,19 @@ class RunDir:
         if resuming_from is None:
             start_fresh(script, path)
         self.saved = [] if resuming_from is None else [resuming_from]  # the updates on disk, the last one last
+        self.first = 1 if resuming_from is None else resuming_from + 1  # this process's first update
         self.wandb_id, self.recorder = None, None  # set by the script once tracking and the recorder are started
+
+    @classmethod
+    def open(cls, script: str, version: int, args, checkpoint: dict | None, task: str):
+        """The run directory of `args`, locked before any work: a new one (`run_path`, named after `task`), or the
+        one holding the checkpoint a run resumes."""
+        if checkpoint is None:
+            return cls(
+                script, version, asdict(args), run_path(args.run_dir, args.run_name, task, args.exp_name, args.seed)
+            )
+        path = os.path.dirname(os.path.abspath(checkpoint["path"]))
+        return cls(script, version, asdict(args), path, checkpoint["iteration"])
 
     def state(self, learning_state: dict) -> dict:
         """A checkpoint: the run's bookkeeping and the script's learning state (`iteration`, `global_step`, ...)."""
@@ -234,6 +257,34 @@ class RunDir:
         state = self.state(learning_state)
         save_checkpoint(state, self.checkpoint)
         self.saved.append(state["iteration"])
+
+    def end_update(self, iteration: int, last: int, stop, state: dict) -> bool:
+        """The end of update `iteration` of `last`: `state` saved after the last update, every `--checkpoint-every`
+        updates, on a stop request (then exit 130) and at `--stop-after-updates`' pause (counted in this process),
+        both read from the Args. True at the pause: leave the training loop."""
+        every, pause_after = self.args["checkpoint_every"], self.args["stop_after_updates"]
+        done = iteration == last
+        pause = bool(pause_after) and iteration - self.first + 1 >= pause_after and not done
+        if done or stop or pause or (every and iteration % every == 0):
+            self.save(state)
+        if stop:
+            self.interrupted(iteration)
+        if pause:
+            print(f"stopped after {pause_after} updates; continue with --resume {self.checkpoint}")
+        return pause
+
+    def checked_backward(self, loss, module, optimizer, max_grad_norm: float, before: dict, global_step: int, where=""):
+        """The NaN guard of one optimizer step, before the step, so the weights are still finite: a non-finite loss
+        (named by the weight or optimizer state it came from, if one is not finite) or gradient norm stops the run
+        through `diverged`, `where` (`in epoch 2`) added to the message. Otherwise `loss`'s gradients, clipped to
+        `max_grad_norm`, are ready for `optimizer.step()`."""
+        what = None if torch.isfinite(loss) else first_non_finite(module, optimizer) or f"loss ({loss.item()})"
+        if what is None:
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
+            what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+        if what is not None:
+            self.diverged(f"{what} {where}".rstrip(), before, global_step)
 
     def diverged(self, what: str, before: dict, global_step: int):
         """Non-finite numbers: stop (exit 3), with the state before this update (finite weights) as the checkpoint."""

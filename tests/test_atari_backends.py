@@ -109,19 +109,8 @@ def test_v5_ids_keep_sticky_actions_and_the_frame_limit():
 
 @pytest.mark.parametrize(
     "name",
-    [
-        "Stateful",
-        "EpisodeScore",
-        "NoopReset",
-        "MaxAndSkip",
-        "EpisodicLife",
-        "FireReset",
-        "GreyResize",
-        "FrameStack",
+    [  # (the wrappers, their state and AleVectorEnv are one text, in symrl_utils/atari.py)
         "make_env",
-        "get_env_state",
-        "set_env_state",
-        "AleVectorEnv",
         "make_vector_env",
         "layer_init",
         "Agent",

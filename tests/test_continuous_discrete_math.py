@@ -12,6 +12,7 @@ import torch
 
 import sa2c_continuous_discrete as sa2c
 import sppo_continuous_discrete as sppo
+from symrl_utils import continuous
 
 
 @pytest.fixture(autouse=True)
@@ -257,11 +258,10 @@ def test_gae_equals_the_torch_recursion(module):
     assert torch.equal(advantages, expected) and torch.equal(returns, expected + values)
 
 
-@pytest.mark.parametrize("module", [sppo, sa2c])
-def test_running_statistics_use_numpys_mean_and_var(module):
+def test_running_statistics_use_numpys_mean_and_var():  # the scripts' Normalizer's, in symrl_utils/continuous.py
     rng = np.random.default_rng(0)
     for shape in [(1,), (4,), (1, 11), (4, 17), (8, 376)]:
-        rms, x = module.RunningMeanStd(shape[1:]), rng.normal(3.0, 2.0, size=shape) * 10.0 ** rng.integers(-3, 4)
+        rms, x = continuous.RunningMeanStd(shape[1:]), rng.normal(3.0, 2.0, size=shape) * 10.0 ** rng.integers(-3, 4)
         rms.mean, rms.var, rms.count = rng.normal(size=shape[1:]), rng.random(shape[1:]), 7.0
         batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
         delta, total = batch_mean - rms.mean, rms.count + n

@@ -93,7 +93,7 @@ def test_rm_score_reads_summary_then_document_by_default():
 def fake_run(flags, documents, summaries):
     args, _ = m.parse_args(flags)
     accelerator = SimpleNamespace(autocast=contextlib.nullcontext)
-    dist = m.Dist(accelerator, torch.device("cpu"), rank=0, world=1, is_main=False, bf16=False)
+    dist = m.Dist(accelerator, torch.device("cpu"), rank=0, world=1, is_main=False, bf16=False, script=m.SCRIPT)
     return SimpleNamespace(
         args=args,
         dist=dist,

@@ -60,7 +60,7 @@ def test_siblings_share_their_common_code_verbatim(pair):
     (a, a_source), (b, b_source) = definitions(pair[0]), definitions(pair[1])
     allowed = SIBLINGS[pair]
     common = sorted(set(a) & set(b))
-    assert len(common) >= 15, common
+    assert len(common) >= 5, common  # the parse found the scripts' definitions
     for name in common:
         if name in allowed:
             if allowed[name].startswith("docstring only"):

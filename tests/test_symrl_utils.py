@@ -1,16 +1,19 @@
 """symrl_utils, the run harness every script imports, tested once and directly: the one-line CLI failures and the
 --resume checks, default run names unique below the second, the writer lock, checksummed atomic checkpoints, the
-stop request, the non-finite check, RunDir's save / diverged / interrupted / guard, and the media helpers.
-(tests/test_faults.py drives the same guarantees through every script end to end.)"""
+stop request, the non-finite check, RunDir's save / diverged / interrupted / guard / open / end_update /
+checked_backward, the flag ranges, and the media helpers. (tests/test_faults.py drives the same guarantees through
+every script end to end.)"""
 
 import dataclasses
 import errno
 import fcntl
+import functools
 import glob
 import multiprocessing
 import os
 import signal
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -321,3 +324,136 @@ def test_the_package_imports_without_the_scripts():
     # symrl_utils stands alone: nothing in it imports a script (a script imports it)
     for module in (cli, run, media):
         assert not any(name in sys.modules[module.__name__].__dict__ for name in ("Args", "SCRIPT", "main"))
+
+
+@dataclasses.dataclass
+class Ranges:
+    lr: float = 0.5
+    n: int = 4
+    z: float = -1.0
+    p: float = 0.0
+    w: float = 3.0
+    stop: int | None = None
+
+
+RULES = dict(
+    lr="must be in (0, 1]",
+    n="must be >= 1",
+    z="must be < 0: it stands for log 0",
+    p="is a probability, must be in [0, 1)",
+    w="must be <= 3",
+    stop="must be >= 1",
+)
+
+
+def test_check_ranges_reads_each_rule_from_its_message_and_refuses_the_first_flag_outside(capsys):
+    for inside in (Ranges(), Ranges(lr=1.0, n=1, p=0.0, w=-7.0, stop=1)):  # closed ends included; None (unset) passes
+        cli.check_ranges("demo", inside, **RULES)
+    for outside, line in [
+        (Ranges(lr=0.0), "--lr: must be in (0, 1] (got 0.0)"),
+        (Ranges(lr=1.5), "--lr: must be in (0, 1] (got 1.5)"),
+        (Ranges(n=0), "--n: must be >= 1 (got 0)"),
+        (Ranges(z=0.0), "--z: must be < 0: it stands for log 0 (got 0.0)"),
+        (Ranges(p=1.0), "--p: is a probability, must be in [0, 1) (got 1.0)"),
+        (Ranges(p=-0.1), "--p: is a probability, must be in [0, 1) (got -0.1)"),
+        (Ranges(w=3.5), "--w: must be <= 3 (got 3.5)"),
+        (Ranges(stop=0), "--stop: must be >= 1 (got 0)"),
+        (Ranges(n=0, lr=2.0, stop=0), "--lr: must be in (0, 1] (got 2.0)"),  # the first in the rules' order
+    ]:
+        check = functools.partial(cli.check_ranges, "demo", outside, **RULES)
+        assert one_line_exit(capsys, check) == f"demo.py: error: {line}"
+
+
+@dataclasses.dataclass
+class RunArgs:
+    run_dir: str = ""
+    run_name: str = "r"
+    exp_name: str = "x"
+    seed: int = 1
+    checkpoint_every: int = 2
+    stop_after_updates: int | None = 3
+
+
+def test_run_dir_open_and_end_update_save_pause_and_stop_on_schedule(tmp_path, capsys):
+    args = RunArgs(run_dir=str(tmp_path))
+    rd = run.RunDir.open("demo", 1, args, None, "Task")
+    assert rd.path == str(tmp_path / "r") and rd.args == dataclasses.asdict(args) and rd.first == 1
+    paused = [rd.end_update(i, 10, False, {"iteration": i, "global_step": 8 * i}) for i in (1, 2, 3)]
+    assert paused == [False, False, True] and rd.saved == [2, 3]  # every 2nd, and at the pause after 3 updates
+    assert f"stopped after 3 updates; continue with --resume {rd.checkpoint}" in capsys.readouterr().out
+    rd.close()
+    again = run.RunDir.open("demo", 1, args, {"path": rd.checkpoint, "iteration": 3}, "Task")
+    assert again.path == rd.path and again.first == 4 and again.saved == [3]
+    assert not again.end_update(4, 5, False, {"iteration": 4}) and not again.end_update(5, 5, False, {"iteration": 5})
+    assert again.saved == [3, 4, 5]  # the pause counts this process's updates; the last one is saved, not a pause
+    with pytest.raises(SystemExit) as e:
+        again.end_update(7, 9, True, {"iteration": 7})  # a stop request: saved, exit 130
+    assert e.value.code == run.EXIT_INTERRUPTED and run.load_checkpoint(again.checkpoint)["iteration"] == 7
+    again.close()
+    assert run.RunDir.open("demo", 1, RunArgs(run_dir=str(tmp_path), run_name=""), None, "A/B").path.startswith(
+        str(tmp_path / "A_B__x__1__")
+    )
+
+
+def test_checked_backward_clips_or_stops_before_the_step(tmp_path, capsys):
+    rd = run.RunDir("demo", 1, {}, str(tmp_path / "r"))
+    module = torch.nn.Linear(3, 1)
+    optimizer = torch.optim.SGD(module.parameters(), lr=0.1)
+    before = {"iteration": 4, "global_step": 40}
+    rd.checked_backward((module(torch.ones(5, 3)) * 100).sum(), module, optimizer, 1e-3, before, 48)
+    norm = torch.cat([p.grad.flatten() for p in module.parameters()]).norm()
+    assert abs(norm.item() - 1e-3) < 1e-6 and rd.saved == []  # finite: the gradients, clipped; nothing saved
+    zero = (module.weight - module.weight.detach()).abs().sqrt().sum()  # 0, with a nan gradient
+    for loss, what in [
+        (module(torch.full((1, 3), float("nan"))).sum(), "loss (nan) in epoch 2"),
+        (zero, "gradient norm (nan) in epoch 2"),
+    ]:
+        line = one_line_exit(
+            capsys,
+            rd.checked_backward,
+            loss,
+            module,
+            optimizer,
+            0.5,
+            before,
+            48,
+            "in epoch 2",
+            code=run.EXIT_NON_FINITE,
+        )
+        assert line == (
+            f"demo.py: non-finite {what} at update 5, step 48; saved the state before this update to {rd.checkpoint}; "
+            "stopping"
+        )
+    with torch.no_grad():
+        module.bias.fill_(float("inf"))
+    loss = module(torch.ones(1, 3)).sum()
+    line = one_line_exit(
+        capsys, rd.checked_backward, loss, module, optimizer, 0.5, before, 48, code=run.EXIT_NON_FINITE
+    )
+    assert line.startswith("demo.py: non-finite weight bias at update 5")  # the loss named by where it came from
+    assert run.load_checkpoint(rd.checkpoint)["iteration"] == 4
+    rd.close()
+
+
+def test_start_evaluation_seeds_and_films_into_the_run_and_log_evaluation_closes_it(tmp_path, capsys):
+    checkpoint = {"path": str(tmp_path / "r" / "checkpoint.pt"), "global_step": 64}
+    args = SimpleNamespace(cuda=False, seed=3, capture_video=True)
+    device, recorder = media.start_evaluation(args, checkpoint, 15)
+    draw = torch.rand(2)
+    torch.manual_seed(3)
+    assert device == torch.device("cpu") and torch.equal(draw, torch.rand(2))  # the same draws every time
+    assert recorder.folder == str(tmp_path / "r" / "eval" / "videos" / "step-64") and recorder.fps == 15
+    recorder.frame(np.zeros((84, 84), np.uint8))
+    media.log_evaluation(checkpoint, [2.0], "sampled actions", "episodes", recorder)
+    assert recorder.video is None and (tmp_path / "r" / "eval" / "videos" / "step-64" / "episode-0.mp4").stat().st_size
+    assert "mean return 2.0 +- 0.0 over 1 episodes" in capsys.readouterr().out
+    assert media.start_evaluation(SimpleNamespace(cuda=False, seed=3, capture_video=False), checkpoint, 15)[1] is None
+
+
+def test_cloned_copies_tensors_and_arrays_and_keeps_the_rest():
+    state = {"w": torch.ones(2), "a": [np.zeros(2), {"n": 3, "s": "x"}], "t": (1, 2)}
+    copied = run.cloned(state)
+    state["w"].add_(1)
+    state["a"][0] += 1
+    assert torch.equal(copied["w"], torch.ones(2)) and not copied["a"][0].any()
+    assert copied["a"][1] == {"n": 3, "s": "x"} and copied["t"] is state["t"]
