@@ -435,7 +435,7 @@ BAD_CASES = [("sppo_continuous_discrete", *b) for b in BAD + SPPO_BAD] + [
 
 @pytest.mark.parametrize("script,argv,flag,message", BAD_CASES, ids=[f"{c[0][:4]} {' '.join(c[1])}" for c in BAD_CASES])
 def test_bad_input_one_line_error_exit_2(script, argv, flag, message, trained, capsys):
-    # in-process (parse_args is all that runs before any work); tests/test_sppo_atari_run.py runs them as processes
+    # in-process (parse_args is all that runs before any work); test_bad_input_from_the_command_line runs one as a process
     other = "sa2c_continuous_discrete" if script.startswith("sppo") else "sppo_continuous_discrete"
     argv = [a.format(d=trained, run=only_run(trained / script), other=only_run(trained / other)) for a in argv]
     with pytest.raises(SystemExit) as exit_info:

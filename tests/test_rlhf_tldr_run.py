@@ -422,11 +422,22 @@ BAD = [
 
 
 @pytest.mark.parametrize("extra,message", BAD, ids=[b[1].split(":")[0] + str(i) for i, b in enumerate(BAD)])
-def test_bad_inputs_fail_in_one_line(tiny, extra, message):
-    p = run(*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad"), check=False)
-    assert p.returncode == 2, p.stderr[-2000:]
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sppo_rlhf_tldr.py: error: ") and message in lines[0], p.stderr
+def test_bad_inputs_fail_in_one_line(tiny, extra, message, capfd):
+    # in-process: parse_args is all that runs before any work (a process per case cost seconds of imports each);
+    # test_a_bad_input_from_the_command_line below runs one as a process
+    with pytest.raises(SystemExit) as exit_info:
+        sppo_rlhf_tldr.parse_args([*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad")])
+    out, err = capfd.readouterr()
+    assert exit_info.value.code == 2, err[-2000:]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sppo_rlhf_tldr.py: error: ") and message in lines[0], err
+    assert not os.path.exists(os.path.join(tiny["root"], "bad"))
+
+
+def test_a_bad_input_from_the_command_line(tiny):
+    p = run(*tiny["flags"], "--beta", "-0.1", "--run-dir", os.path.join(tiny["root"], "bad"), check=False)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip() == "sppo_rlhf_tldr.py: error: --beta: must be >= 0 (got -0.1)"
     assert not os.path.exists(os.path.join(tiny["root"], "bad"))
 
 

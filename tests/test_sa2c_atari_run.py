@@ -214,15 +214,25 @@ BAD = [
 
 
 @pytest.mark.parametrize("argv,flag,message", BAD, ids=[" ".join(b[0]) for b in BAD])
-def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints):
+def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints, capfd):
+    # in-process: parse_args is all that runs before any work (a process per case cost seconds of imports each);
+    # test_bad_input_from_the_command_line below runs one as a process
     d = foreign_checkpoints
     argv = [a.format(d=d, run=only_run(d / "runs")) for a in argv]
-    p = run(*argv, check=False)
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1, p.stderr
+    with pytest.raises(SystemExit) as exit_info:
+        sa2c_atari.parse_args(argv)
+    out, err = capfd.readouterr()
+    assert exit_info.value.code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
     assert lines[0].startswith("sa2c_atari.py: error: " + flag) and message in lines[0], lines[0]
-    assert "A.L.E" not in p.stdout + p.stderr  # refused before any environment was made
+    assert "A.L.E" not in out + err  # refused before any environment was made
+
+
+def test_bad_input_from_the_command_line():
+    p = run("--gamma", "2", check=False)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip() == "sa2c_atari.py: error: --gamma: must be in (0, 1] (got 2.0)"
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):

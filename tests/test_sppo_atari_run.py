@@ -273,15 +273,25 @@ BAD = [
 
 
 @pytest.mark.parametrize("argv,flag,message", BAD, ids=[" ".join(b[0]) for b in BAD])
-def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints):
+def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints, capfd):
+    # in-process: parse_args is all that runs before any work (a process per case cost seconds of imports each);
+    # test_bad_input_from_the_command_line below runs one as a process
     d = foreign_checkpoints
     argv = [a.format(d=d, run=only_run(d / "runs")) for a in argv]
-    p = run(*argv, check=False)
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1, p.stderr
+    with pytest.raises(SystemExit) as exit_info:
+        sppo_atari.parse_args(argv)
+    out, err = capfd.readouterr()
+    assert exit_info.value.code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
     assert lines[0].startswith("sppo_atari.py: error: " + flag) and message in lines[0], lines[0]
-    assert "A.L.E" not in p.stdout + p.stderr  # refused before any environment was made
+    assert "A.L.E" not in out + err  # refused before any environment was made
+
+
+def test_bad_input_from_the_command_line():
+    p = run("--gamma", "2", check=False)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip() == "sppo_atari.py: error: --gamma: must be in (0, 1] (got 2.0)"
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
@@ -321,6 +331,13 @@ def test_eval_only_plays_full_games_logs_them_and_never_trains(foreign_checkpoin
     evals = scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]
     assert [s for s, _ in evals] == [256, 256] and evals[0][1] == evals[1][1]
     assert "update " not in first.stdout  # no training
+
+
+def test_eval_only_on_the_gymnasium_backend_plays_through_lost_lives(tmp_path):
+    # the Python wrappers end a training episode at each lost life with no `episode` entry: evaluate plays on
+    run(*GEOMETRY, "--env-backend", "gymnasium", "--total-timesteps", "256", "--run-dir", str(tmp_path))
+    p = run("--resume", only_run(tmp_path), "--eval-only", "--eval-episodes", "2")
+    assert "(step 256, most probable actions)" in p.stdout and "over 2 full games" in p.stdout, p.stdout
 
 
 def test_save_model_then_evaluate_it_with_a_video(tmp_path):
