@@ -58,6 +58,7 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds, >= 3 (default: %(default)s)")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="-- flags for every run")
     args = p.parse_args(argv)
+    args.before, args.after = os.path.abspath(args.before), os.path.abspath(args.after)  # the runs' cwd is a temp dir
     scripts = [s for s in args.only.split(",") if s]
     for s in scripts:
         if s not in SETTINGS:
