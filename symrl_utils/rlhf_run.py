@@ -1,23 +1,40 @@
 """The RLHF scripts' run harness, the same in sppo_rlhf_imdb.py and sppo_rlhf_tldr.py and not the algorithm: their
 processes (one, or one per `accelerate launch` rank) and the collectives their steps use, the checks that need the
-process count, the run directory, and the training loop's schedule (when to evaluate, checkpoint and pause).
+process count, the run directory, the training loop's schedule (when to evaluate, checkpoint and pause), the
+checkpoint of the trainable state and its restore, the logs, and the run's clean-up.
 
 Guarantees (tested in tests/test_rlhf_run.py, and end to end through both scripts):
   - every process reaches every decision together (a refusal, a failed lock), so none is left waiting in a
     collective; a refusal is one line from the main process, exit 2, and leaves no folder this run created;
   - the run directory is created and locked (symrl_utils.run's lock) by the main process before any work, and a
-    fresh run refuses one that already holds a run.
+    fresh run refuses one that already holds a run;
+  - a checkpoint holds every process's RNGs and only the trainable weights; a failed write stops every process
+    (exit 74) with the last checkpoint intact; a stop request on any process checkpoints and exits 130 on all.
 The functions read the scripts' `args` and `Run` duck-typed (the fields they read are named where they are used).
 """
 
 import contextlib
 import os
+import random
 import sys
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
 
-from symrl_utils.run import lock_run_dir, run_path, start_fresh
+from symrl_utils.media import open_writer, start_tracking
+from symrl_utils.run import (
+    EXIT_INTERRUPTED,
+    EXIT_IO_ERROR,
+    StopRequest,
+    WriteError,
+    lock_run_dir,
+    run_path,
+    save_checkpoint,
+    start_fresh,
+)
+
+CHECKPOINT_VERSION = 1  # the RLHF scripts' checkpoint format (both scripts)
 
 
 class NonFinite(Exception):
@@ -153,3 +170,106 @@ def pausing(args, update: int, start_update: int) -> bool:
         and update - start_update + 1 >= args.stop_after_updates
         and update < args.num_updates
     )
+
+
+def open_logs(run, checkpoint: dict | None, start_update: int, record: dict):
+    """The main process's logs: W&B with --track, tensorboard events in the run directory (a resume drops what its
+    checkpoint did not see), a new run's hyperparameters table (the Args and `record`), and the run's header line."""
+    args, dist = run.args, run.dist
+    if not dist.is_main:
+        return
+    if args.track:  # the main process's logs, as its tensorboard events
+        run.wandb_id = start_tracking(args, run.path, checkpoint and checkpoint.get("wandb_id"))
+    resumed_at = start_update - 1 if checkpoint is not None else None  # the update the checkpoint holds
+    run.writer = open_writer(run.path, args, resumed_at, processes=dist.world, **record)
+    print(
+        f"{run.path}: {args.num_updates} updates x {args.trajectories_per_update} trajectories, minibatch "
+        f"{args.minibatch_size}, {args.update_epochs} epochs, {args.prompt_len}+{args.gen_len} tokens, "
+        f"{dist.world} process(es), {dist.device}{' bf16' if dist.bf16 else ''}"
+    )
+
+
+def save_run(run, update: int):
+    """A checkpoint of the state after `update`: the trainable weights (the LoRA adapter, or all) and the value head,
+    the optimiser, every process's RNGs, the evaluations so far. A failed write stops every process (exit 74); the
+    last checkpoint on disk stands."""
+    dist = run.dist
+    rng = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state() if dist.device.type == "cuda" else None,
+    }
+    rngs, error = [rng] * dist.world, None
+    if dist.world > 1:
+        torch.distributed.all_gather_object(rngs, rng)
+    if dist.is_main:
+        state = {
+            "script": dist.script,
+            "version": CHECKPOINT_VERSION,
+            "args": asdict(run.args),
+            "update": update,
+            "rng": rngs,
+            "processes": dist.world,
+            "history": run.history,
+            "optimizer": run.optimizer.state_dict(),
+            "wandb_id": run.wandb_id,
+            "model": {k: v for k, v in run.policy.state_dict().items() if k in run.trainable},
+        }
+        try:
+            save_checkpoint(state, run.ckpt_path)
+        except WriteError as e:
+            error = e
+    if dist.anywhere(error is not None):  # the main process's write failed: every process stops, the last one stands
+        if dist.is_main:
+            print(f"{dist.script}.py: error: {error}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
+    run.saved.append(update)
+
+
+def exit_if_interrupted(run, update: int, stop: StopRequest):
+    """After a SIGINT/SIGTERM on any process, every process checkpoints the state after `update` (unless just done)
+    and exits 130, to be resumed."""
+    if run.dist.anywhere(bool(stop)):
+        if run.saved[-1:] != [update]:
+            save_run(run, update)
+        if run.dist.is_main:
+            print(f"\ninterrupted; saved the state after update {update} to {run.ckpt_path}", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+
+
+def save_model(run):
+    """--save-model: the final policy (HF folder, or LoRA adapter), its tokenizer and the value head, in `model/`."""
+    out = os.path.join(run.path, "model")
+    run.policy.lm.save_pretrained(out)
+    run.tokenizer.save_pretrained(out)
+    torch.save(run.policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
+    print(f"model saved to {out}")
+
+
+def close_run(run, lock: int | None):
+    """The logs and the run directory's lock, released however the run ends."""
+    if run.writer is not None:
+        with contextlib.suppress(OSError):
+            run.writer.close()
+    if run.wandb_id is not None:
+        import wandb
+
+        wandb.finish()
+    if lock is not None:
+        os.close(lock)
+
+
+def restore(checkpoint: dict, policy, optimizer, trainable: set, dist: Dist):
+    """A resume: the trainable weights, the optimiser and this process's RNGs as the checkpoint holds them. Returns
+    (the first update to run, the evaluations so far)."""
+    missing = set(policy.load_state_dict(checkpoint["model"], strict=False).missing_keys) & trainable
+    assert not missing, f"checkpoint lacks trainable weights {sorted(missing)[:3]}"
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    rng = checkpoint["rng"][dist.rank]
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    torch.set_rng_state(rng["torch"])
+    if dist.device.type == "cuda" and rng["cuda"] is not None:
+        torch.cuda.set_rng_state(rng["cuda"])
+    return checkpoint["update"] + 1, checkpoint["history"]

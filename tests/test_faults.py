@@ -157,6 +157,11 @@ HARNESS = [  # symrl_utils' names: no script may carry its own copy of them agai
     "evaluation_due",
     "checkpoint_due",
     "pausing",
+    "open_logs",
+    "save_run",
+    "exit_if_interrupted",
+    "save_model",
+    "close_run",
 ]
 
 
