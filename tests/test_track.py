@@ -135,6 +135,11 @@ def test_the_six_scripts_track_with_one_function():
         sppo_rlhf_imdb,
         sppo_rlhf_tldr,
     )
-    from symrl_utils import media
+    from symrl_utils import media, rlhf_run
 
-    assert all(m.start_tracking is media.start_tracking for m in modules)  # one W&B start-up, symrl_utils'
+    # one W&B start-up, symrl_utils': the RLHF scripts reach it through their run harness (rlhf_run.open_logs)
+    assert (
+        all(m.start_tracking is media.start_tracking for m in modules[:4])
+        and rlhf_run.start_tracking is media.start_tracking
+    )
+    assert all(m.open_logs is rlhf_run.open_logs for m in modules[4:])
