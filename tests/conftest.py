@@ -1,6 +1,13 @@
 import os
 import sys
 
+# One thread per process, in every test and every script a test starts (they inherit the environment): `-n 2` runs
+# two workers on two cores, and OpenMP's default of one thread per core would put four spinning threads there.
+# Oversubscribed, a small matmul waits on the other threads' spin: tiny-network tests ran 30x slower (9 s for
+# 0.3 s). The scripts' own thread use is tested where it matters (the env threads, the DDP check).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
