@@ -7,6 +7,9 @@ import sys
 # 0.3 s). The scripts' own thread use is tested where it matters (the env threads, the DDP check).
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
+# No test reaches the network: the hub's offline mode is read when huggingface_hub is first imported, so it is set
+# here, before any test module imports a script (tests that start a script pass it on through the environment).
+os.environ["HF_HUB_OFFLINE"] = "1"
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)

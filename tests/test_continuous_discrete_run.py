@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 
+import fork_server
 import numpy as np
 import pytest
 import torch
@@ -42,10 +43,12 @@ COMMON_TAGS = {
 }
 
 
-def run(script, *argv, check=True):
+def run(script, *argv, check=True, plain=False):
+    """The script in a process of its own: through the fork server (tests/fork_server.py), or `plain`."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
+    python, env = ([sys.executable], env) if plain else (fork_server.command(), fork_server.environment(env))
     p = subprocess.run(
-        [sys.executable, os.path.join(ROOT, f"{script}.py"), *argv],
+        [*python, os.path.join(ROOT, f"{script}.py"), *argv],
         capture_output=True,
         text=True,
         env=env,
@@ -226,8 +229,8 @@ def test_checkpoint_resume_and_evaluation_give_the_same_score(script, tmp_path):
 @pytest.mark.parametrize("script", MODULES)
 def test_same_seed_same_losses(script, tmp_path):
     flags = ["--env-id", "Hopper", *GEOMETRY[script], "--total-timesteps", "256", "--eval-episodes", "1"]
-    run(script, *flags, "--run-dir", str(tmp_path / "a"))
-    run(script, *flags, "--run-dir", str(tmp_path / "b"))
+    run(script, *flags, "--run-dir", str(tmp_path / "a"), plain=True)  # a fresh interpreter (its own hash seed)
+    run(script, *flags, "--run-dir", str(tmp_path / "b"))  # a child of the fork server
     a, b = scalars(only_run(tmp_path / "a")), scalars(only_run(tmp_path / "b"))
     for tag in (
         "losses/policy_loss",

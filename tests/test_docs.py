@@ -15,8 +15,8 @@ one reader's checkout). Shell functions stand in for a few commands:
 
 - `python SCRIPT.py ...` for the six scripts: the flags of `TINY` are appended (tyro lets the last occurrence of a flag
   win: `test_a_repeated_flag_takes_the_last_value`), so `--total-timesteps 10000000` becomes one small update. They
-  run in processes forked from one server that imported torch and the rest once (a run costs its work, not seconds
-  of imports). `<run>` (and the example run name in usage.md) is the newest run directory of that script. A command
+  run in processes forked from one server that imported torch and the rest once (tests/fork_server.py: a run costs
+  its work, not seconds of imports). `<run>` (and the example run name in usage.md) is the newest run directory of that script. A command
   that an earlier block already ran with the same flags (the README repeats some of usage.md's) is not run twice.
 - `python -m pytest ...` is not run from inside the suite: the quick tier checks it is `.ci/run`'s command.
 - `pip install -r FILE`: the files must exist; nothing is installed (the suite runs in the installed environment).
@@ -35,6 +35,7 @@ import sys
 import tempfile
 import time
 
+import fork_server
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -64,21 +65,6 @@ TINY = {
 }
 # Placeholders in the docs' commands, each replaced by the newest run directory of the line's script.
 RUN_PLACEHOLDERS = ["<run>", "BreakoutNoFrameskip-v4__sppo_atari__1__1765512345"]
-# What the server imports once, before it forks a process per command.
-PRELOAD = [
-    "numpy",
-    "torch",
-    "gymnasium",
-    "ale_py",
-    "cv2",
-    "tyro",
-    "torch.utils.tensorboard",
-    "tensorboard.backend.event_processing.event_accumulator",
-    "transformers",
-    "peft",
-    "matplotlib.pyplot",
-    "scipy.stats",
-]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -264,68 +250,6 @@ def test_a_repeated_flag_takes_the_last_value():
 # ------------------------------------------------------------------------------------------------
 # Slow tier: run the runnable blocks
 # ------------------------------------------------------------------------------------------------
-SERVER = r"""
-import atexit, importlib, json, os, runpy, socket, struct, sys, traceback
-for name in sys.argv[2:]:
-    try:
-        importlib.import_module(name)
-    except Exception:
-        pass
-sock = socket.socket(socket.AF_UNIX)
-sock.bind(sys.argv[1])
-sock.listen(4)
-print("ready", flush=True)
-while True:
-    conn, _ = sock.accept()
-    msg, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
-    req = json.loads(msg)
-    pid = os.fork()
-    if pid == 0:
-        sock.close()
-        for k, fd in enumerate(fds):
-            os.dup2(fd, k)
-        os.chdir(req["cwd"])
-        os.environ.clear()
-        os.environ.update(req["env"])
-        sys.argv = req["argv"]
-        sys.path[0] = os.path.dirname(os.path.abspath(req["argv"][0]))
-        code = 0
-        try:
-            runpy.run_path(req["argv"][0], run_name="__main__")
-        except SystemExit as e:
-            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            if not isinstance(e.code, int | None):
-                print(e.code, file=sys.stderr)
-        except BaseException:
-            traceback.print_exc()
-            code = 1
-        try:
-            atexit._run_exitfuncs()
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(code)
-    for fd in fds:
-        os.close(fd)
-    _, status, usage = os.wait4(pid, 0)
-    conn.sendall(struct.pack("id", os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime))
-    conn.close()
-"""
-
-CLIENT = r"""
-import json, os, socket, struct, sys
-s = socket.socket(socket.AF_UNIX)
-s.connect(os.environ["DOCS_CHECK_SOCKET"])
-req = {"argv": sys.argv[1:], "cwd": os.getcwd(), "env": dict(os.environ)}
-socket.send_fds(s, [json.dumps(req).encode()], [0, 1, 2])
-data = b""
-while len(data) < struct.calcsize("id"):
-    data += s.recv(64)
-code, cpu = struct.unpack("id", data)
-print(f"  (cpu {cpu:.1f} s)", file=sys.stderr)
-sys.exit(code if code >= 0 else 128 - code)
-"""
-
 SHIMS = r"""
 set -eu -o pipefail
 _since() { echo "$1 $EPOCHREALTIME" | awk '{printf "%.1f", $2 - $1}'; }
@@ -408,7 +332,8 @@ export -f python pip bash _newest_run _since
 
 @functools.cache
 def workspace():
-    """A copy of the repository's files, the tiny RLHF fixtures, a stand-in sbatch and the fork server."""
+    """A copy of the repository's files, the tiny RLHF fixtures and a stand-in sbatch; the scripts run through the fork
+    server (tests/fork_server.py)."""
     base = tempfile.mkdtemp(prefix="docs_check_")
     files = subprocess.run(
         ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
@@ -432,9 +357,8 @@ def workspace():
     with open(os.path.join(bin_dir, "sbatch"), "w") as f:
         f.write('#!/bin/sh\necho "$@" >> "$DOCS_CHECK_BASE/sbatch.log"\necho "Submitted batch job 1"\n')
     os.chmod(os.path.join(bin_dir, "sbatch"), 0o755)
-    for name, text in (("server.py", SERVER), ("client.py", CLIENT), ("shims.sh", SHIMS)):
-        with open(os.path.join(base, name), "w") as f:
-            f.write(text)
+    with open(os.path.join(base, "shims.sh"), "w") as f:
+        f.write(SHIMS)
     env = dict(
         os.environ,
         PATH=bin_dir + os.pathsep + os.environ["PATH"],
@@ -447,19 +371,12 @@ def workspace():
         MPLBACKEND="Agg",
         DOCS_CHECK_BASE=base,
         DOCS_CHECK_ROOT=repo,
-        DOCS_CHECK_CLIENT=os.path.join(base, "client.py"),
-        DOCS_CHECK_SOCKET=os.path.join(base, "server.sock"),
+        DOCS_CHECK_CLIENT=fork_server.CLIENT,  # each script through the fork server: no import time each
+        FORK_CLIENT_CPU="1",
         **{f"TINY_{s}": t.format(fixtures=fixtures) for s, t in TINY.items()},
     )
     env.pop("PYTHON", None)
-    server = subprocess.Popen(
-        [sys.executable, env["DOCS_CHECK_CLIENT"].replace("client", "server"), env["DOCS_CHECK_SOCKET"], *PRELOAD],
-        env=env,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    assert server.stdout.readline().strip() == "ready"
-    return base, repo, env, server
+    return base, repo, fork_server.environment(env)
 
 
 RESULTS = {}  # (page, line) -> (exit code, output tail, seconds), filled in RUNNABLE's order
@@ -472,7 +389,7 @@ def run_block(page, line):
     `cpu_smoke` sweep that README.md runs is complete, so docs/sweeps.md's run of it skips its jobs, as a rerun does).
     Each test runs its own block (and any earlier one not run yet), so no single test pays for all of them.
     """
-    base, repo, env, _ = workspace()
+    base, repo, env = workspace()
     for p, n, body in RUNNABLE:
         if (page, line) in RESULTS:
             break
@@ -497,13 +414,10 @@ def run_block(page, line):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def stop_server():
+def remove_workspace():
     yield
     if workspace.cache_info().currsize:
-        base, _, _, server = workspace()
-        server.kill()
-        server.wait()
-        shutil.rmtree(base, ignore_errors=True)
+        shutil.rmtree(workspace()[0], ignore_errors=True)
 
 
 @pytest.mark.slow
@@ -517,7 +431,7 @@ def test_runnable_block_runs(page, line):
 @pytest.mark.slow
 def test_the_runs_land_in_the_copy_not_in_the_repository():
     run_block(*RUNNABLE[-1][:2])
-    _, repo, _, _ = workspace()
+    _, repo, _ = workspace()
     made = os.listdir(os.path.join(repo, "runs"))
     assert made and os.path.isfile(os.path.join(repo, "sweeps", "cpu_smoke", "report", "report.md"))
     here = set(os.listdir(os.path.join(ROOT, "runs"))) if os.path.isdir(os.path.join(ROOT, "runs")) else set()

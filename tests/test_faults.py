@@ -17,6 +17,7 @@ import textwrap
 import time
 import typing
 
+import fork_server
 import pytest
 import torch
 from conftest import ROOT
@@ -166,9 +167,9 @@ HARNESS = [  # symrl_utils' names: no script may carry its own copy of them agai
 
 
 def cli(script, *argv, timeout=300, env=None):
-    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", **(env or {}))
+    env = fork_server.environment(dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", **(env or {})))
     return subprocess.run(
-        [sys.executable, os.path.join(ROOT, f"{script}.py"), *argv],
+        [*fork_server.command(), os.path.join(ROOT, f"{script}.py"), *argv],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -183,11 +184,11 @@ def driver(script, code, *argv, timeout=300):
         f"m.main(*m.parse_args(sys.argv[1:]))"
     )
     return subprocess.run(
-        [sys.executable, "-c", program, *argv],
+        [*fork_server.command(), "-c", program, *argv],
         capture_output=True,
         text=True,
         timeout=timeout,
-        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        env=fork_server.environment(dict(os.environ, OMP_NUM_THREADS="1")),
     )
 
 
@@ -725,12 +726,18 @@ def test_a_run_writes_nothing_outside_its_run_directory(script, tmp_path):
     scratch.mkdir()
     env = dict(os.environ, OMP_NUM_THREADS="1")
     p = subprocess.run(
-        [sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--run-dir", str(tmp_path / "runs")],
+        [
+            *fork_server.command(),
+            os.path.join(ROOT, f"{script}.py"),
+            *TINY[script],
+            "--run-dir",
+            str(tmp_path / "runs"),
+        ],
         cwd=scratch,
         capture_output=True,
         text=True,
         timeout=300,
-        env=env,
+        env=fork_server.environment(env),
     )
     assert p.returncode == 0, p.stderr
     assert os.listdir(scratch) == []

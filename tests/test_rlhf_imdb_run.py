@@ -12,6 +12,8 @@ import signal
 import subprocess
 import sys
 
+import fork_server
+import in_process
 import pytest
 import rlhf_fixtures
 import torch
@@ -84,13 +86,20 @@ def tiny(tmp_path_factory):
     return {"root": str(root), "flags": ["--policy", policy, "--reward-model", rm, "--dataset", data, *GEOMETRY]}
 
 
-def run(*argv, check=True, launcher=None, timeout=300):
+def run(*argv, check=True, launcher=None, timeout=300, plain=False):
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false")
+    if launcher is None and not plain:  # through the fork server (tests/fork_server.py): no import time
+        launcher, env = fork_server.command(), fork_server.environment(env)
     cmd = [*(launcher or [sys.executable]), SCRIPT, *argv]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
     if check and p.returncode != 0:
         raise AssertionError(f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
     return p
+
+
+def here(*argv, check=True):
+    """run() in this process (tests/in_process.py): for the tests that need no process of their own."""
+    return in_process.call(sppo_rlhf_imdb, *argv, check=check)
 
 
 def scalars(run_dir):
@@ -107,7 +116,7 @@ def only_run(parent):
 @pytest.fixture(scope="module")
 def two_updates(tiny):
     parent = os.path.join(tiny["root"], "a")
-    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--save-model")
+    p = here(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--save-model")
     return only_run(parent), p
 
 
@@ -129,15 +138,15 @@ def test_two_updates_write_every_tag_and_a_summary(two_updates):
 
 
 def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny, two_updates):
-    a = scalars(two_updates[0])
+    a = scalars(two_updates[0])  # run in this process
     parent = os.path.join(tiny["root"], "same")
-    run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent)
+    run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, plain=True)  # the same run, a process of its own
     b = scalars(only_run(parent))
     for tag in ("charts/reward", "losses/actor_loss", "losses/reverse_loss", "losses/value_loss", "eval/reward"):
         assert a[tag] == b[tag], tag
     # the same minibatch step in one forward/backward instead of two accumulated halves
     parent = os.path.join(tiny["root"], "whole")
-    run(*tiny["flags"], "--num-updates", "2", "--micro-batch-size", "0", "--run-dir", parent)
+    here(*tiny["flags"], "--num-updates", "2", "--micro-batch-size", "0", "--run-dir", parent)
     c = scalars(only_run(parent))
     for tag in ("charts/reward", "losses/actor_loss", "losses/reverse_loss", "losses/value_loss", "eval/reward"):
         for (s1, v1), (s2, v2) in zip(a[tag], c[tag]):
@@ -147,11 +156,11 @@ def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny, two_
 def test_resume_continues_exactly(tiny, two_updates):
     a = scalars(two_updates[0])
     parent = os.path.join(tiny["root"], "resumed")
-    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--stop-after-updates", "1")
+    p = here(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--stop-after-updates", "1")
     assert "stopped after 1 updates" in p.stdout
     path = only_run(parent)
     assert not os.path.exists(os.path.join(path, "summary.json"))
-    p = run("--resume", path)
+    p = here("--resume", path)
     assert "resuming" in p.stdout
     b = scalars(path)
     for tag in ("charts/reward", "losses/actor_loss", "losses/reverse_loss", "losses/value_loss", "eval/reward"):
@@ -162,7 +171,7 @@ def test_resume_continues_exactly(tiny, two_updates):
 
 def test_lora_trains_only_the_adapter_and_the_value_head(tiny):
     parent = os.path.join(tiny["root"], "lora")
-    run(*tiny["flags"], "--num-updates", "1", "--lora-r", "4", "--run-dir", parent)
+    here(*tiny["flags"], "--num-updates", "1", "--lora-r", "4", "--run-dir", parent)
     ckpt = load_checkpoint(os.path.join(only_run(parent), "checkpoint.pt"))
     keys = set(ckpt["model"])
     assert keys and all("lora_" in k or k.startswith("value_head.") for k in keys), sorted(keys)[:5]
@@ -258,11 +267,11 @@ def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     parent = os.path.join(tiny["root"], "term")
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     proc = subprocess.Popen(
-        [sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
+        [*fork_server.command(), SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=env,
+        env=fork_server.environment(env),
     )
     seen = 0
     for line in proc.stdout:
@@ -280,7 +289,7 @@ def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
 
 
 def test_prepare_only_and_the_offline_reward_model_builder(tiny, tmp_path):
-    p = run(*tiny["flags"], "--prepare-only", "--run-dir", str(tmp_path / "runs"))
+    p = here(*tiny["flags"], "--prepare-only", "--run-dir", str(tmp_path / "runs"))
     assert "reward model" in p.stdout and "no accuracy on record" in p.stdout
     assert not (tmp_path / "runs").exists()  # nothing trained, no run directory
     texts, labels = sppo_rlhf_imdb.load_reviews(os.path.join(tiny["root"], "reviews.csv"))
@@ -379,14 +388,14 @@ def test_unloadable_inputs_fail_in_one_line(tiny, tmp_path):
         (["--reward-model", "lvwerra/distilbert-imdb"], "--reward-model: cannot load 'lvwerra/distilbert-imdb'"),
         (["--dataset", "imdb"], "--dataset: cannot use 'imdb'"),
     ):
-        p = run(*tiny["flags"], *extra, "--run-dir", str(tmp_path / "runs"), check=False)
+        p = here(*tiny["flags"], *extra, "--run-dir", str(tmp_path / "runs"), check=False)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])
     assert not (tmp_path / "runs").exists()
 
 
 def test_resume_refuses_a_contradicting_flag(tiny, two_updates):
-    p = run("--resume", two_updates[0], "--beta", "0", check=False)
+    p = here("--resume", two_updates[0], "--beta", "0", check=False)
     assert p.returncode == 2 and "--beta: is 0.0 but the checkpoint was trained with 0.4" in p.stderr
 
 
@@ -411,7 +420,13 @@ def test_two_processes_take_the_one_process_step(tiny, tmp_path):
     policy = tiny["flags"][1]
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     one, two = str(tmp_path / "one.pt"), str(tmp_path / "two.pt")
-    subprocess.run([sys.executable, check, policy, one], check=True, env=env, timeout=300, capture_output=True)
+    subprocess.run(
+        [*fork_server.command(), check, policy, one],
+        check=True,
+        env=fork_server.environment(env),
+        timeout=300,
+        capture_output=True,
+    )
     p = subprocess.run(
         [*LAUNCH, "--main_process_port", "29519", check, policy, two],
         env=env,
@@ -488,7 +503,7 @@ def test_the_reference_is_the_initial_policy_and_stays_frozen(tiny, two_updates)
     (step1, kl1), (step2, kl2) = s["charts/kl"]
     assert kl1 == 0.0 and kl2 != 0.0  # the first rollout's policy is the reference; after a step it is not
     parent = os.path.join(tiny["root"], "lora-kl")
-    run(*tiny["flags"], "--num-updates", "2", "--lora-r", "4", "--run-dir", parent)
+    here(*tiny["flags"], "--num-updates", "2", "--lora-r", "4", "--run-dir", parent)
     (_, kl1), (_, kl2) = scalars(only_run(parent))["charts/kl"]
     assert kl1 == 0.0 and kl2 != 0.0  # the adapter starts as the identity; switched off it is the reference
 
@@ -499,7 +514,7 @@ def test_more_bad_inputs(tiny, two_updates):
         (["--eval-prompts", "9"], "--eval-prompts: 9 is more than the validation split's --val-size 8"),
         (["--prompt-len", "250"], "is more than the policy's 256 positions"),
     ):
-        p = run(*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad2"), check=False)
+        p = here(*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad2"), check=False)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])
     assert not os.path.exists(os.path.join(tiny["root"], "bad2"))
@@ -516,10 +531,10 @@ def test_track_writes_an_offline_wandb_run(tiny):
     parent = os.path.join(tiny["root"], "track")
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", WANDB_MODE="offline", WANDB_SILENT="true")
     p = subprocess.run(
-        [sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "1", "--run-dir", parent, "--track"],
+        [*fork_server.command(), SCRIPT, *tiny["flags"], "--num-updates", "1", "--run-dir", parent, "--track"],
         capture_output=True,
         text=True,
-        env=env,
+        env=fork_server.environment(env),
         timeout=300,
     )
     assert p.returncode == 0, p.stderr[-2000:]

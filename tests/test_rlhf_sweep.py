@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 
+import fork_server
 import pytest
 import rlhf_fixtures
 import torch
@@ -18,6 +19,8 @@ SMOKE = os.path.join(ROOT, "benchmark", "gpu_smoke.sh")
 
 def sh(*argv, check=None, timeout=600, env=None, script=RUN):
     env = dict(os.environ, PYTHON=sys.executable, **(env or {}))
+    if "--slurm" not in argv:  # the jobs through the fork server (tests/fork_server.py): no import time each
+        env = fork_server.environment(dict(env, PYTHON=fork_server.PYTHON))
     p = subprocess.run(["bash", script, *argv], capture_output=True, text=True, env=env, timeout=timeout, cwd=ROOT)
     if check is not None:
         assert p.returncode == check, p.stdout + p.stderr

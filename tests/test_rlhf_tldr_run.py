@@ -13,6 +13,8 @@ import subprocess
 import sys
 import threading
 
+import fork_server
+import in_process
 import pytest
 import rlhf_fixtures
 import torch
@@ -144,14 +146,21 @@ def tiny(tmp_path_factory):
     }
 
 
-def run(*argv, check=True, launcher=None, timeout=300):
+def run(*argv, check=True, launcher=None, timeout=300, plain=False):
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false")
     env.pop("OPENAI_API_KEY", None)
+    if launcher is None and not plain:  # through the fork server (tests/fork_server.py): no import time
+        launcher, env = fork_server.command(), fork_server.environment(env)
     cmd = [*(launcher or [sys.executable]), SCRIPT, *argv]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
     if check and p.returncode != 0:
         raise AssertionError(f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
     return p
+
+
+def here(*argv, check=True):
+    """run() in this process (tests/in_process.py): for the tests that need no process of their own."""
+    return in_process.call(sppo_rlhf_tldr, *argv, check=check)
 
 
 def scalars(run_dir):
@@ -169,7 +178,7 @@ def only_run(parent):
 def two_updates(tiny, judge):
     parent = os.path.join(tiny["root"], "a")
     Judge.seen.clear()
-    p = run(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--save-model", "--judge-url", judge)
+    p = here(*tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--save-model", "--judge-url", judge)
     return only_run(parent), p, list(Judge.seen)
 
 
@@ -236,7 +245,11 @@ def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny):
         ("whole", ["--micro-batch-size", "0"]),
     ):
         parent = os.path.join(tiny["root"], f"nodrop-{name}")
-        run(*tiny["flags"], "--num-updates", "2", "--lora-dropout", "0", *extra, "--run-dir", parent)
+        flags = [*tiny["flags"], "--num-updates", "2", "--lora-dropout", "0", *extra, "--run-dir", parent]
+        if name == "a":  # a plain process of its own, then two runs in this one: the same numbers
+            run(*flags, plain=True)
+        else:
+            here(*flags)
         runs[name] = scalars(only_run(parent))
     for tag in COMPARED:
         assert runs["a"][tag] == runs["b"][tag], tag
@@ -247,7 +260,7 @@ def test_same_seed_same_run_and_micro_batches_add_up_to_the_minibatch(tiny):
 def test_resume_continues_exactly(tiny, two_updates, judge):
     a = scalars(two_updates[0])
     parent = os.path.join(tiny["root"], "resumed")
-    p = run(
+    p = here(
         *tiny["flags"],
         "--num-updates",
         "2",
@@ -262,7 +275,7 @@ def test_resume_continues_exactly(tiny, two_updates, judge):
     assert "stopped after 1 updates" in p.stdout
     path = only_run(parent)
     assert not os.path.exists(os.path.join(path, "summary.json"))
-    p = run("--resume", path)
+    p = here("--resume", path)
     assert "resuming" in p.stdout
     b = scalars(path)
     for tag in (*COMPARED, "test/judge_win_rate"):
@@ -282,13 +295,13 @@ def test_lora_trains_only_the_adapter_and_the_reference_is_the_sft_policy(tiny, 
 
 
 def test_reward_model_label_noise_flips_the_stated_fraction(tiny, tmp_path):
-    p = run(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
+    p = here(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
     (info,) = glob.glob(str(tmp_path / "reward_models" / "*" / "reward_model.json"))
     info = json.load(open(info))
     assert info["flipped_pairs"] == 6 and info["train_pairs"] == 24 and info["label_noise"] == 0.25
     assert "6/24 training preferences flipped" in p.stdout
     # another noise level is another cached model; the same one is found again
-    run(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
+    here(*tiny["flags"], "--rm-label-noise", "0.25", "--prepare-only", "--cache-dir", str(tmp_path))
     assert len(glob.glob(str(tmp_path / "reward_models" / "*"))) == 1
 
 
@@ -365,11 +378,11 @@ def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     parent = os.path.join(tiny["root"], "term")
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     proc = subprocess.Popen(
-        [sys.executable, SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
+        [*fork_server.command(), SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=env,
+        env=fork_server.environment(env),
     )
     seen = 0
     for line in proc.stdout:
@@ -466,17 +479,17 @@ def test_inputs_found_wrong_on_loading_fail_in_one_line_before_any_training(tiny
         if "--reward-model" in extra:  # --rm-base is refused with a reward model from elsewhere
             i = flags.index("--rm-base")
             flags = flags[:i] + flags[i + 2 :]
-        p = run(*flags, *extra, "--run-dir", str(tmp_path / "runs"), check=False)
+        p = here(*flags, *extra, "--run-dir", str(tmp_path / "runs"), check=False)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (extra, p.stderr[-1500:])
     assert not (tmp_path / "runs").exists()
-    p = run("--resume", two_updates[0], "--beta", "0", check=False)
+    p = here("--resume", two_updates[0], "--beta", "0", check=False)
     assert p.returncode == 2 and "--beta: is 0.0 but the checkpoint was trained with 0.2" in p.stderr
 
 
 def test_a_checkpoint_from_before_value_model_resumes_with_the_shared_head(tiny):
     parent = os.path.join(tiny["root"], "old_ckpt")
-    run(
+    here(
         *tiny["flags"],
         "--value-model",
         "shared",
@@ -492,6 +505,6 @@ def test_a_checkpoint_from_before_value_model_resumes_with_the_shared_head(tiny)
     state = load_checkpoint(ckpt)
     del state["args"]["value_model"]  # as written before the flag existed
     save_checkpoint(state, ckpt)
-    p = run("--resume", path)
+    p = here("--resume", path)
     assert "resuming" in p.stdout and "value_model" not in p.stderr
     assert os.path.exists(os.path.join(path, "summary.json"))

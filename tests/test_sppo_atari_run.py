@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 
+import fork_server
 import numpy as np
 import pytest
 import torch
@@ -57,9 +58,11 @@ TAGS = {
 }
 
 
-def run(*argv, check=True):
+def run(*argv, check=True, plain=False):
+    """The script in a process of its own: through the fork server (tests/fork_server.py), or `plain`."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.run([sys.executable, SCRIPT, *argv], capture_output=True, text=True, env=env, timeout=300)
+    python, env = ([sys.executable], env) if plain else (fork_server.command(), fork_server.environment(env))
+    p = subprocess.run([*python, SCRIPT, *argv], capture_output=True, text=True, env=env, timeout=300)
     if check and p.returncode != 0:
         raise AssertionError(f"exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
     return p
@@ -201,8 +204,8 @@ def test_bf16_is_an_opt_in_that_trains(tmp_path):
 
 def test_same_seed_same_first_update_and_plain_ppo_path(tmp_path):
     args = [*GEOMETRY, "--total-timesteps", "256", "--alpha", "1", "--beta", "0"]
-    run(*args, "--run-dir", str(tmp_path / "a"))
-    run(*args, "--run-dir", str(tmp_path / "b"))
+    run(*args, "--run-dir", str(tmp_path / "a"), plain=True)  # a fresh interpreter (its own hash seed)
+    run(*args, "--run-dir", str(tmp_path / "b"))  # a child of the fork server
     a, b = scalars(only_run(tmp_path / "a"))[0], scalars(only_run(tmp_path / "b"))[0]
     for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl"):
         assert a[tag] == b[tag]
@@ -297,11 +300,11 @@ def test_bad_input_from_the_command_line():
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(
-        [sys.executable, SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
+        [*fork_server.command(), SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=env,
+        env=fork_server.environment(env),
     )
     for line in proc.stdout:  # a cluster's time limit arrives mid-run
         if line.startswith("update 2/4"):

@@ -5,8 +5,8 @@ import glob
 import os
 import struct
 import subprocess
-import sys
 
+import fork_server
 import pytest
 from conftest import ROOT
 
@@ -66,10 +66,10 @@ def offline_runs(run_dir):
 def run(*argv):
     env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="offline", WANDB_SILENT="true")
     p = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "sppo_continuous_discrete.py"), *argv],
+        [*fork_server.command(), os.path.join(ROOT, "sppo_continuous_discrete.py"), *argv],
         capture_output=True,
         text=True,
-        env=env,
+        env=fork_server.environment(env),
         timeout=300,
     )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]

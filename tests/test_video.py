@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import cv2
+import fork_server
 import pytest
 from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -58,11 +59,11 @@ CASES = {
 
 def run(script, *argv):
     p = subprocess.run(
-        [sys.executable, os.path.join(ROOT, f"{script}.py"), *argv],
+        [*fork_server.command(), os.path.join(ROOT, f"{script}.py"), *argv],
         capture_output=True,
         text=True,
         timeout=300,
-        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        env=fork_server.environment(dict(os.environ, OMP_NUM_THREADS="1")),
     )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
 

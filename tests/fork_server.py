@@ -1,0 +1,160 @@
+"""A fork server for the scripts the tests start: `command()` is a stand-in for `[sys.executable]` in front of a
+script, which runs it as a process of its own whose interpreter has torch, gymnasium and transformers imported.
+
+Why: a script's first seconds go to `import torch` (and transformers); the suite starts hundreds of them, and
+those imports were most of its time. Here one server per test process imports them once and forks a child per
+command (`python tests/fork_server.py SOCKET MODULE ...` is the server; `tests/fork_client.py` the command's
+process). The child is a real process: its own pid, the caller's stdin/stdout/stderr (passed over the socket),
+working directory, environment and argv, and the exit code comes back to the client, which exits with it (or dies
+of the same signal). SIGTERM and SIGINT sent to the client are forwarded to the child, so a test that stops a run
+with a signal works through it too; SIGKILL cannot be forwarded, so a test that kills a run starts a plain process.
+
+What a child shares with its siblings is what the server imported before the fork: those modules' import-time
+state (e.g. huggingface_hub's offline flag, read from the environment the server started with: the suite's,
+see conftest.py) and Python's hash seed. A test of determinism across processes keeps one plain process."""
+
+import atexit
+import functools
+import json
+import os
+import runpy
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import traceback
+
+CLIENT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fork_client.py")
+# `python` for benchmark/run.sh: PYTHON=PYTHON in an environment() runs its jobs through the server (not under Slurm:
+# a job that Slurm kills must take its process with it, and this one is the server's child)
+PYTHON = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fork_python")
+# What the server imports once, before it forks a process per command.
+PRELOAD = [
+    "numpy",
+    "torch",
+    "gymnasium",
+    "ale_py",
+    "cv2",
+    "tyro",
+    "torch.utils.tensorboard",
+    "tensorboard.backend.event_processing.event_accumulator",
+    "transformers",
+    "peft",
+    "accelerate",
+    "matplotlib.pyplot",
+    "scipy.stats",
+]
+# transformers imports its classes on first use: these are the ones the RLHF scripts use
+TRANSFORMERS_CLASSES = ["AutoModelForCausalLM", "AutoModelForSequenceClassification", "AutoTokenizer", "AutoConfig"]
+
+
+def run_script(request: dict, fds: list):
+    """In the forked child: become `python argv...` (a script, or `-c PROGRAM`) with the caller's fds, cwd and
+    environment; never returns."""
+    for k, fd in enumerate(fds):
+        os.dup2(fd, k)
+        os.close(fd)
+    os.chdir(request["cwd"])
+    os.environ.clear()
+    os.environ.update(request["env"])
+    argv = request["argv"]
+    code = 0
+    try:
+        if argv[0] == "-c":  # python -c PROGRAM ARGS...
+            sys.argv, sys.path[0] = ["-c", *argv[2:]], ""
+            exec(compile(argv[1], "<string>", "exec"), {"__name__": "__main__"})
+        else:
+            sys.argv, sys.path[0] = argv, os.path.dirname(os.path.abspath(argv[0]))
+            runpy.run_path(argv[0], run_name="__main__")
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, int | None):
+            print(e.code, file=sys.stderr)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+def serve(path: str, preload: list):
+    """Import `preload`, then per connection fork a reporter, which forks the command's process, sends the client
+    its pid, waits for it and sends its exit code and CPU seconds. The server itself never waits: it can start
+    commands while others run (a test may run two at once)."""
+    for name in preload:
+        try:
+            module = __import__(name, fromlist=["_"])
+            if name == "transformers":
+                for cls in TRANSFORMERS_CLASSES:
+                    getattr(module, cls)
+        except Exception:
+            pass
+    sock = socket.socket(socket.AF_UNIX)
+    sock.bind(path)
+    sock.listen(16)
+    signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the reporters are reaped by the OS
+    print("ready", flush=True)
+    while True:
+        conn, _ = sock.accept()
+        msg, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
+        if os.fork() == 0:  # the reporter
+            sock.close()
+            signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+            pid = os.fork()
+            if pid == 0:
+                conn.close()
+                run_script(json.loads(msg), fds)
+            for fd in fds:
+                os.close(fd)
+            conn.sendall(struct.pack("i", pid))
+            _, status, usage = os.wait4(pid, 0)
+            conn.sendall(struct.pack("id", os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime))
+            os._exit(0)
+        conn.close()
+        for fd in fds:
+            os.close(fd)
+
+
+@functools.cache
+def server_socket() -> str:
+    """This test process's server (started on first use, stopped at its exit); returns its socket's path."""
+    base = tempfile.mkdtemp(prefix="fork_server_")
+    path = os.path.join(base, "server.sock")
+    server = subprocess.Popen(
+        [sys.executable, os.path.abspath(__file__), path, *PRELOAD], stdout=subprocess.PIPE, text=True
+    )
+    assert server.stdout.readline().strip() == "ready"
+
+    def stop():
+        server.kill()
+        server.wait()
+        os.remove(path)
+        os.rmdir(base)
+
+    atexit.register(stop)
+    return path
+
+
+def command() -> list:
+    """What stands for `[sys.executable]` before a script: `[*command(), script, *flags]` runs through the server.
+    The server's socket travels in the environment (FORK_SERVER_SOCKET), so pass `env=environment(...)`."""
+    return [sys.executable, CLIENT]
+
+
+def environment(env: dict | None = None) -> dict:
+    """`env` (default: this process's environment) with the server's socket, for a command through the server."""
+    return {
+        **(os.environ if env is None else env),
+        "FORK_SERVER_SOCKET": server_socket(),
+        "FORK_PYTHON_REAL": sys.executable,
+    }
+
+
+if __name__ == "__main__":
+    serve(sys.argv[1], sys.argv[2:])
