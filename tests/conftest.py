@@ -15,6 +15,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
+# The longest tests (30-110 s each on 2 idle cores), started first so that `-n 2` does not end on one of them with the
+# other worker idle. A renamed test only loses its place in the queue.
+LONG_FIRST = (
+    "test_slurm_array_finishes_through_grace_signals_and_requeues_exactly",
+    "test_two_process_accelerate_launch",
+    "test_the_offline_policy_conversion_keeps_the_logits",
+    "test_two_processes_take_the_one_process_step",
+    "test_rlhf_cpu_preset_on_tiny_models_through_run_sh_into_a_report",
+)
+
+
 def pytest_collection_modifyitems(items):
     # lint first (tests/test_lint.py): seconds, and a failure there is worth seeing before the end-to-end runs
-    items.sort(key=lambda item: item.path.name != "test_lint.py")
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: (item.path.name != "test_lint.py", rank.get(item.originalname, len(rank))))

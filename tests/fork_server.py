@@ -156,5 +156,14 @@ def environment(env: dict | None = None) -> dict:
     }
 
 
+def run_sh_environment(argv, env: dict) -> dict:
+    """`env` for `bash benchmark/run.sh argv`, with PYTHON=PYTHON so that its local jobs run through the server. A dry
+    run, a summary or help starts no job (and no server is started for them); a Slurm array's jobs must stay
+    Slurm's own processes: those get `env` as it is."""
+    if any(flag in argv for flag in ("--slurm", "--dry-run", "--summary", "--help", "-h")):
+        return env
+    return environment(dict(env, PYTHON=PYTHON))
+
+
 if __name__ == "__main__":
     serve(sys.argv[1], sys.argv[2:])

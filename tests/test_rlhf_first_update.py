@@ -142,7 +142,7 @@ def first_updates(task, root, monkeypatch):
         module = sppo_rlhf_tldr
         flags = ["--policy", policy, "--rm-base", rm_base, "--dataset", data, "--cache-dir", str(root / "cache"), *TLDR]
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Judge)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    threading.Thread(target=server.serve_forever, args=(0.05,), daemon=True).start()  # shutdown() waits a poll
     if task == "tldr":  # the judge's path through the evaluation is pinned too (test/judge_*)
         flags += ["--judge-url", f"http://127.0.0.1:{server.server_address[1]}/v1"]
     args, checkpoint = module.parse_args([*flags, "--run-dir", str(root / "runs"), "--run-name", "r"])

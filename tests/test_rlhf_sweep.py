@@ -19,8 +19,7 @@ SMOKE = os.path.join(ROOT, "benchmark", "gpu_smoke.sh")
 
 def sh(*argv, check=None, timeout=600, env=None, script=RUN):
     env = dict(os.environ, PYTHON=sys.executable, **(env or {}))
-    if "--slurm" not in argv:  # the jobs through the fork server (tests/fork_server.py): no import time each
-        env = fork_server.environment(dict(env, PYTHON=fork_server.PYTHON))
+    env = fork_server.run_sh_environment(argv, env)  # local jobs through the fork server: no import time each
     p = subprocess.run(["bash", script, *argv], capture_output=True, text=True, env=env, timeout=timeout, cwd=ROOT)
     if check is not None:
         assert p.returncode == check, p.stdout + p.stderr
@@ -114,6 +113,7 @@ def test_script_sweep_of_an_rlhf_script():
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the skip path is for machines without a GPU")
+@pytest.mark.slow  # runs the script four times (torch imported in each)
 def test_gpu_smoke_skips_in_one_line_without_a_gpu():
     p = sh(script=SMOKE, check=0)
     assert p.stdout.splitlines() == [

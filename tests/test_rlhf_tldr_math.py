@@ -158,7 +158,7 @@ class FakeJudge(http.server.BaseHTTPRequestHandler):
 @pytest.fixture
 def judge_server():
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), FakeJudge)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    threading.Thread(target=server.serve_forever, args=(0.05,), daemon=True).start()  # shutdown() waits a poll
     FakeJudge.requests, FakeJudge.status = [], 200
     yield f"http://127.0.0.1:{server.server_address[1]}/v1"
     server.shutdown()

@@ -120,7 +120,7 @@ class Judge(http.server.BaseHTTPRequestHandler):
 @pytest.fixture(scope="module")
 def judge():
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Judge)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    threading.Thread(target=server.serve_forever, args=(0.05,), daemon=True).start()  # shutdown() waits a poll
     yield f"http://127.0.0.1:{server.server_address[1]}/v1"
     server.shutdown()
 

@@ -33,8 +33,7 @@ TINY = [
 
 def sh(*argv, check=None, timeout=600):
     env = dict(os.environ, PYTHON=sys.executable)
-    if "--slurm" not in argv:  # the jobs through the fork server (tests/fork_server.py): no import time each
-        env = fork_server.environment(dict(env, PYTHON=fork_server.PYTHON))
+    env = fork_server.run_sh_environment(argv, env)  # local jobs through the fork server: no import time each
     p = subprocess.run(["bash", RUN, *argv], capture_output=True, text=True, env=env, timeout=timeout, cwd=ROOT)
     if check is not None:
         assert p.returncode == check, p.stdout + p.stderr
