@@ -251,55 +251,45 @@ def parse_args(argv=None):
     for name in ("seed", "split_seed"):
         if not 0 <= getattr(args, name) < 2**31:
             fail(f"--{name.replace('_', '-')}", f"must be in [0, 2**31) (got {getattr(args, name)})")
-    if not args.alpha > 0:
-        fail("--alpha", f"must be > 0 (got {args.alpha})")
-    if not args.beta >= 0:
-        fail("--beta", f"must be >= 0 (got {args.beta})")
-    if not args.z < 0:
-        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
-    for name in (
-        "num_updates",
-        "trajectories_per_update",
-        "minibatch_size",
-        "update_epochs",
-        "prompt_len",
-        "gen_len",
-        "eval_prompts",
-        "eval_ppl_reviews",
-        "ppl_len",
-        "eval_batch_size",
-        "val_size",
-        "rm_train_size",
-        "rm_eval_size",
-        "rm_max_len",
-    ):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    for name, ok, rule in (
-        ("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"),
-        ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
-        ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"),
-        ("clip_coef", args.clip_coef > 0, "> 0"),
-        ("clip_range_vf", args.clip_range_vf >= 0, ">= 0"),
-        ("kl_coef", args.kl_coef >= 0, ">= 0"),
-        ("ent_coef", args.ent_coef >= 0, ">= 0"),
-        ("vf_coef", args.vf_coef >= 0, ">= 0"),
-        ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
-        ("weight_decay", args.weight_decay >= 0, ">= 0"),
-        ("prompt_fraction", 0 < args.prompt_fraction <= 1, "in (0, 1]"),
-        ("top_k", args.top_k >= 0, ">= 0"),
-        ("lora_r", args.lora_r >= 0, ">= 0"),
-        (
-            "value_model",
-            args.value_model == "shared" or args.lora_r > 0,
-            "shared when --lora-r is 0 (adapter needs LoRA)",
-        ),
-        ("micro_batch_size", args.micro_batch_size >= 0, ">= 0"),
-        ("eval_every", args.eval_every >= 0, ">= 0"),
-        ("checkpoint_every", args.checkpoint_every >= 0, ">= 0"),
-    ):
-        if not ok:
-            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
+    cli.check_ranges(
+        SCRIPT,
+        args,
+        alpha="must be > 0",
+        beta="must be >= 0",
+        z="must be < 0: it stands for log 0",
+        num_updates="must be >= 1",
+        trajectories_per_update="must be >= 1",
+        minibatch_size="must be >= 1",
+        update_epochs="must be >= 1",
+        prompt_len="must be >= 1",
+        gen_len="must be >= 1",
+        eval_prompts="must be >= 1",
+        eval_ppl_reviews="must be >= 1",
+        ppl_len="must be >= 1",
+        eval_batch_size="must be >= 1",
+        val_size="must be >= 1",
+        rm_train_size="must be >= 1",
+        rm_eval_size="must be >= 1",
+        rm_max_len="must be >= 1",
+        learning_rate="must be in (0, 1]",
+        gamma="must be in (0, 1]",
+        gae_lambda="must be in [0, 1]",
+        clip_coef="must be > 0",
+        clip_range_vf="must be >= 0",
+        kl_coef="must be >= 0",
+        ent_coef="must be >= 0",
+        vf_coef="must be >= 0",
+        max_grad_norm="must be > 0",
+        weight_decay="must be >= 0",
+        prompt_fraction="must be in (0, 1]",
+        top_k="must be >= 0",
+        lora_r="must be >= 0",
+        micro_batch_size="must be >= 0",
+        eval_every="must be >= 0",
+        checkpoint_every="must be >= 0",
+    )
+    if args.value_model != "shared" and args.lora_r == 0:
+        fail("--value-model", f"must be shared when --lora-r is 0 (adapter needs LoRA) (got {args.value_model})")
     for name in ("eval_prompts", "eval_ppl_reviews"):
         if getattr(args, name) > args.val_size:
             fail(

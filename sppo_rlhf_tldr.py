@@ -316,63 +316,52 @@ def parse_args(argv=None):
     for name in ("seed", "split_seed"):
         if not 0 <= getattr(args, name) < 2**31:
             fail(f"--{name.replace('_', '-')}", f"must be in [0, 2**31) (got {getattr(args, name)})")
-    if not args.alpha > 0:
-        fail("--alpha", f"must be > 0 (got {args.alpha})")
-    if not args.beta >= 0:
-        fail("--beta", f"must be >= 0 (got {args.beta})")
-    if not args.z < 0:
-        fail("--z", f"must be < 0: it stands for log 0 (got {args.z})")
-    for name in (
-        "num_updates",
-        "trajectories_per_update",
-        "minibatch_size",
-        "update_epochs",
-        "prompt_len",
-        "gen_len",
-        "eval_prompts",
-        "test_prompts",
-        "eval_batch_size",
-        "sft_batch_size",
-        "rm_max_len",
-        "test_size",
-    ):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')}", f"must be >= 1 (got {getattr(args, name)})")
-    if args.val_size < 2:
-        fail("--val-size", f"must be >= 2: a held-out preference pair needs another document (got {args.val_size})")
-    for name, ok, rule in (
-        ("learning_rate", 0 < args.learning_rate <= 1, "in (0, 1]"),
-        ("gamma", 0 < args.gamma <= 1, "in (0, 1]"),
-        ("gae_lambda", 0 <= args.gae_lambda <= 1, "in [0, 1]"),
-        ("clip_coef", args.clip_coef > 0, "> 0"),
-        ("clip_range_vf", args.clip_range_vf >= 0, ">= 0"),
-        ("kl_coef", args.kl_coef >= 0, ">= 0"),
-        ("ent_coef", args.ent_coef >= 0, ">= 0"),
-        ("vf_coef", args.vf_coef >= 0, ">= 0"),
-        ("max_grad_norm", args.max_grad_norm > 0, "> 0"),
-        ("weight_decay", args.weight_decay >= 0, ">= 0"),
-        ("top_k", args.top_k >= 0, ">= 0"),
-        ("lora_r", args.lora_r >= 0, ">= 0"),
-        (
-            "value_model",
-            args.value_model == "shared" or args.lora_r > 0,
-            "shared when --lora-r is 0 (adapter needs LoRA)",
-        ),
-        ("lora_dropout", 0 <= args.lora_dropout < 1, "in [0, 1)"),
-        ("sft_steps", args.sft_steps >= 0, ">= 0"),
-        ("sft_learning_rate", args.sft_learning_rate > 0, "> 0"),
-        (
-            "rm_label_noise",
-            0 <= args.rm_label_noise <= 0.5,
-            "in [0, 0.5] (more than half flipped reverses the preference)",
-        ),
-        ("micro_batch_size", args.micro_batch_size >= 0, ">= 0"),
-        ("judge_timeout", args.judge_timeout > 0, "> 0"),
-        ("eval_every", args.eval_every >= 0, ">= 0"),
-        ("checkpoint_every", args.checkpoint_every >= 0, ">= 0"),
-    ):
-        if not ok:
-            fail(f"--{name.replace('_', '-')}", f"must be {rule} (got {getattr(args, name)})")
+    cli.check_ranges(
+        SCRIPT,
+        args,
+        alpha="must be > 0",
+        beta="must be >= 0",
+        z="must be < 0: it stands for log 0",
+        num_updates="must be >= 1",
+        trajectories_per_update="must be >= 1",
+        minibatch_size="must be >= 1",
+        update_epochs="must be >= 1",
+        prompt_len="must be >= 1",
+        gen_len="must be >= 1",
+        eval_prompts="must be >= 1",
+        test_prompts="must be >= 1",
+        eval_batch_size="must be >= 1",
+        sft_batch_size="must be >= 1",
+        rm_max_len="must be >= 1",
+        test_size="must be >= 1",
+        val_size="must be >= 2: a held-out preference pair needs another document",
+        learning_rate="must be in (0, 1]",
+        gamma="must be in (0, 1]",
+        gae_lambda="must be in [0, 1]",
+        clip_coef="must be > 0",
+        clip_range_vf="must be >= 0",
+        kl_coef="must be >= 0",
+        ent_coef="must be >= 0",
+        vf_coef="must be >= 0",
+        max_grad_norm="must be > 0",
+        weight_decay="must be >= 0",
+        top_k="must be >= 0",
+        lora_r="must be >= 0",
+        lora_dropout="must be in [0, 1)",
+        sft_steps="must be >= 0",
+        sft_learning_rate="must be > 0",
+        micro_batch_size="must be >= 0",
+        judge_timeout="must be > 0",
+        eval_every="must be >= 0",
+        checkpoint_every="must be >= 0",
+    )
+    if args.value_model != "shared" and args.lora_r == 0:
+        fail("--value-model", f"must be shared when --lora-r is 0 (adapter needs LoRA) (got {args.value_model})")
+    if not 0 <= args.rm_label_noise <= 0.5:
+        fail(
+            "--rm-label-noise",
+            f"must be in [0, 0.5] (more than half flipped reverses the preference) (got {args.rm_label_noise})",
+        )
     for name, split in (("eval_prompts", "val_size"), ("test_prompts", "test_size")):
         if getattr(args, name) > getattr(args, split):
             fail(
