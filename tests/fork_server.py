@@ -14,6 +14,7 @@ state (e.g. huggingface_hub's offline flag, read from the environment the server
 see conftest.py) and Python's hash seed. A test of determinism across processes keeps one plain process."""
 
 import atexit
+import contextlib
 import functools
 import json
 import os
@@ -53,7 +54,7 @@ TRANSFORMERS_CLASSES = ["AutoModelForCausalLM", "AutoModelForSequenceClassificat
 def run_script(request: dict, fds: list):
     """In the forked child: become `python argv...` (a script, or `-c PROGRAM`) with the caller's fds, cwd and
     environment; never returns."""
-    for k, fd in enumerate(fds):
+    for k, fd in enumerate(fds):  # the received fds are above 2: the server's own 0-2 are open (see serve)
         os.dup2(fd, k)
         os.close(fd)
     os.chdir(request["cwd"])
@@ -100,6 +101,7 @@ def serve(path: str, preload: list):
     sock.listen(16)
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the reporters are reaped by the OS
     print("ready", flush=True)
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # nobody reads the pipe after "ready"
     while True:
         conn, _ = sock.accept()
         msg, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
@@ -112,9 +114,11 @@ def serve(path: str, preload: list):
                 run_script(json.loads(msg), fds)
             for fd in fds:
                 os.close(fd)
-            conn.sendall(struct.pack("i", pid))
+            with contextlib.suppress(OSError):  # a client that is gone (killed) is not told
+                conn.sendall(struct.pack("i", pid))
             _, status, usage = os.wait4(pid, 0)
-            conn.sendall(struct.pack("id", os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime))
+            with contextlib.suppress(OSError):
+                conn.sendall(struct.pack("id", os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime))
             os._exit(0)
         conn.close()
         for fd in fds:
@@ -127,7 +131,10 @@ def server_socket() -> str:
     base = tempfile.mkdtemp(prefix="fork_server_")
     path = os.path.join(base, "server.sock")
     server = subprocess.Popen(
-        [sys.executable, os.path.abspath(__file__), path, *PRELOAD], stdout=subprocess.PIPE, text=True
+        [sys.executable, os.path.abspath(__file__), path, *PRELOAD],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        text=True,
     )
     assert server.stdout.readline().strip() == "ready"
 
