@@ -55,7 +55,8 @@ def test_sigterm_is_forwarded_and_a_signal_death_comes_back_as_that_signal(tmp_p
     env = fork_server.environment()
     handled = (
         "import signal, sys, time\nsignal.signal(signal.SIGTERM, lambda *a: sys.exit(130))\n"
-        "print('up', flush=True)\ntime.sleep(60)"
+        "print('up', flush=True)\nwhile True:\n    time.sleep(0.05)"  # short sleeps: a signal that lands just
+        # before a sleep's system call is handled when the call returns
     )
     for program, code in ((handled, 130), (handled.replace("signal.signal", "# "), -signal.SIGTERM)):
         proc = subprocess.Popen([*fork_server.command(), "-c", program], env=env, stdout=subprocess.PIPE, text=True)
