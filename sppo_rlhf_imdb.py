@@ -221,11 +221,6 @@ def fail(flag: str, message: str):
     cli.fail(SCRIPT, flag, message)
 
 
-def looks_like_path(name: str) -> bool:
-    """A local path, not a hub id (`owner/name`): it starts with `.`, `/` or `~`, or names a file."""
-    return name.startswith((".", "/", "~")) or os.path.splitext(name)[1] in (".csv", ".jsonl", ".json", ".parquet")
-
-
 def parse_args(argv=None):
     """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
 
@@ -246,7 +241,7 @@ def parse_args(argv=None):
         ("--reward-model", args.reward_model, OFFLINE_REWARD_MODEL),
         ("--dataset", args.dataset, OFFLINE_DATASET),
     ):
-        if name != offline and looks_like_path(name) and not os.path.exists(os.path.expanduser(name)):
+        if name != offline and cli.looks_like_path(name) and not os.path.exists(os.path.expanduser(name)):
             fail(flag, f"no such file or folder {name!r}")
     for name in ("seed", "split_seed"):
         if not 0 <= getattr(args, name) < 2**31:

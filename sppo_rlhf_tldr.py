@@ -275,11 +275,6 @@ def fail(flag: str, message: str):
     cli.fail(SCRIPT, flag, message)
 
 
-def looks_like_path(name: str) -> bool:
-    """A local path, not a hub id (`owner/name`): it starts with `.`, `/` or `~`, or names a file."""
-    return name.startswith((".", "/", "~")) or os.path.splitext(name)[1] in (".csv", ".jsonl", ".json", ".parquet")
-
-
 def parse_args(argv=None):
     """Parse the CLI; with `--resume`, the checkpoint's arguments are the defaults and must not be contradicted.
 
@@ -302,7 +297,7 @@ def parse_args(argv=None):
         ("--dataset", args.dataset, OFFLINE_DATASET),
         ("--rm-base", args.rm_base, OFFLINE_RM_BASE),
     ):
-        if name != offline and looks_like_path(name) and not os.path.exists(os.path.expanduser(name)):
+        if name != offline and cli.looks_like_path(name) and not os.path.exists(os.path.expanduser(name)):
             fail(flag, f"no such file or folder {name!r}")
     if args.reward_model != OFFLINE_REWARD_MODEL:
         for name, default_value in (("rm_base", OFFLINE_RM_BASE), ("rm_label_noise", 0.0)):
@@ -311,7 +306,7 @@ def parse_args(argv=None):
                     f"--{name.replace('_', '-')}",
                     f"applies to the offline reward model only, not to --reward-model {args.reward_model!r}",
                 )
-    if args.rm_base != OFFLINE_RM_BASE and not looks_like_path(args.rm_base):
+    if args.rm_base != OFFLINE_RM_BASE and not cli.looks_like_path(args.rm_base):
         fail("--rm-base", f"must be {OFFLINE_RM_BASE!r} or a local folder (got {args.rm_base!r})")
     for name in ("seed", "split_seed"):
         if not 0 <= getattr(args, name) < 2**31:

@@ -25,6 +25,11 @@ def fail(script: str, flag: str, message: str):
     sys.exit(2)
 
 
+def looks_like_path(name: str) -> bool:
+    """A local path, not a hub id (`owner/name`): it starts with `.`, `/` or `~`, or names a file."""
+    return name.startswith((".", "/", "~")) or os.path.splitext(name)[1] in (".csv", ".jsonl", ".json", ".parquet")
+
+
 def find_checkpoint(path: str) -> str:
     """A run directory stands for the `checkpoint.pt` in it."""
     return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path

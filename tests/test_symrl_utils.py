@@ -457,3 +457,12 @@ def test_cloned_copies_tensors_and_arrays_and_keeps_the_rest():
     state["a"][0] += 1
     assert torch.equal(copied["w"], torch.ones(2)) and not copied["a"][0].any()
     assert copied["a"][1] == {"n": 3, "s": "x"} and copied["t"] is state["t"]
+
+
+def test_a_path_is_told_from_a_hub_id():
+    from symrl_utils.cli import looks_like_path
+
+    for name in ("./m", "/abs/m", "~/m", "data.csv", "d.jsonl", "d.json", "d.parquet", "owner/data.csv"):
+        assert looks_like_path(name), name
+    for name in ("gpt2", "lvwerra/distilbert-imdb", "CarperAI/openai_summarize_tldr", "imdb"):
+        assert not looks_like_path(name), name
