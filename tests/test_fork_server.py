@@ -43,7 +43,7 @@ def test_a_child_gets_argv_cwd_env_and_stdin_and_returns_its_exit_code(tmp_path)
     assert int(pid) not in (os.getpid(), 0)
 
 
-def test_python_c_and_a_raised_exception(tmp_path):
+def test_python_c_and_a_raised_exception():
     env = fork_server.environment()
     p = subprocess.run([*fork_server.command(), "-c", "import sys; print(sys.argv)", "a"], env=env, **CAPTURE)
     assert p.returncode == 0 and p.stdout == "['-c', 'a']\n"
@@ -51,7 +51,7 @@ def test_python_c_and_a_raised_exception(tmp_path):
     assert p.returncode == 1 and "ValueError: boom" in p.stderr
 
 
-def test_sigterm_is_forwarded_and_a_signal_death_comes_back_as_that_signal(tmp_path):
+def test_sigterm_is_forwarded_and_a_signal_death_comes_back_as_that_signal():
     env = fork_server.environment()
     handled = (
         "import signal, sys, time\nsignal.signal(signal.SIGTERM, lambda *a: sys.exit(130))\n"
@@ -65,7 +65,7 @@ def test_sigterm_is_forwarded_and_a_signal_death_comes_back_as_that_signal(tmp_p
         assert proc.wait(timeout=30) == code
 
 
-def test_two_commands_run_at_once(tmp_path):
+def test_two_commands_run_at_once():
     env = fork_server.environment()
     slow = subprocess.Popen([*fork_server.command(), "-c", "import time; time.sleep(20)"], env=env)
     try:
