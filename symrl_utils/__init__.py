@@ -16,4 +16,6 @@ script and changes nothing that is learned:
              and its lock, the evaluation/checkpoint/pause schedule, the checkpoint and its restore, the logs
   rlhf_assets.py  the RLHF scripts' offline assets (the offline policy, TL;DR's SFT warm start, the two offline
              reward models) cached by recipe and published atomically, and the HTTP client of TL;DR's LLM judge
+  rlhf_tasks.py  the RLHF tasks' dataset readers (offline corpora, local files, hub datasets) and TL;DR's text
+             metrics (ROUGE-L, win rates)
 """

@@ -4,6 +4,7 @@ process count, the run directory, the training loop's schedule (when to evaluate
 checkpoint of the trainable state and its restore, the logs, and the run's clean-up.
 
 Guarantees (tested in tests/test_rlhf_run.py, and end to end through both scripts):
+  - under a launcher the processes wait up to 2 h for one another (the main one may be building the caches);
   - every process reaches every decision together (a refusal, a failed lock), so none is left waiting in a
     collective; a refusal is one line from the main process, exit 2, and leaves no folder this run created;
   - the run directory is created and locked (symrl_utils.run's lock) by the main process before any work, and a
@@ -90,6 +91,35 @@ class Dist:
                 for folder in self.made:  # the run directory, then the parents it needed, while they stay empty
                     os.rmdir(folder)
         sys.exit(2)
+
+
+def start_processes(cuda: bool, script: str) -> Dist:
+    """The Accelerator: this process's place among those of `accelerate launch` (or the only one), its device and
+    precision (bf16 where the GPU has it). Quiets transformers: our lines are the log."""
+    from datetime import timedelta
+
+    from accelerate import Accelerator, InitProcessGroupKwargs
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.set_verbosity_error()  # the LOAD REPORTs of a new classifier or score head are expected, not news
+    hf_logging.disable_progress_bar()  # our progress lines are the log; errors stay one line
+    bf16 = cuda and torch.cuda.is_bf16_supported()
+    # 2 h, not torch's 30 min: under a launcher the other processes wait while the main one builds the caches (the
+    # first time only; `--prepare-only` in one process builds them beforehand)
+    accelerator = Accelerator(
+        cpu=not cuda,
+        mixed_precision="bf16" if bf16 else "no",
+        kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
+    )
+    return Dist(
+        accelerator,
+        accelerator.device,
+        accelerator.process_index,
+        accelerator.num_processes,
+        accelerator.is_main_process,
+        bf16,
+        script,
+    )
 
 
 def first_line(e: Exception) -> str:

@@ -163,6 +163,14 @@ HARNESS = [  # symrl_utils' names: no script may carry its own copy of them agai
     "exit_if_interrupted",
     "save_model",
     "close_run",
+    "start_processes",
+    # symrl_utils/rlhf_tasks.py's, the RLHF tasks' dataset readers and text metrics:
+    "read_rows",
+    "imdb_reviews",
+    "bbc_news",
+    "rouge_l",
+    "outcome",
+    "win_rate",
 ]
 
 

@@ -1,7 +1,8 @@
-"""The pieces of sppo_rlhf_tldr.py that can be checked by hand: the pairwise reward-model loss and its exact
-label-noise flipping, the preference pairs, ROUGE-L on known strings, win-rate aggregation with ties and
-randomised A/B order, the judge client against a local HTTP server, the prompt and summary encodings, and
-the token-level losses (the same code as the IMDB script's, whose tests cover it; re-checked here)."""
+"""The pieces of sppo_rlhf_tldr.py, and of the symrl_utils modules it calls, that can be checked by hand: the
+pairwise reward-model loss and its exact label-noise flipping, the preference pairs, ROUGE-L on known strings,
+win-rate aggregation with ties and randomised A/B order, the judge client against a local HTTP server, the prompt
+and summary encodings, and the token-level losses (the same code as the IMDB script's, whose tests cover it;
+re-checked here)."""
 
 import http.server
 import inspect
@@ -15,6 +16,7 @@ import torch
 
 import sppo_rlhf_imdb
 import sppo_rlhf_tldr as m
+from symrl_utils import rlhf_assets, rlhf_tasks
 
 
 @pytest.fixture
@@ -29,36 +31,36 @@ def float64():
 def test_pairwise_loss_value_and_gradient(float64):
     chosen = torch.tensor([1.0, -0.5, 2.0, 0.0], requires_grad=True)
     rejected = torch.tensor([0.5, 0.5, -1.0, 0.0], requires_grad=True)
-    loss = m.pairwise_loss(chosen, rejected)
+    loss = rlhf_assets.pairwise_loss(chosen, rejected)
     d = (chosen - rejected).detach()
     assert torch.isclose(loss, torch.log1p(torch.exp(-d)).mean())  # -log sigmoid(d) = log(1 + e^-d)
     loss.backward()
     # d/dr_chosen = -(1 - sigmoid(d)) / n, d/dr_rejected = +(1 - sigmoid(d)) / n
     assert torch.allclose(chosen.grad, -(1 - torch.sigmoid(d)) / 4, atol=1e-12)
     assert torch.allclose(rejected.grad, (1 - torch.sigmoid(d)) / 4, atol=1e-12)
-    assert m.pairwise_loss(torch.tensor([0.0]), torch.tensor([0.0])).item() == pytest.approx(np.log(2))
+    assert rlhf_assets.pairwise_loss(torch.tensor([0.0]), torch.tensor([0.0])).item() == pytest.approx(np.log(2))
 
 
 @pytest.mark.parametrize("n,p", [(1000, 0.1), (1825, 0.2), (7, 0.5), (10, 0.0), (3, 0.25)])
 def test_label_noise_flips_exactly_round_p_n_pairs(n, p):
-    flipped = m.flip_preferences(n, p, seed=1)
+    flipped = rlhf_assets.flip_preferences(n, p, seed=1)
     assert flipped.dtype == bool and flipped.shape == (n,)
     assert flipped.sum() == int(round(p * n))
-    assert np.array_equal(flipped, m.flip_preferences(n, p, seed=1))  # seeded
+    assert np.array_equal(flipped, rlhf_assets.flip_preferences(n, p, seed=1))  # seeded
     if 0 < flipped.sum() < n:
-        assert not np.array_equal(flipped, m.flip_preferences(n, p, seed=2))
+        assert not np.array_equal(flipped, rlhf_assets.flip_preferences(n, p, seed=2))
 
 
 def test_preference_pairs_take_another_summary_of_the_same_topic():
     summaries = ["a", "b", "c", "a", "d", "e", "f"]
     topics = ["x", "x", "x", "x", "y", "y", "z"]
     items = np.arange(7)
-    rejected = m.preference_pairs(items, summaries, topics, np.random.default_rng(0))
+    rejected = rlhf_assets.preference_pairs(items, summaries, topics, np.random.default_rng(0))
     for i, j in zip(items, rejected):
         assert summaries[j] != summaries[i]  # never the same text (document 3 repeats document 0's summary)
         assert topics[j] == topics[i] or i == 6  # document 6 is alone in its topic: any other topic
     with pytest.raises(ValueError, match="same summary"):
-        m.preference_pairs([0, 3], summaries, topics, np.random.default_rng(0))
+        rlhf_assets.preference_pairs([0, 3], summaries, topics, np.random.default_rng(0))
 
 
 # ---- ROUGE-L and win rates ----
@@ -76,7 +78,7 @@ def test_preference_pairs_take_another_summary_of_the_same_topic():
     ],
 )
 def test_rouge_l_on_known_strings(candidate, reference, expected):
-    assert m.rouge_l(candidate, reference) == pytest.approx(expected)
+    assert rlhf_tasks.rouge_l(candidate, reference) == pytest.approx(expected)
 
 
 def test_rouge_l_matches_a_brute_force_lcs():
@@ -93,14 +95,16 @@ def test_rouge_l_matches_a_brute_force_lcs():
             for sub in itertools.combinations(wa, k)
             if any(list(sub) == list(t) for t in itertools.combinations(wb, k))
         )
-        assert m.rouge_l(a, b) == pytest.approx(2 * lcs / (len(wa) + len(wb)))
+        assert rlhf_tasks.rouge_l(a, b) == pytest.approx(2 * lcs / (len(wa) + len(wb)))
 
 
 def test_win_rate_counts_ties_as_half_and_undoes_the_random_order():
-    assert m.win_rate([1.0, 0.0, 0.5, 0.5]) == 0.5
-    assert m.win_rate([1.0, 1.0, 0.5]) == pytest.approx(2.5 / 3)
-    assert np.isnan(m.win_rate([]))
-    assert [m.outcome(c, a) for c, a in [("A", True), ("A", False), ("B", True), ("B", False), ("tie", True)]] == [
+    assert rlhf_tasks.win_rate([1.0, 0.0, 0.5, 0.5]) == 0.5
+    assert rlhf_tasks.win_rate([1.0, 1.0, 0.5]) == pytest.approx(2.5 / 3)
+    assert np.isnan(rlhf_tasks.win_rate([]))
+    assert [
+        rlhf_tasks.outcome(c, a) for c, a in [("A", True), ("A", False), ("B", True), ("B", False), ("tie", True)]
+    ] == [
         1,
         0,
         0,
@@ -110,9 +114,9 @@ def test_win_rate_counts_ties_as_half_and_undoes_the_random_order():
     rng = np.random.default_rng(3)
     policy_is_a = rng.random(200) < 0.5
     # a judge that always prefers the policy's summary, whichever slot it is in: the win rate is 1, not ~0.5
-    assert m.win_rate(m.outcome("A" if a else "B", a) for a in policy_is_a) == 1.0
+    assert rlhf_tasks.win_rate(rlhf_tasks.outcome("A" if a else "B", a) for a in policy_is_a) == 1.0
     # a judge with a position bias (always "A") gives the policy exactly the share of pairs where it was A
-    assert m.win_rate(m.outcome("A", a) for a in policy_is_a) == pytest.approx(policy_is_a.mean())
+    assert rlhf_tasks.win_rate(rlhf_tasks.outcome("A", a) for a in policy_is_a) == pytest.approx(policy_is_a.mean())
 
 
 # ---- the judge client ----
@@ -127,7 +131,7 @@ def test_win_rate_counts_ties_as_half_and_undoes_the_random_order():
     ],
 )
 def test_parse_judgement(reply, expected):
-    assert m.parse_judgement(reply) == expected
+    assert rlhf_assets.parse_judgement(reply) == expected
 
 
 class FakeJudge(http.server.BaseHTTPRequestHandler):
@@ -167,7 +171,10 @@ def judge_server():
 def test_judge_client_request_and_reply(judge_server):
     FakeJudge.reply = "Comparison: Summary B names the company.\nPreferred: B"
     assert (
-        m.judge_pair(judge_server, "judge-1", "sk-test", "Some article.", "first summary", "second summary", 5) == "B"
+        rlhf_assets.judge_pair(
+            judge_server, "judge-1", "sk-test", "Some article.", "first summary", "second summary", 5
+        )
+        == "B"
     )
     (req,) = FakeJudge.requests
     assert req["path"] == "/v1/chat/completions" and req["auth"] == "Bearer sk-test"
@@ -178,7 +185,7 @@ def test_judge_client_request_and_reply(judge_server):
     assert "Some article." in msg["content"] and "Summary A:\nfirst summary" in msg["content"]
     assert "Summary B:\nsecond summary" in msg["content"] and 'Preferred: <"A" or "B">' in msg["content"]
     # no key: no Authorization header (a local server); a full .../chat/completions address is used as it is
-    assert m.judge_pair(judge_server + "/chat/completions", "j", None, "d", "a", "b", 5) == "B"
+    assert rlhf_assets.judge_pair(judge_server + "/chat/completions", "j", None, "d", "a", "b", 5) == "B"
     assert FakeJudge.requests[-1]["auth"] is None and FakeJudge.requests[-1]["path"] == "/v1/chat/completions"
 
 
@@ -194,8 +201,8 @@ def test_judge_client_request_and_reply(judge_server):
 )
 def test_a_malformed_judge_reply_is_a_clear_error(judge_server, reply, status, message):
     FakeJudge.reply, FakeJudge.status = reply, status
-    with pytest.raises(m.JudgeError, match=message.replace("[", r"\[").replace("]", r"\]")):
-        m.judge_pair(judge_server, "j", None, "d", "a", "b", 5)
+    with pytest.raises(rlhf_assets.JudgeError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        rlhf_assets.judge_pair(judge_server, "j", None, "d", "a", "b", 5)
 
 
 def test_a_reply_that_is_not_http_is_a_clear_error():
@@ -210,19 +217,19 @@ def test_a_reply_that_is_not_http_is_a_clear_error():
             conn.close()
 
         threading.Thread(target=answer, daemon=True).start()
-        with pytest.raises(m.JudgeError, match="BadStatusLine"):
-            m.judge_pair(f"http://127.0.0.1:{server.getsockname()[1]}/v1", "j", None, "d", "a", "b", 5)
+        with pytest.raises(rlhf_assets.JudgeError, match="BadStatusLine"):
+            rlhf_assets.judge_pair(f"http://127.0.0.1:{server.getsockname()[1]}/v1", "j", None, "d", "a", "b", 5)
 
 
 def test_server_errors_are_retried_and_client_errors_are_not(judge_server, monkeypatch):
-    monkeypatch.setattr(m.time, "sleep", lambda s: None)
+    monkeypatch.setattr(rlhf_assets.time, "sleep", lambda s: None)
     FakeJudge.reply, FakeJudge.status = "Preferred: A", 503
-    with pytest.raises(m.JudgeError, match="answered HTTP 503"):
-        m.judge_pair(judge_server, "j", None, "d", "a", "b", 5, retries=2)
+    with pytest.raises(rlhf_assets.JudgeError, match="answered HTTP 503"):
+        rlhf_assets.judge_pair(judge_server, "j", None, "d", "a", "b", 5, retries=2)
     assert len(FakeJudge.requests) == 3  # the first try and two retries
     FakeJudge.status = 400
-    with pytest.raises(m.JudgeError, match="answered HTTP 400"):
-        m.judge_pair(judge_server, "j", None, "d", "a", "b", 5, retries=2)
+    with pytest.raises(rlhf_assets.JudgeError, match="answered HTTP 400"):
+        rlhf_assets.judge_pair(judge_server, "j", None, "d", "a", "b", 5, retries=2)
     assert len(FakeJudge.requests) == 4  # no retry
 
 
@@ -230,14 +237,16 @@ def test_an_unreachable_judge_is_a_clear_error():
     with socket.socket() as s:  # a port with nobody listening
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    with pytest.raises(m.JudgeError, match="cannot reach"):
-        m.judge_pair(f"http://127.0.0.1:{port}/v1", "j", None, "d", "a", "b", 5, retries=0)
+    with pytest.raises(rlhf_assets.JudgeError, match="cannot reach"):
+        rlhf_assets.judge_pair(f"http://127.0.0.1:{port}/v1", "j", None, "d", "a", "b", 5, retries=0)
 
 
 def test_preference_pairs_without_topics_are_fast():
     # a dataset without a `topic` column (CarperAI's 117k posts): every document shares one topic
     n = 100_000
-    rejected = m.preference_pairs(np.arange(n), [str(i % 50_000) for i in range(n)], [""] * n, np.random.default_rng(0))
+    rejected = rlhf_assets.preference_pairs(
+        np.arange(n), [str(i % 50_000) for i in range(n)], [""] * n, np.random.default_rng(0)
+    )
     assert len(rejected) == n and all(r % 50_000 != i % 50_000 for i, r in zip(range(0, n, 997), rejected[::997]))
 
 
@@ -247,7 +256,7 @@ def test_a_build_finished_twice_keeps_the_first(tmp_path):
         tmp = tmp_path / f"m.tmp{k}"
         tmp.mkdir()
         (tmp / "info.json").write_text(str(k))
-        assert m.publish(str(tmp), str(target)) == str(target) and not tmp.exists()
+        assert rlhf_assets.publish(str(tmp), str(target)) == str(target) and not tmp.exists()
     assert (target / "info.json").read_text() == "0"
 
 

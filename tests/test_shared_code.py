@@ -27,7 +27,6 @@ SIBLINGS = {
         "encode_prompts": "TL;DR prompts end with a fixed suffix that is never cut",
         "generate": "IMDB samples exactly --gen-len tokens; TL;DR stops at end-of-text and decodes greedily to evaluate",
         "Run": "each task's data (reviews; documents, summaries, test set, judge) and TL;DR's LoRA dropout modules",
-        "start_processes": "TL;DR's processes wait up to 2 h for the main one's SFT and reward-model builds",
         "load_data": "reviews and their labels; documents, summaries and topics",
         "build_models": "TL;DR also asks the judge once, checks the lengths and runs the SFT warm start",
         "load_models": "each task's reward model checks and records (accuracy; SFT and pairwise accuracy)",
