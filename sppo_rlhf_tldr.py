@@ -64,11 +64,10 @@ from symrl_utils.rlhf_run import (
     NonFinite,
     check_processes,
     checkpoint_due,
-    close_run,
     evaluation_due,
     exit_if_interrupted,
     first_line,
-    kept,
+    guard,
     open_logs,
     open_run_dir,
     pausing,
@@ -76,16 +75,10 @@ from symrl_utils.rlhf_run import (
     save_model,
     save_run,
     start_processes,
+    stop_non_finite,
 )
 from symrl_utils.rlhf_tasks import bbc_news, outcome, read_rows, rouge_l, win_rate
-from symrl_utils.run import (
-    EXIT_IO_ERROR,
-    EXIT_NON_FINITE,
-    StopRequest,
-    WriteError,
-    first_non_finite,
-    quiet_writer_thread,
-)
+from symrl_utils.run import first_non_finite
 
 SCRIPT = "sppo_rlhf_tldr"
 OFFLINE_REWARD_MODEL = "minilm-headlines"  # a pairwise reward model trained here, once, from --rm-base
@@ -1188,24 +1181,13 @@ def update_policy(run: Run, b: dict, update: int) -> dict:
     try:
         sums = ppo_update(run.ddp_policy, run.optimizer, run.params, b, args, dist.accelerator, dist.all_reduce, micro)
     except NonFinite as e:  # checked before the step, on every process at once: weights are still finite
-        if dist.is_main:
-            print(
-                f"{SCRIPT}.py: non-finite loss or gradient at update {update}, epoch {e.epoch}; {kept(run)}; stopping",
-                file=sys.stderr,
-            )
-        sys.exit(EXIT_NON_FINITE)
+        stop_non_finite(run, f"loss or gradient at update {update}, epoch {e.epoch}")
     finally:
         run.policy.eval()
     # a finite loss and gradient can still step to inf (a huge learning rate): the weights are checked too
     bad = first_non_finite(run.policy, run.optimizer)
     if dist.anywhere(bad is not None):
-        if dist.is_main:
-            print(
-                f"{SCRIPT}.py: non-finite {bad or 'weights (on another process)'} after update {update}; "
-                f"{kept(run)}; stopping",
-                file=sys.stderr,
-            )
-        sys.exit(EXIT_NON_FINITE)
+        stop_non_finite(run, f"{bad or 'weights (on another process)'} after update {update}")
     return sums
 
 
@@ -1411,48 +1393,36 @@ def main(args: Args, checkpoint: dict | None = None):
     open_logs(run, checkpoint, start_update, {**record, "train_prompts": len(splits["train"])})
 
     update, start_time = start_update - 1, time.time()
-    quiet_writer_thread()
-    try:
-        # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
-        with StopRequest() as stop:
-            if checkpoint is None:
-                run.history["val"].append(evaluate(run, 0, "val"))
-                run.history["test"].append(evaluate(run, 0, "test"))
-                save_run(run, 0)
-            for update in range(start_update, args.num_updates + 1):
-                t0 = time.time()
-                b, generated = rollout(run, update)
-                b["scores"] = score_rollout(run, generated)
-                kl = add_advantages(b, args)
-                rollout_time, t1 = time.time() - t0, time.time()
-                sums = update_policy(run, b, update)
-                update_time = time.time() - t1
-                log_update(run, update, b, kl, sums, rollout_time, update_time)
-                if evaluation_due(args, update):
-                    run.history["val"].append(evaluate(run, update, "val"))
-                if update == args.num_updates:
-                    run.history["test"].append(evaluate(run, update, "test"))
-                pause = pausing(args, update, start_update)
-                if pause or checkpoint_due(args, update):
-                    save_run(run, update)
-                exit_if_interrupted(run, update, stop)
-                if pause:
-                    if dist.is_main:
-                        print(
-                            f"stopped after {args.stop_after_updates} updates; continue with --resume {run.ckpt_path}"
-                        )
-                    break
+    # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130; a failed
+    # write: one line, exit 74, the last checkpoint standing (symrl_utils/rlhf_run.py's guard)
+    with guard(run, lock) as stop:
+        if checkpoint is None:
+            run.history["val"].append(evaluate(run, 0, "val"))
+            run.history["test"].append(evaluate(run, 0, "test"))
+            save_run(run, 0)
+        for update in range(start_update, args.num_updates + 1):
+            t0 = time.time()
+            b, generated = rollout(run, update)
+            b["scores"] = score_rollout(run, generated)
+            kl = add_advantages(b, args)
+            rollout_time, t1 = time.time() - t0, time.time()
+            sums = update_policy(run, b, update)
+            update_time = time.time() - t1
+            log_update(run, update, b, kl, sums, rollout_time, update_time)
+            if evaluation_due(args, update):
+                run.history["val"].append(evaluate(run, update, "val"))
+            if update == args.num_updates:
+                run.history["test"].append(evaluate(run, update, "test"))
+            pause = pausing(args, update, start_update)
+            if pause or checkpoint_due(args, update):
+                save_run(run, update)
+            exit_if_interrupted(run, update, stop)
+            if pause:
+                if dist.is_main:
+                    print(f"stopped after {args.stop_after_updates} updates; continue with --resume {run.ckpt_path}")
+                break
         if update == args.num_updates and dist.is_main:
             write_summary(run, policy_path, rm_path, sft_info, rm_info, start_time)
-        if run.writer is not None:
-            run.writer.close()
-    except (WriteError, OSError) as e:
-        # a full disk, a failing or read-only mount: one line; the last checkpoint stands
-        why = e if isinstance(e, WriteError) else f"cannot write to {run.path!r}: {e.strerror or e}"
-        print(f"{SCRIPT}.py: error: {why}", file=sys.stderr)
-        sys.exit(EXIT_IO_ERROR)
-    finally:
-        close_run(run, lock)
     dist.accelerator.wait_for_everyone()
     return run_path
 

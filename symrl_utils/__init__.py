@@ -13,7 +13,8 @@ script and changes nothing that is learned:
   atari.py   the Atari scripts' wrappers (SB3's AtariWrapper, every state restorable) and the ale-vector backend
   continuous.py  the continuous scripts' env helpers: the paper's ids, VecNormalize's normaliser, MuJoCo's warnings
   rlhf_run.py  the RLHF scripts' run harness: the process group (one process or accelerate's), the run directory
-             and its lock, the evaluation/checkpoint/pause schedule, the checkpoint and its restore, the logs
+             and its lock, the evaluation/checkpoint/pause schedule, the checkpoint and its restore, the logs, the
+             loop's guard (stop request, one-line write failures) and the non-finite stop
   rlhf_assets.py  the RLHF scripts' offline assets (the offline policy, TL;DR's SFT warm start, the two offline
              reward models) cached by recipe and published atomically, and the HTTP client of TL;DR's LLM judge
   rlhf_tasks.py  the RLHF tasks' dataset readers (offline corpora, local files, hub datasets) and TL;DR's text

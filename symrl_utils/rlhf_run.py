@@ -10,7 +10,8 @@ Guarantees (tested in tests/test_rlhf_run.py, and end to end through both script
   - the run directory is created and locked (symrl_utils.run's lock) by the main process before any work, and a
     fresh run refuses one that already holds a run;
   - a checkpoint holds every process's RNGs and only the trainable weights; a failed write stops every process
-    (exit 74) with the last checkpoint intact; a stop request on any process checkpoints and exits 130 on all.
+    (exit 74) with the last checkpoint intact; a stop request on any process checkpoints and exits 130 on all;
+    non-finite numbers stop every process (exit 3) with the last checkpoint kept.
 The functions read the scripts' `args` and `Run` duck-typed (the fields they read are named where they are used).
 """
 
@@ -27,9 +28,11 @@ from symrl_utils.media import open_writer, start_tracking
 from symrl_utils.run import (
     EXIT_INTERRUPTED,
     EXIT_IO_ERROR,
+    EXIT_NON_FINITE,
     StopRequest,
     WriteError,
     lock_run_dir,
+    quiet_writer_thread,
     run_path,
     save_checkpoint,
     start_fresh,
@@ -183,6 +186,14 @@ def kept(run) -> str:
     return "no checkpoint was written"
 
 
+def stop_non_finite(run, what: str):
+    """Non-finite numbers in an update, found on every process at once: stop (exit 3), the last checkpoint on disk
+    the resume point. `what` says which numbers and where (`loss or gradient at update 3, epoch 2`)."""
+    if run.dist.is_main:
+        print(f"{run.dist.script}.py: non-finite {what}; {kept(run)}; stopping", file=sys.stderr)
+    sys.exit(EXIT_NON_FINITE)
+
+
 def evaluation_due(args, update: int) -> bool:
     """Every --eval-every updates, and after the last (the one before the first is main's)."""
     return bool(args.eval_every and update % args.eval_every == 0) or update == args.num_updates
@@ -275,6 +286,27 @@ def save_model(run):
     run.tokenizer.save_pretrained(out)
     torch.save(run.policy.value_head.state_dict(), os.path.join(out, "value_head.pt"))
     print(f"model saved to {out}")
+
+
+@contextlib.contextmanager
+def guard(run, lock: int | None):
+    """The training loop's frame, as `RunDir.guard` is the control scripts': yields the StopRequest the loop looks at
+    after each update (Ctrl-C or SIGTERM, a cluster's time limit or preemption: finish the update, checkpoint, exit
+    130). A failed write (a full disk, a failing or read-only mount) ends the run in one line, exit 74, the last
+    checkpoint standing; the writer is closed inside (its last flush can fail too), then the W&B run and the lock,
+    however the loop ends."""
+    quiet_writer_thread()
+    try:
+        with StopRequest() as stop:
+            yield stop
+            if run.writer is not None:
+                run.writer.close()
+    except (WriteError, OSError) as e:
+        why = e if isinstance(e, WriteError) else f"cannot write to {run.path!r}: {e.strerror or e}"
+        print(f"{run.dist.script}.py: error: {why}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
+    finally:
+        close_run(run, lock)
 
 
 def close_run(run, lock: int | None):

@@ -164,6 +164,8 @@ HARNESS = [  # symrl_utils' names: no script may carry its own copy of them agai
     "save_model",
     "close_run",
     "start_processes",
+    "stop_non_finite",
+    "guard",
     # symrl_utils/rlhf_tasks.py's, the RLHF tasks' dataset readers and text metrics:
     "read_rows",
     "imdb_reviews",

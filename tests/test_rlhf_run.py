@@ -1,6 +1,7 @@
 """symrl_utils/rlhf_run.py, the RLHF scripts' harness, tested directly and in one process (no model, no launcher):
 the collectives' one-process identities, a refusal's one line and the folders it leaves, the process-count checks,
-the run directory's creation, lock and refusals, and the loop's schedule. (tests/test_rlhf_imdb_run.py and
+the run directory's creation, lock and refusals, the loop's schedule, the non-finite stop, and the loop's guard
+(the writer and lock closed however it ends, a failed write in one line). (tests/test_rlhf_imdb_run.py and
 tests/test_rlhf_tldr_run.py drive the same through both scripts, under a two-process launcher too.)"""
 
 import fcntl
@@ -126,3 +127,72 @@ def test_kept_non_finite_and_first_line_say_what_the_messages_need():
     assert e.epoch == 3 and str(e) == "non-finite loss or gradient in epoch 3"
     assert rlhf_run.first_line(ValueError("bad file\nTraceback detail")) == "bad file"
     assert rlhf_run.first_line(KeyError()) == "KeyError"
+
+
+def test_stop_non_finite_is_one_line_from_the_main_process_and_exit_3(capsys):
+    run = SimpleNamespace(dist=dist(), saved=[4], ckpt_path="/r/checkpoint.pt")
+    with pytest.raises(SystemExit) as e:
+        rlhf_run.stop_non_finite(run, "loss or gradient at update 5, epoch 2")
+    assert e.value.code == 3
+    assert capsys.readouterr().err == (
+        "demo.py: non-finite loss or gradient at update 5, epoch 2; kept the last checkpoint, of update 4, in "
+        "/r/checkpoint.pt; stopping\n"
+    )
+    run.dist = dist(is_main=False)
+    with pytest.raises(SystemExit) as e:
+        rlhf_run.stop_non_finite(run, "weights after update 5")
+    assert e.value.code == 3 and capsys.readouterr().err == ""  # the other processes: silent, the same exit
+
+
+class Closing:
+    def __init__(self, fail=False):
+        self.closed, self.fail = 0, fail
+
+    def close(self):
+        self.closed += 1
+        if self.fail:
+            raise OSError(28, "No space left on device")
+
+
+def guarded_run(tmp_path, writer):
+    return SimpleNamespace(dist=dist(), path=str(tmp_path), writer=writer, wandb_id=None)
+
+
+def test_the_guard_closes_the_writer_and_the_lock_however_the_loop_ends(tmp_path, capsys):
+    lock = os.open(tmp_path / ".lock", os.O_RDWR | os.O_CREAT)
+    writer = Closing()
+    with rlhf_run.guard(guarded_run(tmp_path, writer), lock) as stop:
+        assert not stop  # no stop requested yet
+    assert writer.closed >= 1 and capsys.readouterr().err == ""
+    with pytest.raises(OSError):
+        os.fstat(lock)  # released
+    lock = os.open(tmp_path / ".lock", os.O_RDWR)
+    with pytest.raises(RuntimeError), rlhf_run.guard(guarded_run(tmp_path, Closing()), lock):
+        raise RuntimeError("a bug is a traceback, not a one-line exit")
+    with pytest.raises(OSError):
+        os.fstat(lock)
+
+
+@pytest.mark.parametrize(
+    "error,line",
+    [
+        (rlhf_run.WriteError("cannot write checkpoint /r/checkpoint.pt: disk full"), "cannot write checkpoint"),
+        (OSError(30, "Read-only file system"), "cannot write to {path!r}: Read-only file system"),
+    ],
+)
+def test_a_failed_write_in_the_loop_is_one_line_and_exit_74(tmp_path, capsys, error, line):
+    lock = os.open(tmp_path / ".lock", os.O_RDWR | os.O_CREAT)
+    with pytest.raises(SystemExit) as e, rlhf_run.guard(guarded_run(tmp_path, Closing()), lock):
+        raise error
+    err = capsys.readouterr().err.splitlines()
+    assert e.value.code == 74 and len(err) == 1 and err[0].startswith("demo.py: error: ")
+    assert line.format(path=str(tmp_path)) in err[0]
+    with pytest.raises(OSError):
+        os.fstat(lock)
+
+
+def test_the_writers_last_flush_failing_is_the_same_one_line(tmp_path, capsys):
+    lock = os.open(tmp_path / ".lock", os.O_RDWR | os.O_CREAT)
+    with pytest.raises(SystemExit) as e, rlhf_run.guard(guarded_run(tmp_path, Closing(fail=True)), lock):
+        pass
+    assert e.value.code == 74 and "No space left on device" in capsys.readouterr().err
