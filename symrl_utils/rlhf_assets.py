@@ -1,9 +1,9 @@
 """The RLHF scripts' offline assets, built once into `--cache-dir` and then found there: the offline policy (the
 SmolLM2-135M GGUF rebuilt as a plain transformers model), TL;DR's supervised warm start of it, the offline reward
 models (IMDB's sentiment classifier, TL;DR's pairwise Bradley-Terry model), and the HTTP client of TL;DR's LLM judge.
-None of it is the RL algorithm: sppo_rlhf_imdb.py and sppo_rlhf_tldr.py keep their data pipeline, policy and value
-model, losses and training loop inline; they call the builders from `build_models` (which `--prepare-only` runs too)
-and the judge there (one probe before any work) and in the test-set evaluation.
+None of it is the RL algorithm: sppo_rlhf_imdb.py and sppo_rlhf_tldr.py keep their data pipeline (its readers are
+rlhf_tasks.py's), policy and value model, losses and training loop inline; they call the builders from `build_models`
+(which `--prepare-only` runs too) and the judge there (one probe before any work) and in the test-set evaluation.
 
 Guarantees:
   - a trained asset (the warm start, a reward model) is cached under a key that hashes its recipe and the very texts

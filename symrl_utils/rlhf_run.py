@@ -1,7 +1,8 @@
 """The RLHF scripts' run harness, the same in sppo_rlhf_imdb.py and sppo_rlhf_tldr.py and not the algorithm: their
 processes (one, or one per `accelerate launch` rank) and the collectives their steps use, the checks that need the
 process count, the run directory, the training loop's schedule (when to evaluate, checkpoint and pause), the
-checkpoint of the trainable state and its restore, the logs, and the run's clean-up.
+checkpoint of the trainable state and its restore, the logs, the training loop's frame (a failed write in one line,
+the run's clean-up) and the non-finite stop.
 
 Guarantees (tested in tests/test_rlhf_run.py, and end to end through both scripts):
   - under a launcher the processes wait up to 2 h for one another (the main one may be building the caches);
@@ -20,6 +21,7 @@ import os
 import random
 import sys
 from dataclasses import asdict, dataclass, field
+from typing import NoReturn
 
 import numpy as np
 import torch
@@ -186,7 +188,7 @@ def kept(run) -> str:
     return "no checkpoint was written"
 
 
-def stop_non_finite(run, what: str):
+def stop_non_finite(run, what: str) -> NoReturn:
     """Non-finite numbers in an update, found on every process at once: stop (exit 3), the last checkpoint on disk
     the resume point. `what` says which numbers and where (`loss or gradient at update 3, epoch 2`)."""
     if run.dist.is_main:
@@ -290,17 +292,15 @@ def save_model(run):
 
 @contextlib.contextmanager
 def guard(run, lock: int | None):
-    """The training loop's frame, as `RunDir.guard` is the control scripts': yields the StopRequest the loop looks at
-    after each update (Ctrl-C or SIGTERM, a cluster's time limit or preemption: finish the update, checkpoint, exit
-    130). A failed write (a full disk, a failing or read-only mount) ends the run in one line, exit 74, the last
-    checkpoint standing; the writer is closed inside (its last flush can fail too), then the W&B run and the lock,
-    however the loop ends."""
+    """The training loop's frame, as `RunDir.guard` is the control scripts' (the stop request stays the script's: it
+    covers the updates, not the summary after them). A failed write (a full disk, a failing or read-only mount) ends
+    the run in one line, exit 74, the last checkpoint standing; the writer is closed inside (its last flush can fail
+    too), then the W&B run and the lock, however the loop ends."""
     quiet_writer_thread()
     try:
-        with StopRequest() as stop:
-            yield stop
-            if run.writer is not None:
-                run.writer.close()
+        yield
+        if run.writer is not None:
+            run.writer.close()
     except (WriteError, OSError) as e:
         why = e if isinstance(e, WriteError) else f"cannot write to {run.path!r}: {e.strerror or e}"
         print(f"{run.dist.script}.py: error: {why}", file=sys.stderr)

@@ -6,6 +6,7 @@ tests/test_rlhf_tldr_run.py drive the same through both scripts, under a two-pro
 
 import fcntl
 import os
+from datetime import timedelta
 from types import SimpleNamespace
 
 import pytest
@@ -161,9 +162,9 @@ def guarded_run(tmp_path, writer):
 def test_the_guard_closes_the_writer_and_the_lock_however_the_loop_ends(tmp_path, capsys):
     lock = os.open(tmp_path / ".lock", os.O_RDWR | os.O_CREAT)
     writer = Closing()
-    with rlhf_run.guard(guarded_run(tmp_path, writer), lock) as stop:
-        assert not stop  # no stop requested yet
-    assert writer.closed >= 1 and capsys.readouterr().err == ""
+    with rlhf_run.guard(guarded_run(tmp_path, writer), lock):
+        pass
+    assert writer.closed == 2 and capsys.readouterr().err == ""  # closed inside, then again (a no-op) by close_run
     with pytest.raises(OSError):
         os.fstat(lock)  # released
     lock = os.open(tmp_path / ".lock", os.O_RDWR)
@@ -196,3 +197,9 @@ def test_the_writers_last_flush_failing_is_the_same_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as e, rlhf_run.guard(guarded_run(tmp_path, Closing(fail=True)), lock):
         pass
     assert e.value.code == 74 and "No space left on device" in capsys.readouterr().err
+
+
+def test_start_processes_is_one_cpu_process_that_waits_2_h_for_the_others():
+    d = rlhf_run.start_processes(False, "demo")
+    assert (d.rank, d.world, d.is_main, d.bf16, d.script, d.device.type) == (0, 1, True, False, "demo", "cpu")
+    assert d.accelerator.init_handler.timeout == timedelta(hours=2)  # the main process may be building the caches
