@@ -38,6 +38,7 @@ from symrl_utils.run import (
     run_path,
     save_checkpoint,
     start_fresh,
+    write_failed,
 )
 
 CHECKPOINT_VERSION = 1  # the RLHF scripts' checkpoint format (both scripts)
@@ -302,9 +303,7 @@ def guard(run, lock: int | None):
         if run.writer is not None:
             run.writer.close()
     except (WriteError, OSError) as e:
-        why = e if isinstance(e, WriteError) else f"cannot write to {run.path!r}: {e.strerror or e}"
-        print(f"{run.dist.script}.py: error: {why}", file=sys.stderr)
-        sys.exit(EXIT_IO_ERROR)
+        write_failed(run.dist.script, run.path, e)
     finally:
         close_run(run, lock)
 

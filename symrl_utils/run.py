@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from dataclasses import asdict
+from typing import NoReturn
 
 import numpy as np
 import torch
@@ -154,6 +155,14 @@ class StopRequest:
         )
         os.write(2, f"\n{signal.Signals(signum).name}: {what}\n".encode())  # os.write: safe inside a print
         self.signals.append(signum)
+
+
+def write_failed(script: str, path: str, e: OSError | WriteError) -> NoReturn:
+    """A failed write (a full disk, a failing or read-only mount) under the run directory `path`: one line, exit 74;
+    the last checkpoint stands."""
+    why = e if isinstance(e, WriteError) else f"cannot write to {path!r}: {e.strerror or e}"
+    print(f"{script}.py: error: {why}", file=sys.stderr)
+    sys.exit(EXIT_IO_ERROR)
 
 
 def quiet_writer_thread():
@@ -327,9 +336,7 @@ class RunDir:
                 yield stop
                 writer.close()
         except (WriteError, OSError) as e:
-            why = e if isinstance(e, WriteError) else f"cannot write to {self.path!r}: {e.strerror or e}"
-            print(f"{self.script}.py: error: {why}", file=sys.stderr)
-            sys.exit(EXIT_IO_ERROR)
+            write_failed(self.script, self.path, e)
         finally:
             for resource in resources:
                 if resource is not None:

@@ -115,6 +115,7 @@ HARNESS = [  # symrl_utils' names: no script may carry its own copy of them agai
     "CHECKPOINT_HEADER",
     "EXIT_NON_FINITE",
     "WriteError",
+    "write_failed",
     "check_flags",
     "args_from_checkpoint",
     "tyro_cli",
