@@ -13,7 +13,10 @@ secondary one (the final deterministic evaluation):
     (Mann-Whitney, ties one half) with its 95 % bootstrap interval (benchmark/stats.py);
   - the same against DA2C_scaled where that arm has runs;
   - the pre-registered decision (replicated / not replicated / inconclusive), only once both primary arms have all
-    30 seeds: before that the page says "interim" and draws none.
+    30 seeds: before that the page says "interim" and draws none;
+  - beside it, labelled as not pre-registered, the same rule on the secondary metric: the score the authors' code
+    logs is a deterministic evaluation, so it is the likelier reading of the paper's figures (docs/replication.md,
+    "Which score the paper's 'last 10 episodes' most likely is"). The paper's numbers stand beside both tables.
 """
 
 import argparse
@@ -55,6 +58,12 @@ METRICS = [
     ("last10", "primary: mean raw return of the last 10 training episodes"),
     ("final_eval", "secondary: final deterministic evaluation (10 episodes)"),
 ]
+# the header of the paper's column, per metric: the pre-registration compares the primary metric with the paper;
+# the authors' logged score is a deterministic evaluation, which is the secondary metric (docs/replication.md)
+PAPER_COLUMN = {
+    "last10": "paper (30 seeds)",
+    "final_eval": "paper (30 seeds; most likely this score: the one the authors' code logs)",
+}
 REPS = 10_000
 
 
@@ -246,12 +255,12 @@ def main(argv=None):
             "",
         ]
     rows = []
-    verdict = None
+    verdicts = {}  # metric -> the rule's (outcome, reason) on DSA2C - DA2C, once both primary arms are complete
     for metric, label in METRICS:
         lines += [
             f"## {label[0].upper() + label[1:]}",
             "",
-            "| arm | n | mean ± s.e. (ours) | paper (30 seeds) |",
+            f"| arm | n | mean ± s.e. (ours) | {PAPER_COLUMN[metric]} |",
             "|---|---|---|---|",
         ]
         for arm, results in arms.items():
@@ -259,7 +268,7 @@ def main(argv=None):
             if len(v) == 0:
                 continue
             m, se = mean_se(v)
-            paper = f"{PAPER[arm][0]:.0f} ± {PAPER[arm][1]:.0f}" if arm in PAPER and metric == "last10" else "–"
+            paper = f"{PAPER[arm][0]:.0f} ± {PAPER[arm][1]:.0f}" if arm in PAPER else "–"
             ours = f"{m:.1f} ± {se:.1f}" if len(v) > 1 else f"{m:.1f}"
             lines.append(f"| {arm} | {len(v)} | {ours} | {paper} |")
             rows.append(
@@ -283,8 +292,8 @@ def main(argv=None):
             t, df, p = c["welch"]
             diff, prob = fmt_interval(*c["diff"]), fmt_interval(*c["prob"], digits=2)
             table.append(f"| {a} − {b} | {len(x)} / {len(y)} | {diff} | t {t:.2f}, df {df:.1f}, p {p:.3g} | {prob} |")
-            if metric == "last10" and (a, b) == ("DSA2C", "DA2C") and complete:
-                verdict = decide(c)
+            if (a, b) == ("DSA2C", "DA2C") and complete:
+                verdicts[metric] = decide(c)
         if table:
             lines += [
                 "| comparison | n | difference of means [95 % bootstrap] | Welch's t-test (two-sided) | P(first > second) [95 % bootstrap] |",
@@ -292,9 +301,17 @@ def main(argv=None):
                 *table,
                 "",
             ]
+    verdict = verdicts.get("last10")
     lines += ["## Decision (pre-registered rule, primary metric, DSA2C − DA2C)", ""]
     if verdict:
         lines += [f"**{verdict[0]}**: {verdict[1]}.", ""]
+        if "final_eval" in verdicts:
+            outcome, why = verdicts["final_eval"]
+            lines += [
+                "Not pre-registered: the same rule on the secondary metric, the score the authors' code logs "
+                f"(see the replication page): **{outcome}**: {why}.",
+                "",
+            ]
     else:
         lines += ["None yet: not every primary run has a result.", ""]
     if not args.no_plots and any(arms.values()):

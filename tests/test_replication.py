@@ -99,7 +99,7 @@ def test_interim_report_draws_no_verdict(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "DA2C 7 / 30, DSA2C 7 / 30" in md
     assert "**Interim: no verdict" in md and "None yet" in md
-    assert "**replicated**" not in md
+    assert "**replicated**" not in md and "Not pre-registered" not in md
 
 
 def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path):
@@ -115,6 +115,10 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     md = (tmp_path / "report.md").read_text()
     assert "DA2C 30 / 30, DSA2C 30 / 30" in md and "Interim" not in md
     assert "**replicated**: the interval lies above 0" in md
+    # the same rule on the secondary metric (the authors' logged score), beside the decision and labelled
+    decision = md[md.index("## Decision") :]
+    assert "Not pre-registered: the same rule on the secondary metric" in decision
+    assert md.count("| DSA2C | 30 |") == 2 and md.count("179 ± 12") == 2  # the paper beside both tables
     assert "`wrong.json`: optimizer is 'rmsprop', not 'torch-rmsprop'" in md
     assert "`short.json`: unfinished (step 100000)" in md
     assert "`broken.json`: unreadable" in md
