@@ -1095,7 +1095,8 @@ def main(args: Args, checkpoint: dict | None = None):
     open_logs(run, checkpoint, start_update, {**record, "train_prompts": len(splits["train"])})
 
     update, start_time = start_update - 1, time.time()
-    # a failed write (a full disk, a failing or read-only mount): one line, exit 74, the last checkpoint standing
+    # a failed write (a full disk, a failing or read-only mount): one line, exit 74, the last checkpoint standing;
+    # the writer, W&B and the lock are closed however the loop ends
     with guard(run, lock):
         # Ctrl-C or SIGTERM (a cluster's time limit or preemption): finish the update, checkpoint, exit 130
         with StopRequest() as stop:

@@ -1,5 +1,6 @@
 """What every script of this project shares and that is not the algorithm: the run harness, written once and tested
-once (tests/test_symrl_utils.py), as CleanRL keeps `cleanrl_utils/`.
+once (tests/test_symrl_utils.py; the RLHF modules in tests/test_rlhf_run.py, test_rlhf_tasks.py and
+test_rlhf_tldr_math.py), as CleanRL keeps `cleanrl_utils/`.
 
 Each script keeps its algorithm inline and in CleanRL's order: `Args`, the environment pipeline, the network, the
 rollout storage, advantage normalisation, the losses and the training loop. What lives here is the same in every
@@ -14,7 +15,8 @@ script and changes nothing that is learned:
   continuous.py  the continuous scripts' env helpers: the paper's ids, VecNormalize's normaliser, MuJoCo's warnings
   rlhf_run.py  the RLHF scripts' run harness: the process group (one process or accelerate's), the run directory
              and its lock, the evaluation/checkpoint/pause schedule, the checkpoint and its restore, the logs, the
-             loop's guard (stop request, one-line write failures) and the non-finite stop
+             loop's guard (a failed write in one line; the writer, W&B and the lock closed however it ends) and the
+             non-finite stop
   rlhf_assets.py  the RLHF scripts' offline assets (the offline policy, TL;DR's SFT warm start, the two offline
              reward models) cached by recipe and published atomically, and the HTTP client of TL;DR's LLM judge
   rlhf_tasks.py  the RLHF tasks' dataset readers (offline corpora, local files, hub datasets) and TL;DR's text

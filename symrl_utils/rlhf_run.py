@@ -266,7 +266,7 @@ def save_run(run, update: int):
             error = e
     if dist.anywhere(error is not None):  # the main process's write failed: every process stops, the last one stands
         if dist.is_main:
-            print(f"{dist.script}.py: error: {error}", file=sys.stderr)
+            write_failed(dist.script, run.path, error)
         sys.exit(EXIT_IO_ERROR)
     run.saved.append(update)
 

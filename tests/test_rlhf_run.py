@@ -4,8 +4,11 @@ the run directory's creation, lock and refusals, the loop's schedule, the non-fi
 (the writer and lock closed however it ends, a failed write in one line). (tests/test_rlhf_imdb_run.py and
 tests/test_rlhf_tldr_run.py drive the same through both scripts, under a two-process launcher too.)"""
 
+import errno
 import fcntl
 import os
+import sys
+from dataclasses import make_dataclass
 from datetime import timedelta
 from types import SimpleNamespace
 
@@ -167,9 +170,20 @@ def test_the_guard_closes_the_writer_and_the_lock_however_the_loop_ends(tmp_path
     assert writer.closed == 2 and capsys.readouterr().err == ""  # closed inside, then again (a no-op) by close_run
     with pytest.raises(OSError):
         os.fstat(lock)  # released
-    lock = os.open(tmp_path / ".lock", os.O_RDWR)
-    with pytest.raises(RuntimeError), rlhf_run.guard(guarded_run(tmp_path, Closing()), lock):
+    lock, writer = os.open(tmp_path / ".lock", os.O_RDWR), Closing()
+    with pytest.raises(RuntimeError), rlhf_run.guard(guarded_run(tmp_path, writer), lock):
         raise RuntimeError("a bug is a traceback, not a one-line exit")
+    assert writer.closed == 1 and capsys.readouterr().err == ""
+    with pytest.raises(OSError):
+        os.fstat(lock)
+
+
+@pytest.mark.parametrize("code", [130, 3])  # a stop request (exit_if_interrupted), non-finite weights (stop_non_finite)
+def test_the_guard_lets_the_scripts_exits_through_and_still_closes(tmp_path, capsys, code):
+    lock, writer = os.open(tmp_path / ".lock", os.O_RDWR | os.O_CREAT), Closing()
+    with pytest.raises(SystemExit) as e, rlhf_run.guard(guarded_run(tmp_path, writer), lock):
+        sys.exit(code)
+    assert e.value.code == code and writer.closed == 1 and capsys.readouterr().err == ""
     with pytest.raises(OSError):
         os.fstat(lock)
 
@@ -197,9 +211,41 @@ def test_the_writers_last_flush_failing_is_the_same_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as e, rlhf_run.guard(guarded_run(tmp_path, Closing(fail=True)), lock):
         pass
     assert e.value.code == 74 and "No space left on device" in capsys.readouterr().err
+    with pytest.raises(OSError):
+        os.fstat(lock)
 
 
 def test_start_processes_is_one_cpu_process_that_waits_2_h_for_the_others():
     d = rlhf_run.start_processes(False, "demo")
     assert (d.rank, d.world, d.is_main, d.bf16, d.script, d.device.type) == (0, 1, True, False, "demo", "cpu")
     assert d.accelerator.init_handler.timeout == timedelta(hours=2)  # the main process may be building the caches
+
+
+def test_a_failed_checkpoint_write_is_one_line_and_exit_74_and_the_last_one_stands(tmp_path, capsys, monkeypatch):
+    policy = torch.nn.Linear(2, 1)
+    run = SimpleNamespace(
+        dist=dist(),
+        path=str(tmp_path),
+        args=make_dataclass("Args", [("seed", int, 3)])(),
+        history={"val": []},
+        optimizer=torch.optim.SGD(policy.parameters(), lr=0.1),
+        wandb_id=None,
+        policy=policy,
+        trainable={"weight", "bias"},
+        ckpt_path=str(tmp_path / "checkpoint.pt"),
+        saved=[],
+    )
+    rlhf_run.save_run(run, 1)
+    assert run.saved == [1] and capsys.readouterr().err == ""
+    good = (tmp_path / "checkpoint.pt").read_bytes()
+
+    def fsync(fd):  # where a full or failing disk reports it
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    with pytest.raises(SystemExit) as e:
+        rlhf_run.save_run(run, 2)
+    err = capsys.readouterr().err.splitlines()
+    assert e.value.code == 74 and len(err) == 1 and err[0].startswith("demo.py: error: cannot write checkpoint")
+    assert "No space left on device; the previous checkpoint is unchanged" in err[0] and run.saved == [1]
+    assert (tmp_path / "checkpoint.pt").read_bytes() == good and os.listdir(tmp_path) == ["checkpoint.pt"]

@@ -4,6 +4,7 @@ against hand-computed values in tests/test_rlhf_tldr_math.py.)"""
 
 import csv
 import json
+import os
 
 import pytest
 
@@ -34,11 +35,14 @@ def test_another_file_type_is_one_line(tmp_path):
         rlhf_tasks.read_rows(str(tmp_path / "d.txt"))
 
 
-def test_the_offline_corpora_come_in_a_fixed_order():
+def test_the_offline_corpora_come_in_a_fixed_order(monkeypatch):
     texts, labels = rlhf_tasks.imdb_reviews()
     assert len(texts) == 25_000 and sum(labels) == 12_500 and set(labels) == {0, 1}  # IMDB's train reviews
     assert rlhf_tasks.imdb_reviews() == (texts, labels)
     documents, headlines, topics = rlhf_tasks.bbc_news()
     assert len(documents) == len(headlines) == len(topics) == 2089
     assert topics == sorted(topics)  # topic by topic, each topic's files in sorted order
+    # a split seed names the same documents on every machine: not the order a filesystem lists the files in
+    listdir = os.listdir
+    monkeypatch.setattr(os, "listdir", lambda path: listdir(path)[::-1])
     assert rlhf_tasks.bbc_news() == (documents, headlines, topics)
