@@ -186,38 +186,69 @@ def scores(arm_results, metric):
     return np.array([r[metric] for _, r in sorted(arm_results.items()) if r[metric] is not None], dtype=np.float64)
 
 
+COLORS = {"DA2C": "C0", "DSA2C": "C1", "DA2C_scaled": "C2"}
+
+
+def mean_band(grid, runs):
+    """Mean and standard error over runs of step-function curves [(steps, values)] read at `grid` (NaN before a
+    run's first point)."""
+    ys = []
+    for s, v in runs:
+        s, v = np.asarray(s), np.asarray(v, dtype=np.float64)
+        idx = np.searchsorted(s, grid, side="right") - 1
+        ys.append(np.where(idx >= 0, v[np.clip(idx, 0, None)], np.nan))
+    y = np.array(ys)
+    n = np.sum(~np.isnan(y), axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # grid points before a run's first episode, or one run
+        m = np.nanmean(y, axis=0)
+        se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
+    return m, se
+
+
 def plot_curves(arms, path):
+    """Three panels: the training curve (the primary metric's running mean), the deterministic evaluations (the
+    secondary metric's, every 200k steps), and every run's two final scores beside the paper's means."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, (train, evals, finals) = plt.subplots(1, 3, figsize=(15, 4.2), gridspec_kw={"width_ratios": [3, 3, 2]})
     grid = np.linspace(0, STEPS, 101)
-    fig, ax = plt.subplots(figsize=(6.5, 4))
     for arm, results in arms.items():
         if not results:
             continue
-        ys = []
-        for r in results.values():
-            s, v = np.asarray(r["curve"]["step"]), np.asarray(r["curve"]["return_last10"])
-            idx = np.searchsorted(s, grid, side="right") - 1
-            ys.append(np.where(idx >= 0, v[np.clip(idx, 0, None)], np.nan))
-        y = np.array(ys)
-        n = np.sum(~np.isnan(y), axis=0)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # grid points before a run's first episode, or one run
-            m = np.nanmean(y, axis=0)
-            se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
-        ax.plot(grid, m, label=f"{arm} ({len(results)} seeds)")
-        ax.fill_between(grid, m - se, m + se, alpha=0.25)
-    for arm, (value, _) in PAPER.items():
-        ax.axhline(value, ls=":", lw=1, color="C0" if arm == "DA2C" else "C1")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("raw return, running mean of 10 training episodes")
-    ax.set_title("LunarLanderContinuous-v3, N(0, 0.05²) reward noise\n(dotted: the paper's final means)", fontsize=9)
-    ax.legend(fontsize=8)
+        c, label = COLORS[arm], f"{arm} ({len(results)} seeds)"
+        m, se = mean_band(grid, [(r["curve"]["step"], r["curve"]["return_last10"]) for r in results.values()])
+        train.plot(grid, m, color=c, label=label)
+        train.fill_between(grid, m - se, m + se, color=c, alpha=0.25)
+        steps = sorted({s for r in results.values() for s in r["eval"]["step"]})
+        m, se = mean_band(np.asarray(steps), [(r["eval"]["step"], r["eval"]["return"]) for r in results.values()])
+        evals.errorbar(steps, m, yerr=se, color=c, marker="o", ms=3, capsize=2, label=label)
+    for ax in (train, evals):
+        for arm, (value, _) in PAPER.items():
+            ax.axhline(value, ls=":", lw=1, color=COLORS[arm])
+        ax.set_xlabel("environment steps")
+        ax.legend(fontsize=8)
+    train.set_ylabel("raw return")
+    train.set_title("training: running mean of the last 10 episodes (primary)", fontsize=9)
+    evals.set_title("deterministic evaluation, 10 episodes (secondary)", fontsize=9)
+    rng = np.random.default_rng(0)  # the jitter only
+    names = [arm for arm, results in arms.items() if results]
+    for k, arm in enumerate(names):
+        for off, metric, marker in ((-0.17, "last10", "o"), (0.17, "final_eval", "s")):
+            v = scores(arms[arm], metric)
+            x = k + off + rng.uniform(-0.07, 0.07, len(v))
+            finals.scatter(x, v, s=10, marker=marker, color=COLORS[arm], alpha=0.6, lw=0)
+            finals.hlines(v.mean(), k + off - 0.12, k + off + 0.12, color="k", lw=1.5)
+        if arm in PAPER:
+            finals.hlines(PAPER[arm][0], k - 0.35, k + 0.35, color=COLORS[arm], ls=":", lw=1)
+    finals.set_xticks(range(len(names)), names, fontsize=8)
+    finals.set_title("each run's final scores: last 10 (o), evaluation (s);\nblack: our means", fontsize=9)
+    fig.suptitle("LunarLanderContinuous-v3, N(0, 0.05²) reward noise (dotted: the paper's final means)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
