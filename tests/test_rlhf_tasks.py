@@ -1,6 +1,7 @@
-"""symrl_utils/rlhf_tasks.py: the RLHF tasks' dataset readers read every local format into the same rows, refuse
-another file type in one line, and give the offline corpora in a fixed order. (ROUGE-L and the win rates are checked
-against hand-computed values in tests/test_rlhf_tldr_math.py.)"""
+"""symrl_utils/rlhf_tasks.py: the RLHF tasks' dataset readers read every local format into the same rows (a hub id
+goes through the same `datasets` path as .json and .parquet), refuse another file type in one line, and give the
+offline corpora in a fixed order. (ROUGE-L and the win rates are checked against hand-computed values in
+tests/test_rlhf_tldr_math.py.)"""
 
 import csv
 import json
@@ -33,6 +34,19 @@ def test_another_file_type_is_one_line(tmp_path):
     (tmp_path / "d.txt").write_text("a good film\n")
     with pytest.raises(ValueError, match=r"unsupported file type .*use \.csv, \.jsonl, \.json or \.parquet"):
         rlhf_tasks.read_rows(str(tmp_path / "d.txt"))
+
+
+@pytest.mark.slow  # imports `datasets`
+def test_json_and_parquet_give_the_same_rows(tmp_path, monkeypatch):
+    import datasets
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", str(tmp_path / "cache"))  # not the user's cache
+    (tmp_path / "d.json").write_text(json.dumps(ROWS), encoding="utf-8")
+    pq.write_table(pa.Table.from_pylist(ROWS), tmp_path / "d.parquet")
+    assert rlhf_tasks.read_rows(str(tmp_path / "d.json")) == ROWS
+    assert rlhf_tasks.read_rows(str(tmp_path / "d.parquet")) == ROWS
 
 
 def test_the_offline_corpora_come_in_a_fixed_order(monkeypatch):
