@@ -61,8 +61,8 @@ METRICS = [
 # the header of the paper's column, per metric: the pre-registration compares the primary metric with the paper;
 # the authors' logged score is a deterministic evaluation, which is the secondary metric (docs/replication.md)
 PAPER_COLUMN = {
-    "last10": "paper (30 seeds)",
-    "final_eval": "paper (30 seeds; most likely this score: the one the authors' code logs)",
+    "last10": "paper (30 seeds; which score it is: see the page)",
+    "final_eval": "paper (30 seeds; which score it is: see the page)",
 }
 REPS = 10_000
 
@@ -136,8 +136,9 @@ def decide(comparison):
             else ("an effect of another size: the paper's 73 lies outside the interval")
         )
         return "replicated", f"the interval lies above 0 and Welch's p < 0.05; {size}"
-    if hi < PAPER_DIFF:
-        return "not replicated", "the interval's upper end is below the paper's 73, and it does not lie above 0"
+    if hi < PAPER_DIFF:  # the decision rule's rows are read in order: this comes before "inconclusive"
+        why = "it does not lie above 0" if lo <= 0 else "it lies above 0 but Welch's p is not below 0.05"
+        return "not replicated", f"the interval's upper end is below the paper's 73, and {why}"
     if lo > 0:
         return "inconclusive", "the interval lies above 0 but Welch's p is not below 0.05"
     return "inconclusive", "the interval holds both 0 and the paper's 73"
@@ -228,7 +229,7 @@ def plot_curves(arms, path):
         evals.errorbar(steps, m, yerr=se, color=c, marker="o", ms=3, capsize=2, label=label)
     for ax in (train, evals):
         for arm, (value, _) in PAPER.items():
-            ax.axhline(value, ls=":", lw=1, color=COLORS[arm])
+            ax.axhline(value, ls=":", lw=1, color=COLORS[arm])  # a level at 2M steps, drawn across
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=8)
     train.set_ylabel("raw return")
@@ -246,7 +247,11 @@ def plot_curves(arms, path):
             finals.hlines(PAPER[arm][0], k - 0.35, k + 0.35, color=COLORS[arm], ls=":", lw=1)
     finals.set_xticks(range(len(names)), names, fontsize=8)
     finals.set_title("each run's final scores: last 10 (o), evaluation (s);\nblack: our means", fontsize=9)
-    fig.suptitle("LunarLanderContinuous-v3, N(0, 0.05²) reward noise (dotted: the paper's final means)", fontsize=10)
+    fig.suptitle(
+        "LunarLanderContinuous-v3, N(0, 0.05²) reward noise: mean ± 1 s.e. over seeds (dotted: the paper's means at 2M "
+        "steps)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -348,8 +353,9 @@ def main(argv=None):
     if not args.no_plots and any(arms.values()):
         plot_curves(arms, os.path.join(out, "curves.png"))
         lines += ["![learning curves](curves.png)", ""]
-    if skipped:
-        lines += ["## Result files left out", ""] + [f"- `{name}`: {why}" for name, why in skipped] + [""]
+    lines += ["## Result files left out", ""]
+    lines += [f"- `{name}`: {why}" for name, why in skipped] if skipped else ["None."]
+    lines += [""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))
     with open(os.path.join(out, "summary.csv"), "w", newline="") as f:

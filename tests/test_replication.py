@@ -57,6 +57,7 @@ def test_compare_on_known_scores():
         ((-60.0, -100.0, -20.0), 0.001, "not replicated"),  # the other way
         ((40.0, -10.0, 90.0), 0.12, "inconclusive"),  # holds both 0 and 73
         ((30.0, 1.0, 75.0), 0.06, "inconclusive"),  # the interval and Welch's test disagree
+        ((30.0, 1.0, 60.0), 0.06, "not replicated"),  # they disagree, and 73 is ruled out: rows read in order
     ],
 )
 def test_decision_rule_branches(diff, p, outcome):
@@ -64,6 +65,8 @@ def test_decision_rule_branches(diff, p, outcome):
     assert verdict == outcome, why
     if outcome == "replicated":
         assert ("lies in the interval" in why) == (diff[1] <= 73 <= diff[2])
+    if outcome == "not replicated":  # the reason says truly which side of 0 the interval is on
+        assert ("does not lie above 0" in why) == (diff[1] <= 0) and ("lies above 0 but" in why) == (diff[1] > 0)
 
 
 def fake_result(arm, seed, last10, final_eval):
@@ -100,6 +103,7 @@ def test_interim_report_draws_no_verdict(tmp_path):
     assert "DA2C 7 / 30, DSA2C 7 / 30" in md
     assert "**Interim: no verdict" in md and "None yet" in md
     assert "**replicated**" not in md and "Not pre-registered" not in md
+    assert "## Result files left out\n\nNone." in md  # said, so that a reader can check it
 
 
 def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path):
