@@ -58,12 +58,9 @@ METRICS = [
     ("last10", "primary: mean raw return of the last 10 training episodes"),
     ("final_eval", "secondary: final deterministic evaluation (10 episodes)"),
 ]
-# the header of the paper's column, per metric: the pre-registration compares the primary metric with the paper;
-# the authors' logged score is a deterministic evaluation, which is the secondary metric (docs/replication.md)
-PAPER_COLUMN = {
-    "last10": "paper (30 seeds; which score it is: see the page)",
-    "final_eval": "paper (30 seeds; which score it is: see the page)",
-}
+# the header of the paper's column beside both metrics' tables: the pre-registration compares the primary metric with
+# the paper, but the authors' logged score is a deterministic evaluation, the secondary metric (docs/replication.md)
+PAPER_COLUMN = "paper (30 seeds; which score it is: see the page)"
 REPS = 10_000
 
 
@@ -240,6 +237,8 @@ def plot_curves(arms, path):
     for k, arm in enumerate(names):
         for off, metric, marker in ((-0.17, "last10", "o"), (0.17, "final_eval", "s")):
             v = scores(arms[arm], metric)
+            if not len(v):  # no run of this arm has the metric: nothing to draw
+                continue
             x = k + off + rng.uniform(-0.07, 0.07, len(v))
             finals.scatter(x, v, s=10, marker=marker, color=COLORS[arm], alpha=0.6, lw=0)
             finals.hlines(v.mean(), k + off - 0.12, k + off + 0.12, color="k", lw=1.5)
@@ -296,7 +295,7 @@ def main(argv=None):
         lines += [
             f"## {label[0].upper() + label[1:]}",
             "",
-            f"| arm | n | mean ± s.e. (ours) | {PAPER_COLUMN[metric]} |",
+            f"| arm | n | mean ± s.e. (ours) | {PAPER_COLUMN} |",
             "|---|---|---|---|",
         ]
         for arm, results in arms.items():

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -129,6 +130,20 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     assert (tmp_path / "curves.png").stat().st_size > 0
     rows = (tmp_path / "summary.csv").read_text().splitlines()
     assert rows[0] == "metric,arm,n,mean,se,seeds" and len(rows) == 5  # 2 metrics x 2 arms
+
+
+def test_figure_skips_an_arm_without_the_metric(tmp_path):
+    # an arm whose runs all lack the final evaluation still gets its training curve, and no empty mean is drawn
+    arms = {arm: {} for arm in replication.ARMS}
+    for seed in (1, 2):
+        arms["DA2C"][seed] = fake_result("DA2C", seed, 100.0 + seed, 90.0)
+        scaled = fake_result("DA2C_scaled", seed, 120.0, None)
+        scaled["eval"] = {"step": [], "return": []}
+        arms["DA2C_scaled"][seed] = scaled
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # numpy's "Mean of empty slice"
+        replication.plot_curves(arms, str(tmp_path / "curves.png"))
+    assert (tmp_path / "curves.png").stat().st_size > 0
 
 
 def test_the_preset_is_the_preregistered_job_list():
