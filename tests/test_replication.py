@@ -133,7 +133,7 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
 
 
 def test_figure_skips_an_arm_without_the_metric(tmp_path):
-    # an arm whose runs all lack the final evaluation still gets its training curve, and no empty mean is drawn
+    # an arm whose runs all lack the final evaluation: the figure is still drawn, and no mean of an empty array
     arms = {arm: {} for arm in replication.ARMS}
     for seed in (1, 2):
         arms["DA2C"][seed] = fake_result("DA2C", seed, 100.0 + seed, 90.0)
