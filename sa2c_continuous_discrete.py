@@ -423,7 +423,7 @@ def sa2c_loss(logprobs, entropy, advantages, values, returns, *, alpha, beta, z,
     +sum_{j!=i} pi_j A Z if A < 0"; taken literally its A < 0 branch would *raise* pi(a) for a bad action,
     contradicting the paper's own Appendix B and the authors' code. The single formula above matches both.
 
-    Per sample grad L_ra2c = -A Z grad pi(a) = (-Z pi(a)) grad L_a2c: A2C's direction weighted by the joint
+    Per sample grad L_ra2c = A Z grad pi(a) = (-Z pi(a)) grad L_a2c: A2C's direction weighted by the joint
     probability of the sampled action (with d dimensions of 11 bins that weight starts near 11^-d).
 
     Returns (loss, stats): stats holds gradient-free batch means and the advantage sign-change counts.
