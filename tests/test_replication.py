@@ -3,6 +3,7 @@ the decision rule's every branch, the result files of benchmark/results.py, and 
 what already has a result (a sweep carried on on a new machine)."""
 
 import copy
+import itertools
 import json
 import os
 import subprocess
@@ -11,10 +12,14 @@ import warnings
 
 import numpy as np
 import pytest
+import torch
 from conftest import ROOT
+
+from symrl_utils.continuous import Normalizer
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import replication  # noqa: E402
+import replication_pi  # noqa: E402
 import results  # noqa: E402
 
 RUN = os.path.join(ROOT, "benchmark", "run.sh")
@@ -198,3 +203,27 @@ def test_thin_keeps_the_ends():
     assert len(s) == 50 and s[0] == 0 and s[-1] == 999 * 32 and v[-1] == 999.0
     s, v = results.thin(steps[:10], values[:10], points=50)
     assert len(s) == 10
+
+
+def test_expected_joint_probability_is_the_sum_over_every_joint_action():
+    logits = torch.randn(5, 2, 3, dtype=torch.float64)
+    p = logits.softmax(-1)
+    brute = torch.zeros(5, dtype=torch.float64)
+    for a0, a1 in itertools.product(range(3), range(3)):  # E[pi(a)] = sum_a pi(a)^2 over the 9 joint actions
+        brute += (p[:, 0, a0] * p[:, 1, a1]) ** 2
+    torch.testing.assert_close(replication_pi.expected_joint_probability(logits), brute)
+
+
+def test_final_policy_mean_of_an_untrained_agent_is_one_over_the_number_of_joint_actions():
+    sa2c = replication_pi.sa2c
+    args = sa2c.Args(env_id="LunarLanderContinuous-v3")
+    torch.manual_seed(0)
+    agent = sa2c.Agent(8, 2, args.bins)  # the last layer's std 0.01: all but uniform over 11 x 11 joint actions
+    checkpoint = {"args": vars(args), "model": agent.state_dict(), "normalizer": Normalizer((8,), 1, args).state_dict()}
+    assert replication_pi.final_policy_mean(checkpoint) == pytest.approx(1 / 121, rel=0.02)
+
+
+def test_replication_pi_refuses_a_folder_without_jobs(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        replication_pi.main([str(tmp_path)])
+    assert e.value.code == 2 and "has no jobs/ folder" in capsys.readouterr().err
