@@ -61,7 +61,7 @@ def sweep(tmp_path):
 
 
 def test_report_numbers_wins_improvements_and_broken_runs(sweep):
-    assert report.main([sweep, "--no-plots"]) == 0
+    assert report.main([sweep, "--no-plots", "--reps", "200"]) == 0
     with open(os.path.join(sweep, "report", "scores.csv")) as f:
         rows = {(r["env"], r["noise"], r["method"]): r for r in csv.DictReader(f)}
     alien = rows[("Alien", "0.0", "PPO")]
@@ -92,7 +92,7 @@ def test_report_numbers_wins_improvements_and_broken_runs(sweep):
 
 def test_outlier_exclusion_and_plots(sweep, tmp_path):
     out = str(tmp_path / "out")
-    assert report.main([sweep, "--exclude-above", "1000", "--out", out]) == 0
+    assert report.main([sweep, "--exclude-above", "1000", "--out", out, "--reps", "200"]) == 0
     md = open(os.path.join(out, "report.md")).read()
     assert "| SPPO | +10.00 % | 1 of 2 |" in md.split("## Noise 0.1")[1]  # the +9900 % left out
     pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
