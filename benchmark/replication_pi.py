@@ -21,14 +21,14 @@ import sys
 import numpy as np
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [os.path.dirname(HERE), HERE]
+import replication  # noqa: E402  (the pre-registered arms and budget)
+
 import sa2c_continuous_discrete as sa2c  # noqa: E402
 from symrl_utils.continuous import Normalizer  # noqa: E402
 from symrl_utils.run import load_checkpoint  # noqa: E402
 
-ARMS = {"DA2C": (1.0, 0.0), "DSA2C": (0.5, 5.0), "DA2C_scaled": (5.5, 0.0)}  # (alpha, beta)
-STEPS = 2_000_000
 EPISODES = 3
 
 
@@ -67,14 +67,15 @@ def main(argv=None):
     if not os.path.isdir(os.path.join(a.sweep_dir, "jobs")):
         p.error(f"{a.sweep_dir!r} has no jobs/ folder: pass the folder benchmark/run.sh --sweep-dir wrote")
     torch.set_num_threads(1)
-    for arm, (alpha, beta) in ARMS.items():
+    for arm, setting in replication.ARMS.items():
+        alpha, beta = float(setting["alpha"]), float(setting["beta"])
         values = []
         for job in sorted(glob.glob(os.path.join(a.sweep_dir, "jobs", f"{arm}__LunarLanderContinuous__*"))):
             path = os.path.join(job, "checkpoint.pt")
             if not os.path.exists(path):
                 continue
             checkpoint = load_checkpoint(path)
-            if checkpoint["global_step"] >= STEPS:
+            if checkpoint["global_step"] >= replication.STEPS:
                 values.append(final_policy_mean(checkpoint))
         if not values:
             print(f"{arm}: no finished run with a checkpoint")
