@@ -36,7 +36,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from symrl_utils import cli
-from symrl_utils.rlhf_assets import OFFLINE_POLICY, offline_policy, reward_model_accuracy
+from symrl_utils.rlhf_assets import OFFLINE_POLICY, offline_policy, pretrained, reward_model_accuracy
 from symrl_utils.rlhf_assets import sentiment_reward_model as offline_reward_model
 from symrl_utils.rlhf_run import (
     CHECKPOINT_VERSION,
@@ -786,13 +786,13 @@ def load_models(args: Args, policy_path: str, rm_path: str, dist: Dist):
     from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
 
     try:
-        tokenizer = AutoTokenizer.from_pretrained(policy_path)
-        lm = AutoModelForCausalLM.from_pretrained(policy_path, dtype=torch.float32)
+        tokenizer = pretrained(AutoTokenizer, policy_path)
+        lm = pretrained(AutoModelForCausalLM, policy_path, dtype=torch.float32)
     except Exception as e:
         dist.die("--policy", f"cannot load {args.policy!r}: {first_line(e)}")
     try:
-        rm_tokenizer = AutoTokenizer.from_pretrained(rm_path)
-        reward_model = AutoModelForSequenceClassification.from_pretrained(rm_path).to(dist.device).eval()
+        rm_tokenizer = pretrained(AutoTokenizer, rm_path)
+        reward_model = pretrained(AutoModelForSequenceClassification, rm_path).to(dist.device).eval()
     except Exception as e:
         dist.die("--reward-model", f"cannot load {args.reward_model!r}: {first_line(e)}")
     text_config = lm.config.get_text_config()

@@ -33,6 +33,7 @@ All of these are built once and cached. Where the hub is reachable the paper's s
 
 import contextlib
 import copy
+import ipaddress
 import json
 import math
 import os
@@ -56,6 +57,7 @@ from symrl_utils.rlhf_assets import (
     judge_pair,
     offline_policy,
     pairwise_reward_model,
+    pretrained,
     read_info,
     sft_warm_start,
 )
@@ -367,6 +369,12 @@ def parse_args(argv=None):
             ok = False
         if not ok:
             fail("--judge-url", f"must be an http:// or https:// address (got {args.judge_url!r})")
+        if parts.scheme == "http" and judge_api_key(args) and not loopback(parts.hostname):
+            fail(
+                "--judge-url",
+                f"{args.judge_url!r} is plain http to another machine while ${args.judge_api_key_env} is set: the "
+                "key would cross the network in clear text; use https://, a loopback address, or unset the key",
+            )
     if not args.judge_model.strip():
         fail("--judge-model", "must not be empty")
     if args.cuda and not torch.cuda.is_available():
@@ -901,6 +909,14 @@ def load_data(args: Args, dist: Dist):
     return documents, summaries, topics, splits
 
 
+def loopback(host: str) -> bool:
+    """Whether `host` names this machine (localhost, 127.0.0.0/8, ::1): plain http there never leaves it."""
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name other than localhost
+        return False
+
+
 def judge_api_key(args: Args) -> str | None:
     """The judge's API key, from the environment variable that --judge-api-key-env names (None: none is sent)."""
     return os.environ.get(args.judge_api_key_env) or None
@@ -911,8 +927,8 @@ def length_problem(args: Args, path: str):
     from transformers import AutoConfig, AutoTokenizer
 
     try:
-        text_config = AutoConfig.from_pretrained(path).get_text_config()
-        suffix_len = len(AutoTokenizer.from_pretrained(path)(PROMPT_SUFFIX, add_special_tokens=False).input_ids)
+        text_config = pretrained(AutoConfig, path).get_text_config()
+        suffix_len = len(pretrained(AutoTokenizer, path)(PROMPT_SUFFIX, add_special_tokens=False).input_ids)
     except Exception as e:
         return "--policy", f"cannot load {args.policy!r}: {first_line(e)}"
     positions = getattr(text_config, "n_positions", None) or getattr(text_config, "max_position_embeddings", None)
@@ -993,13 +1009,13 @@ def load_models(args: Args, policy_path: str, rm_path: str, dist: Dist):
     from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, AutoTokenizer
 
     try:
-        tokenizer = prepare_tokenizer(AutoTokenizer.from_pretrained(policy_path))
-        lm = AutoModelForCausalLM.from_pretrained(policy_path, dtype=torch.float32)
+        tokenizer = prepare_tokenizer(pretrained(AutoTokenizer, policy_path))
+        lm = pretrained(AutoModelForCausalLM, policy_path, dtype=torch.float32)
     except Exception as e:
         dist.die("--policy", f"cannot load {args.policy!r}: {first_line(e)}")
     try:
-        rm_tokenizer = AutoTokenizer.from_pretrained(rm_path)
-        reward_model = AutoModelForSequenceClassification.from_pretrained(rm_path).to(dist.device).eval()
+        rm_tokenizer = pretrained(AutoTokenizer, rm_path)
+        reward_model = pretrained(AutoModelForSequenceClassification, rm_path).to(dist.device).eval()
     except Exception as e:
         dist.die("--reward-model", f"cannot load {args.reward_model!r}: {first_line(e)}")
     if reward_model.config.num_labels != 1:

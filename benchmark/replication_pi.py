@@ -74,7 +74,11 @@ def main(argv=None):
             path = os.path.join(job, "checkpoint.pt")
             if not os.path.exists(path):
                 continue
-            checkpoint = load_checkpoint(path)
+            try:
+                checkpoint = load_checkpoint(path)  # data only: a crafted file is refused before anything in it runs
+            except ValueError as e:
+                print(f"replication_pi.py: error: cannot read checkpoint {path!r}: {e}", file=sys.stderr)
+                return 2
             if checkpoint["global_step"] >= replication.STEPS:
                 values.append(final_policy_mean(checkpoint))
         if not values:

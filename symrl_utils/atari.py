@@ -10,6 +10,7 @@ step for step, except where its docstring says it cannot be.
 
 import copy
 
+import ale_py
 import cv2
 import gymnasium as gym
 import numpy as np
@@ -171,9 +172,10 @@ class FrameStack(Stateful, gym.Wrapper):
 
 
 def get_env_state(env) -> dict:
-    """Everything needed to continue one environment exactly: emulator + its RNG, and each wrapper's state."""
+    """Everything needed to continue one environment exactly: emulator + its RNG, and each wrapper's state. The
+    emulator's state as its serialized bytes: a checkpoint holds data only (run.py), never a pickled ALEState."""
     state = {
-        "ale": env.unwrapped.clone_state(include_rng=True),
+        "ale": env.unwrapped.clone_state(include_rng=True).serialize(),
         "np_random": env.unwrapped.np_random.bit_generator.state,
     }
     while isinstance(env, gym.Wrapper):
@@ -184,7 +186,7 @@ def get_env_state(env) -> dict:
 
 
 def set_env_state(env, state: dict):
-    env.unwrapped.restore_state(state["ale"])
+    env.unwrapped.restore_state(ale_py.ALEState(state["ale"]))
     env.unwrapped.np_random.bit_generator.state = state["np_random"]
     while isinstance(env, gym.Wrapper):
         if isinstance(env, Stateful):

@@ -10,6 +10,8 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
+from symrl_utils.run import to_data
+
 
 class VideoRecorder:
     """`--capture-video`: the first environment's episodes as MP4 files (OpenCV's mp4v; nothing to install) in
@@ -75,12 +77,11 @@ def open_writer(run_path: str, args, resumed_at: int | None, **derived) -> Summa
 
 def save_model(run_path: str, script: str, version: int, args: dict, global_step: int, **state) -> str:
     """`--save-model`: `<run>/model.pt`, the weights (and whatever else evaluating needs, e.g. the normaliser) with
-    the Args, no optimizer; portable: `torch.load(path)["model"]`, and `--eval-only --resume` evaluates it."""
+    the Args, no optimizer; portable: `torch.load(path)["model"]` with torch's default `weights_only=True` (plain
+    data: run.to_data), and `--eval-only --resume` evaluates it."""
     path = os.path.join(run_path, "model.pt")
-    torch.save(
-        {"script": script, "version": version, "kind": "model", "args": args, "global_step": global_step, **state},
-        path,
-    )
+    saved = {"script": script, "version": version, "kind": "model", "args": args, "global_step": global_step, **state}
+    torch.save(to_data(saved), path)
     print(f"model saved to {path}")
     return path
 

@@ -32,13 +32,19 @@ def read_rows(name: str) -> list:
     else:
         import datasets  # only for hub ids and other file types
 
-        if os.path.isfile(path):
-            kind = {".json": "json", ".parquet": "parquet"}.get(os.path.splitext(path)[1])
-            if kind is None:
-                raise ValueError(f"unsupported file type {path!r} (use .csv, .jsonl, .json or .parquet)")
-            rows = datasets.load_dataset(kind, data_files=path, split="train")
-        else:
-            rows = datasets.load_dataset(name, split="train")
+        # a damaged file is the caller's one line: datasets' own ERROR log of it would be a second
+        verbosity = datasets.logging.get_verbosity()
+        datasets.logging.set_verbosity(datasets.logging.CRITICAL + 10)
+        try:
+            if os.path.isfile(path):
+                kind = {".json": "json", ".parquet": "parquet"}.get(os.path.splitext(path)[1])
+                if kind is None:
+                    raise ValueError(f"unsupported file type {path!r} (use .csv, .jsonl, .json or .parquet)")
+                rows = datasets.load_dataset(kind, data_files=path, split="train")
+            else:
+                rows = datasets.load_dataset(name, split="train")
+        finally:
+            datasets.logging.set_verbosity(verbosity)
         rows = [dict(zip(rows.column_names, values)) for values in zip(*(rows[c] for c in rows.column_names))]
     return rows
 

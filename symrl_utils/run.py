@@ -7,6 +7,8 @@ Guarantees (each tested in tests/test_symrl_utils.py and, against every script, 
     never blocks (an OS lock, dropped by the OS however the holder dies);
   - a checkpoint on disk is always whole: written to a temporary file, fsynced, renamed over the last one; its
     bytes are checked on reading, so damage is refused in one line, never loaded;
+  - a checkpoint is data, never code: it is read with `torch.load(weights_only=True)`, so a file that pickles any
+    other object (a crafted `os.system` call, say) is refused in one line before anything in it is built or run;
   - a signal only records a request, so none can interrupt a checkpoint write;
   - the exit codes: 2 bad input (cli.py), 3 non-finite numbers, 74 an I/O error, 130 stopped by a signal (resumable).
 """
@@ -16,6 +18,9 @@ import fcntl
 import hashlib
 import io
 import os
+import pickle
+import pickletools
+import re
 import signal
 import socket
 import sys
@@ -30,6 +35,12 @@ import torch
 from symrl_utils.cli import fail
 
 CHECKPOINT_HEADER = b"symmetric-rl checkpoint sha256 "  # + the payload's hex digest + b"\n", then torch.save's bytes
+# The last revision whose scripts pickled numpy arrays into their checkpoints (the format this revision refuses)
+LAST_PICKLING_REVISION = "87b65f8"
+# Plain data is what torch.load(weights_only=True) reads: tensors, numbers, strings, bytes, lists, tuples, dicts.
+# What the scripts keep that is not (numpy arrays and scalars: the normaliser, numpy's global RNG, observations) is
+# written as {NDARRAY: tensor} and read back as the numpy value it was; ALE emulator states are bytes (atari.py).
+NDARRAY = "__ndarray__"
 EXIT_NON_FINITE, EXIT_IO_ERROR, EXIT_INTERRUPTED = 3, 74, 130  # 74: sysexits.h EX_IOERR; 130: resumable
 
 
@@ -79,11 +90,77 @@ def start_fresh(script: str, path: str):
         )
 
 
+def to_data(obj):
+    """`obj` as plain data: every numpy array or scalar inside it becomes {NDARRAY: a tensor of its values}."""
+    if isinstance(obj, np.ndarray | np.generic):
+        return {NDARRAY: torch.from_numpy(np.array(obj))}  # a copy; a 0-d array for a scalar
+    if isinstance(obj, dict):
+        return {k: to_data(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_data(v) for v in obj)
+    return obj
+
+
+def from_data(obj):
+    """to_data's inverse: each {NDARRAY: tensor} is the numpy array (or, 0-d, the numpy scalar) it was."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and isinstance(obj.get(NDARRAY), torch.Tensor):
+            value = obj[NDARRAY].numpy()
+            return value[()] if value.ndim == 0 else value
+        return type(obj)((k, from_data(v)) for k, v in obj.items())  # an OrderedDict (a state_dict) stays one
+    if isinstance(obj, list | tuple):
+        return type(obj)(from_data(v) for v in obj)
+    return obj
+
+
+def pickled_globals(payload: bytes) -> list[str] | None:
+    """The names of the objects a torch.save file's pickle would build (module.name), read by parsing its opcodes
+    (pickletools), never by running them. None when the file is not a readable torch zip."""
+    try:
+        import zipfile
+
+        with zipfile.ZipFile(io.BytesIO(payload)) as z:
+            pkl = next(n for n in z.namelist() if n.endswith("/data.pkl") or n == "data.pkl")
+            ops = list(pickletools.genops(z.read(pkl)))
+    except Exception:
+        return None
+    names, strings = [], []
+    for op, arg, _ in ops:
+        if op.name == "GLOBAL":
+            names.append(arg.replace(" ", "."))
+        elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+            names.append(f"{strings[-2]}.{strings[-1]}")
+        elif isinstance(arg, str):
+            strings.append(arg)
+    return names
+
+
+def refusal(payload: bytes, error: Exception) -> str:
+    """Why a file that torch.load(weights_only=True) would not read is refused: one line, naming what it holds."""
+    from torch._weights_only_unpickler import _get_allowed_globals  # what weights_only=True builds: not foreign
+
+    safe = set(_get_allowed_globals())
+    names = pickled_globals(payload)
+    if names is None:  # not a zip we can parse: name what torch's own reader said
+        found = re.search(r"GLOBAL ([\w.]+)", str(error))
+        names = [found.group(1)] if found else []
+    foreign = [n for n in dict.fromkeys(names) if not n.startswith("torch.") and n not in safe]
+    if foreign and all(n.startswith(("numpy.", "ale_py.")) for n in foreign):
+        return (
+            f"it pickles numpy objects ({foreign[0]}): it was written before checkpoints were data only; "
+            f"resume it with the revision that wrote it (commit {LAST_PICKLING_REVISION} or earlier), "
+            "and only if you trust where it came from"
+        )
+    if foreign:
+        return f"contains a pickled object ({foreign[0]}): checkpoints are data only"
+    return f"not plain data ({str(error).strip().splitlines()[0][:120]}): checkpoints are data only"
+
+
 def save_checkpoint(state: dict, path: str):
-    """Write `state` to `path` atomically and durably, under a checksum. Raises WriteError (the partial temporary
-    file removed, the previous checkpoint untouched) when the disk says no."""
+    """Write `state` to `path` atomically and durably, under a checksum, as plain data (to_data). Raises WriteError
+    (the partial temporary file removed, the previous checkpoint untouched) when the disk says no."""
     buffer = io.BytesIO()
-    torch.save(state, buffer)
+    torch.save(to_data(state), buffer)
     payload = buffer.getbuffer()
     tmp = f"{path}.tmp{os.getpid()}"
     try:
@@ -108,8 +185,10 @@ def save_checkpoint(state: dict, path: str):
 
 
 def load_checkpoint(path: str) -> dict:
-    """Read a checkpoint and verify its checksum. Raises ValueError(why) for damaged or foreign bytes. A checkpoint
-    from before checksums (torch.save's zip alone) loads, with `unchecked` set for the caller to say so."""
+    """Read a checkpoint, verify its checksum, and load it as data only. Raises ValueError(why, one line) for damaged
+    or foreign bytes and for any file that pickles an object other than plain data, before building it. A checkpoint
+    from before checksums (torch.save's zip alone) loads if it is plain data, with `unchecked` set for the caller
+    to say so."""
     with open(path, "rb") as f:
         data = f.read()
     if data.startswith(b"PK\x03\x04"):
@@ -121,10 +200,23 @@ def load_checkpoint(path: str) -> dict:
         if hashlib.sha256(payload).hexdigest().encode() != header[len(CHECKPOINT_HEADER) :]:
             raise ValueError("its bytes are damaged: the checksum does not match")
         unchecked = False
-    checkpoint = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)  # our own file (RNG states)
+    checkpoint = load_data(payload)
     if isinstance(checkpoint, dict) and unchecked:
         checkpoint["unchecked"] = True
     return checkpoint
+
+
+def load_data(payload: bytes):
+    """torch.load's bytes with `weights_only=True` (no object but plain data is ever built), as to_data wrote them.
+    Raises ValueError(one line) for a file that is not plain data, or not a torch file at all."""
+    try:
+        data = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise ValueError(refusal(payload, e)) from None
+    except Exception as e:  # a damaged zip, a truncated record: torch's readers raise RuntimeError, EOFError, ...
+        first = (str(e).strip().splitlines() or [""])[0][:120]
+        raise ValueError(f"not a readable torch file ({type(e).__name__}{': ' + first if first else ''})") from None
+    return from_data(data)
 
 
 class StopRequest:

@@ -17,7 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import sa2c_continuous_discrete as sa2c
 import sppo_continuous_discrete as sppo
-from symrl_utils.run import load_checkpoint
+from symrl_utils.run import from_data, load_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -113,7 +113,8 @@ def test_end_to_end_both_scripts_mujoco_and_box2d_both_action_modes(script, env_
     # the saved model (weights + normalisation statistics) evaluates exactly as the run's final evaluation did
     module = MODULES[script]
     model_path = os.path.join(only_run(tmp_path), "model.pt")
-    saved = torch.load(model_path, weights_only=False)  # portable: a plain torch file
+    # portable: torch's default reader (weights_only=True) takes it; the normaliser's numpy arrays come back by from_data
+    saved = from_data(torch.load(model_path))
     assert saved["kind"] == "model" and "optimizer" not in saved
     args, _ = module.parse_args(["--env-id", env_id, "--actions", actions, *beta])
     envs = module.make_env(args.env_id)()

@@ -16,7 +16,7 @@ from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sppo_atari
-from symrl_utils.run import load_checkpoint
+from symrl_utils.run import load_checkpoint, to_data
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -166,7 +166,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     old = load_checkpoint(os.path.join(run_dir, "at2.pt"))
     for key in ("env_backend", "env_threads", "bf16"):
         del old["args"][key]
-    torch.save(old, os.path.join(run_dir, "at2.pt"))
+    torch.save(to_data(old), os.path.join(run_dir, "at2.pt"))  # as plain data, as the scripts write it
     run("--resume", os.path.join(run_dir, "at2.pt"))
     again, _ = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == steps
@@ -346,7 +346,7 @@ def test_eval_only_on_the_gymnasium_backend_plays_through_lost_lives(tmp_path):
 def test_save_model_then_evaluate_it_with_a_video(tmp_path):
     run(*GEOMETRY, "--total-timesteps", "256", "--run-dir", str(tmp_path), "--run-name", "r", "--save-model")
     model = str(tmp_path / "r" / "model.pt")
-    saved = torch.load(model, weights_only=False)  # portable: a plain torch file
+    saved = torch.load(model)  # portable: torch's default reader (weights_only=True) takes it
     assert saved["kind"] == "model" and "optimizer" not in saved and saved["global_step"] == 256
     p = run("--resume", model, "--eval-only", "--eval-episodes", "2", "--eval-sample", "--capture-video")
     assert "eval of " in p.stdout and "(step 256, sampled actions)" in p.stdout and "over 2 full games" in p.stdout

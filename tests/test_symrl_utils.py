@@ -310,7 +310,7 @@ def test_open_writer_logs_the_args_once_and_save_model_and_log_evaluation(tmp_pa
     acc.Reload()
     assert "hyperparameters/text_summary" not in acc.Tags()["tensors"]
     path = media.save_model(str(tmp_path), "demo", 1, {"seed": 1}, 640, model={"w": torch.ones(1)})
-    saved = torch.load(path, weights_only=False)
+    saved = torch.load(path)  # torch's default reader (weights_only=True): plain data
     assert saved["kind"] == "model" and saved["global_step"] == 640 and saved["script"] == "demo"
     media.log_evaluation({"global_step": 640, "path": path}, [1.0, 3.0], "most probable actions", "full games")
     out = capsys.readouterr().out
