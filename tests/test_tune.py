@@ -1,0 +1,177 @@
+"""benchmark/tune.py: the Optuna search over a script's flags, resumable, shared by workers, its winner re-checked.
+
+The fast tests run the tuner in-process with the runs replaced by a known function of the values and the seed
+(`seed_score`), so what is tested is the search's bookkeeping: pruning, the fresh seeds' disjointness, the report and
+its verdict, and every refusal before a trial. The slow ones run real tiny runs of sa2c_continuous_discrete.py in
+real processes: a search killed with SIGKILL and resumed, and two tune.py processes sharing one study.
+"""
+
+import math
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import tune  # noqa: E402
+
+optuna = pytest.importorskip("optuna")
+TINY = ["--num-envs", "2", "--num-steps", "8", "--total-timesteps", "96", "--log-every", "2", "--eval-episodes",
+        "1", "--eval-every", "0"]  # fmt: skip
+
+
+def refused(capsys, *argv):
+    with pytest.raises(SystemExit) as e:
+        tune.main(list(argv))
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and err.startswith("tune.py: error: "), err
+    return err
+
+
+def test_bad_input_is_one_line_before_any_trial(tmp_path, capsys):
+    base = ["--script", "sa2c_continuous_discrete", "--env-ids", "InvertedPendulum-v4", "--study-dir"]
+    study = str(tmp_path / "s")
+    assert "has no flag --betta" in refused(capsys, *base, study, "--space", "betta=0:1")
+    assert "the range is empty" in refused(capsys, *base, study, "--space", "beta=2:1")
+    assert "a log range must lie above 0" in refused(capsys, *base, study, "--space", "beta=log:0:10")
+    assert "two numbers" in refused(capsys, *base, study, "--space", "beta=a:b")
+    assert "never logs it" in refused(capsys, *base, study, "--tag", "charts/no_such_thing")
+    assert "the tuner sets it" in refused(capsys, *base, study, "--", "--seed", "3")
+    assert "need each one's ENV=LO:HI" in refused(capsys, *base[:3], "A-v1", "B-v1", "--study-dir", study)
+    assert "has no environment" in refused(capsys, "--script", "sppo_rlhf_imdb", "--space", "beta=0:1")
+    assert "not a preset" in refused(capsys, "--preset", "nope")
+    assert "holds no study" in refused(capsys, "--study-dir", study, "--summary")
+    assert not os.path.exists(study)  # nothing was created
+
+
+def fake(calls):
+    """A stand-in for the runs: the score peaks at beta = 1 and grows with the seed a little, recorded per call."""
+
+    def seed_score(args, targets, values, seed, stop):
+        calls.append((values["beta"], seed))
+        return -abs(math.log(values["beta"])) + 0.01 * (seed % 7)
+
+    return seed_score
+
+
+def search(tmp_path, *more):
+    return ["--script", "sa2c_continuous_discrete", "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.01:100",
+            "--study-dir", str(tmp_path / "study"), *more]  # fmt: skip
+
+
+def test_pruning_happens_and_the_fresh_seeds_are_not_the_searchs(tmp_path, monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(tune, "seed_score", fake(calls))
+    argv = search(tmp_path, "--n-trials", "10", "--seeds", "3", "--recheck-top", "3", "--recheck-seeds", "4")
+    assert tune.main(argv) == 0
+    study = optuna.load_study(study_name="study", storage=f"sqlite:///{tmp_path}/study/study.db")
+    states = [t.state.name for t in study.trials]
+    assert states.count("COMPLETE") + states.count("PRUNED") == 10 and states.count("PRUNED") >= 1
+    pruned = [t for t in study.trials if t.state.name == "PRUNED"]
+    assert all(len(t.intermediate_values) < 3 for t in pruned)  # stopped before its last seed
+    search_seeds = {s for b, s in calls if s < tune.RECHECK_SEED0}
+    fresh = [(b, s) for b, s in calls if s >= tune.RECHECK_SEED0]
+    assert search_seeds == {1, 2, 3} and {s for _, s in fresh} == {1001, 1002, 1003, 1004}
+    assert len(fresh) == 3 * 4 and not search_seeds & {s for _, s in fresh}
+    report = (tmp_path / "study" / "tune.md").read_text()
+    assert "re-run on 4 fresh seeds (1001-1004)" in report and "P(this > next)" in report
+    assert "## Reproduce the best trial" in report and "--beta" in report and "## Importances" in report
+    assert (tmp_path / "study" / "objective.png").stat().st_size > 10_000
+    # the same command again: nothing more runs, the report is rebuilt from the cached scores
+    calls.clear()
+    assert tune.main(argv) == 0 and all(s >= tune.RECHECK_SEED0 for _, s in calls)
+    out = capsys.readouterr().out
+    assert "10 of 10 trials done" in out
+    tune.main(["--study-dir", str(tmp_path / "study"), "--summary"])
+    assert "re-check: done" in capsys.readouterr().out
+
+
+def test_a_study_of_another_setting_is_refused(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(tune, "seed_score", fake([]))
+    assert tune.main(search(tmp_path, "--n-trials", "1", "--seeds", "1", "--recheck-top", "0")) == 0
+    other = search(tmp_path, "--n-trials", "1", "--seeds", "1", "--recheck-top", "0")
+    other[other.index("beta=log:0.01:100")] = "beta=log:0.1:10"
+    assert "holds a study of another setting (space differ)" in refused(capsys, *other)
+
+
+def row(trial, fresh_mean, p):
+    return {"trial": trial, "fresh": (fresh_mean, 0, 0), "p_vs_next": p}
+
+
+def test_the_verdict_says_when_the_winner_does_not_hold_up():
+    assert "does not hold up" in tune.verdict([row(3, 1.0, (0.2, 0.0, 0.5)), row(5, 2.0, None)])
+    assert "cannot be told from the runner-up" in tune.verdict([row(3, 2.0, (0.6, 0.4, 0.8)), row(5, 1.0, None)])
+    assert "holds up" in tune.verdict([row(3, 2.0, (0.9, 0.7, 1.0)), row(5, 1.0, None)])
+
+
+def test_slurm_submits_an_array_of_workers_on_a_journal(tmp_path, monkeypatch, capsys):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted\necho Submitted batch job 7\n')
+    (bin_dir / "sbatch").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
+    assert tune.main(search(tmp_path, "--slurm", "--workers", "3", "--slurm-args", "partition=cpu")) == 0
+    script = (tmp_path / "submitted").read_text()
+    assert "#SBATCH --array=0-2" in script and "#SBATCH --partition=cpu" in script and "--worker" in script
+    assert f"--storage journal:{tmp_path}/study/journal.log" in script and "scontrol requeue" in script
+    sqlite = search(tmp_path, "--slurm", "--storage", f"sqlite:///{tmp_path}/x.db")
+    assert "SQLite is not safe on a shared filesystem" in refused(capsys, *sqlite)
+
+
+def trials(study_dir):
+    with sqlite3.connect(os.path.join(study_dir, "study.db")) as db:
+        rows = db.execute("select trial_id, number, state from trials").fetchall()
+        params = dict(db.execute("select trial_id, param_value from trial_params").fetchall())
+    return [(number, state, params.get(tid)) for tid, number, state in rows]
+
+
+def tuner(study_dir, *more, **kw):
+    argv = [sys.executable, os.path.join(ROOT, "benchmark", "tune.py"), "--script", "sa2c_continuous_discrete",
+            "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.1:10", "--study-dir", study_dir,
+            "--recheck-top", "0", "--heartbeat", "1", *more, "--", *TINY]  # fmt: skip
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice(tmp_path):
+    study = str(tmp_path / "study")
+    p = tuner(study, "--n-trials", "2", "--seeds", "2", start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not any(s == "COMPLETE" for _, s, _ in (trials(study) if os.path.exists(
+            os.path.join(study, "study.db")) else [])):  # fmt: skip
+        time.sleep(0.5)
+    time.sleep(2)  # into the second trial's runs
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    killed = [t for t in trials(study) if t[1] == "RUNNING"]
+    assert len(killed) == 1, trials(study)
+    out = tuner(study, "--n-trials", "2", "--seeds", "2").communicate(timeout=400)[0]
+    assert f"trial {killed[0][0]} lost its worker" in out, out
+    final = trials(study)
+    complete = [t for t in final if t[1] == "COMPLETE"]
+    assert len(complete) == 2, final
+    assert [t[1] for t in final].count("FAIL") == 1 and not [t for t in final if t[1] == "RUNNING"]
+    assert len({t[2] for t in complete}) == 2  # two distinct values: the retried one counted once
+    assert killed[0][2] in {t[2] for t in complete}  # the killed trial's values were retried
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_two_tuners_share_one_study(tmp_path):
+    study = str(tmp_path / "study")
+    first = tuner(study, "--n-trials", "4", "--seeds", "1")
+    time.sleep(3)  # the first creates the study; the second joins it
+    second = tuner(study, "--n-trials", "4", "--seeds", "1")
+    outs = [first.communicate(timeout=500)[0], second.communicate(timeout=500)[0]]
+    assert first.returncode == 0 and second.returncode == 0, outs
+    final = trials(study)
+    assert [t[1] for t in final].count("COMPLETE") == 4, final
+    db = sqlite3.connect(os.path.join(study, "study.db"))
+    workers = {v for (v,) in db.execute("select value_json from trial_user_attributes where key = 'worker'")}
+    assert len(workers) == 2  # both took trials
