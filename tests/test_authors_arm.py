@@ -136,3 +136,59 @@ def test_evaluating_once_at_the_end_leaves_their_training_unchanged(tmp_path):
     assert runs[4000][1] == [4000, 8000, 12000] and runs[steps][1] == [12000]  # their callback fires once, at the end
     (s1, r1, l1), (s2, r2, l2) = runs[4000][0], runs[steps][0]
     assert len(r1) > 20 and s1.tolist() == s2.tolist() and l1.tolist() == l2.tolist() and r1.tolist() == r2.tolist()
+
+
+# ------------------------------------------------------------------------------------------------
+# benchmark/replication_authors.py: the report, on result files made here
+# ------------------------------------------------------------------------------------------------
+def their_file(folder, arm, seed, final_eval, last10, **change):
+    data = {
+        "method": arm,
+        "seed": seed,
+        "final_eval": final_eval,
+        "last10": last10,
+        "final_eval_step": authors_arm.STEPS,
+        "curve": {"step": [0, authors_arm.STEPS], "return_last10": [-100.0, last10]},
+        "authors": {"commit": authors_arm.AUTHORS_COMMIT},
+        "args": {"algo": "sa2c", "env": authors_arm.ENV_ID, "n_timesteps": str(authors_arm.STEPS), "seed": str(seed),
+                 "alpha": str(authors_arm.ARMS[arm][0]), "beta": str(authors_arm.ARMS[arm][1]),
+                 "noisy_type": "normal", "noisy_value": "0.05", "bins": "11", "rce_Z": "-1",
+                 "normalize_advantage": "False", "eval_episodes": "10"},
+    }  # fmt: skip
+    data["args"].update(change)
+    with open(os.path.join(folder, f"{arm}__s{seed}.json"), "w") as f:
+        json.dump(data, f)
+
+
+def test_the_authors_report_answers_q1_and_q2_only_when_both_arms_are_complete(tmp_path):
+    import shutil
+
+    import replication_authors
+
+    ours = tmp_path / "replication"
+    shutil.copytree(
+        os.path.join(ROOT, "docs", "results", "replication"), ours, ignore=shutil.ignore_patterns("authors")
+    )
+    (ours / "authors").mkdir()
+    rng = np.random.default_rng(0)
+    for seed in authors_arm.SEEDS[:10]:  # interim: no answer
+        their_file(str(ours / "authors"), "DA2C_authors", seed, *rng.normal(160, 30, 2))
+        their_file(str(ours / "authors"), "DSA2C_authors", seed, *rng.normal(300, 30, 2))
+    their_file(str(ours / "authors"), "DA2C_authors", 7, 1.0, 1.0)  # not one of the paper's seeds
+    their_file(str(ours / "authors"), "DSA2C_authors", 10011, 1.0, 1.0, robust_beta="1.0", beta="1.0")
+    assert replication_authors.main([str(ours), "--reps", "200", "--no-plots"]) == 0
+    report = (ours / "authors" / "report.md").read_text()
+    assert "**Interim**" in report and "No answer yet" in report and "(now 10 and 10)" in report
+    assert "seed 7 is not one of the paper's" in report and "beta is '1.0', not '5.0'" in report
+    for seed in authors_arm.SEEDS[10:]:
+        their_file(str(ours / "authors"), "DA2C_authors", seed, *rng.normal(160, 30, 2))
+        their_file(str(ours / "authors"), "DSA2C_authors", seed, *rng.normal(300, 30, 2))
+    assert replication_authors.main([str(ours), "--reps", "200", "--no-plots"]) == 0
+    report = (ours / "authors" / "report.md").read_text()
+    # their DSA2C ~300 against DA2C ~160: the gap shows (and is larger than 73); our DA2C (162) is theirs (~160)
+    assert "**Answer (pre-registered, on their primary metric): their code shows the gap**" in report, report
+    q2 = report.split("## Q2")[1]
+    assert "| DA2C | final deterministic" in q2 and "no detectable difference in level" in q2.split("| DSA2C |")[0]
+    assert "the levels differ: ours is lower" in q2.split("| DSA2C |")[1]
+    rows = (ours / "authors" / "summary.csv").read_text().splitlines()
+    assert rows[0] == "arm,code,seed,final_eval,last10" and len(rows) == 1 + 60 + 60
