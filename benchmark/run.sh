@@ -52,6 +52,7 @@ run_job() {
   fi
   local ckpt="" resume=()
   [ -f "$dir/checkpoint.pt" ] && ckpt="$dir/checkpoint.pt"
+  # shellcheck disable=SC2012  # the newest by modification time, which find cannot sort by; run names are one word
   [ -z "$ckpt" ] && ckpt="$(ls -t "$dir"/*/checkpoint.pt 2>/dev/null | head -n 1 || true)"  # sweeps from before --run-name
   [ -n "$ckpt" ] && resume=(--resume "$ckpt")
   echo running >"$status"
@@ -298,7 +299,10 @@ if [ "$REQUEUES" -gt 0 ] && [ -z "$GRACE" ]; then
 fi
 
 if [ -n "$PRESET" ]; then
-  [ -f "$HERE/presets/$PRESET.sh" ] || die "no preset $PRESET (have: $(ls "$HERE/presets" | sed 's/\.sh$//' | tr '\n' ' '))"
+  if [ ! -f "$HERE/presets/$PRESET.sh" ]; then
+    have=("$HERE"/presets/*.sh); have=("${have[@]##*/}")
+    die "no preset $PRESET (have: ${have[*]%.sh} )"
+  fi
   # shellcheck source=/dev/null
   source "$HERE/presets/$PRESET.sh"
   SWEEP="${SWEEP:-sweeps/$PRESET}"
@@ -348,7 +352,8 @@ fi
 
 if [ -n "$RESULTS" ]; then  # the jobs (local, or Slurm tasks on other nodes) find it by absolute path
   mkdir -p "$RESULTS" || die "--results: cannot create $RESULTS"
-  export SYMRL_RESULTS="$(cd "$RESULTS" && pwd)"
+  SYMRL_RESULTS="$(cd "$RESULTS" && pwd)"
+  export SYMRL_RESULTS
 fi
 mkdir -p "$SWEEP/logs" "$SWEEP/status" "$SWEEP/jobs"
 SWEEP="$(cd "$SWEEP" && pwd)"

@@ -2,8 +2,9 @@
 # Configure and start a single-node Slurm on this machine (munge auth, slurmctld + slurmd), for the sweep
 # driver's test. Idempotent. Exit 0: Slurm answers; exit 3 with a reason on stdout: it cannot be had here.
 set -u
-command -v slurmctld >/dev/null && command -v slurmd >/dev/null && command -v munged >/dev/null \
-  || { echo "Slurm is not installed (Debian: apt-get install slurm-wlm munge)"; exit 3; }
+if ! command -v slurmctld >/dev/null || ! command -v slurmd >/dev/null || ! command -v munged >/dev/null; then
+  echo "Slurm is not installed (Debian: apt-get install slurm-wlm munge)"; exit 3
+fi
 [ "$(id -u)" -eq 0 ] || { echo "starting slurmctld/slurmd needs root"; exit 3; }
 if sinfo -h -o %T 2>/dev/null | grep -q idle; then exit 0; fi
 

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's Atari A2C vs SA2C table: 22 games x 5 seeds; alpha 0.5; beta 5.0 clean; under BSC(0.1) beta 1.0 for
 # the games below and 5.0 for the rest (implementation notes, section 5).
 ATARI_GAMES="Alien Assault Asterix BeamRider Centipede CrazyClimber DemonAttack Frostbite Gopher Gravitar Krull

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's Atari PPO vs SPPO table: 22 games x 5 seeds; beta 1.0 clean, beta 10.0 under BSC(0.1); alpha 0.5.
 # 10M steps per run (rl-zoo3's budget; the authors' scripts ran 5M: add `-- --total-timesteps 5000000`).
 # PPO_authors is PPO as the authors' run_discrete_*.sh ran it: without advantage normalisation (they set

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # Where SPPO's gain comes from: the gap SPPO - PPO_authors in three steps (benchmark/report.py --attribution):
 #   advantage normalisation  PPO - PPO_authors       (the authors' Atari PPO ran without it, their SPPO with it)
 #   actor-loss scale         PPO_scaled - PPO        (at Z = -1 SPPO steps like PPO with actor coefficient alpha + beta)

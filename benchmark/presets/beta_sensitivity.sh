@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's beta-sensitivity table: SPPO with alpha 0.5 and beta in {0.5, 1, 5, 10, 25} against PPO, on the 22
 # Atari games, clean and under BSC(0.1), 5 seeds. Report with: benchmark/report.py SWEEP --baseline PPO
 ATARI_GAMES="Alien Assault Asterix BeamRider Centipede CrazyClimber DemonAttack Frostbite Gopher Gravitar Krull

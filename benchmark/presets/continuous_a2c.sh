@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's MuJoCo/Box2D A2C table: Gaussian A2C, DA2C and DSA2C (alpha 0.5), 30 seeds, 2M steps, clean and
 # N(0, 0.05^2) reward noise; the per-env betas of the implementation notes, section 5 (Swimmer: gamma 0.9999).
 # --optimizer torch-rmsprop: SB3's A2C default, which the authors' MuJoCo/Box2D runs used (their hyperparams/ra2c.yml

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's MuJoCo/Box2D PPO table: Gaussian PPO, DPPO (11 bins, alpha 1, beta 0) and DSPPO (alpha 0.5), 30 seeds,
 # clean and N(0, 0.05^2) reward noise; per-env budgets and noisy betas of the implementation notes, section 5.
 budget() { case "$1" in BipedalWalker|InvertedDoublePendulum) echo 1000000 ;; HumanoidStandup) echo 10000000 ;; *) echo 2000000 ;; esac; }

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The control arm: with Z = -1 the reverse PPO gradient equals the clipped-surrogate gradient, so SPPO(alpha, beta)
 # takes the steps of PPO with actor coefficient alpha + beta * (-Z). "PPO_scaled" runs exactly that (beta 0), next
 # to SPPO and PPO: what is left of SPPO's effect is the balance with the value/entropy terms and the grad-norm clip.

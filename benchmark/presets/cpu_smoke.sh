@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # About 5 minutes on 2 idle cores (9 min of CPU): DPPO vs DSPPO on InvertedDoublePendulum (50k steps, an evaluation every 10k) and
 # PPO vs SPPO on Breakout (20k steps), 2 seeds each: 8 jobs that exercise the whole path into a report.
 for seed in 1 2; do

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The pre-registered replication of docs/replication.md: the paper's table a2c_noise_result, LunarLanderContinuous,
 # DA2C (alpha 1, beta 0) against DSA2C (alpha 0.5, beta 5) under N(0, 0.05^2) reward noise, seeds 1-30, 2M steps.
 # The 60 primary jobs come first, seed by seed (an interrupted sweep leaves the arms balanced), then the optional

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's appendix table "On and Off Advantage Normalization": PPO with and without per-minibatch advantage
 # normalisation on IMDB and on TL;DR, 4 seeds each ("over 4 different random seeds"): 16 jobs. The paper's numbers
 # (reward-model score, mean +- s.e.): IMDB 0.77 +- 0.01 without -> 0.89 +- 0.02 with; TL;DR 6.06 +- 0.02 without
@@ -20,4 +21,5 @@ for seed in 1 2 3 4; do
   rlhf_job PPO sppo_rlhf_tldr tldr_gptj "$seed" "${TLDR_HUB[@]}" --alpha 1 --beta 0
   rlhf_job PPO_no_norm_adv sppo_rlhf_tldr tldr_gptj "$seed" "${TLDR_HUB[@]}" --alpha 1 --beta 0 --no-norm-adv
 done
+# shellcheck disable=SC2034  # read by benchmark/run.sh, which sources this file
 PRESET_GPUS=1  # with --slurm, one GPU per task (--gres=gpu:1) unless --gpus says otherwise

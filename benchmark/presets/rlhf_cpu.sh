@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # PPO vs SPPO on both RLHF tasks with the offline defaults (SmolLM2-135M, the MiniLM reward models, the packaged
 # IMDB reviews and BBC News articles; no hub), sized for 2 CPU cores: 2 seeds x 2 arms x 2 tasks = 8 jobs, 2 at a
 # time with 1 thread each, about 1 hour (measured below), after a one-time build of the cached models (the two

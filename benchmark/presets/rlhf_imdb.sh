@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's IMDB positive-sentiment comparison (its RLHF table, IMDB columns): PPO vs SPPO (alpha 0.5, beta 0.4),
 # 4 seeds each ("We use 4 different random seeds for each task"): 8 jobs. The paper's models and data, from the hub:
 #   --policy gpt2 (GPT-2, 124M, the paper's base policy), --reward-model lvwerra/distilbert-imdb (the DistilBERT
@@ -17,4 +18,5 @@ for seed in 1 2 3 4; do
   rlhf_job PPO sppo_rlhf_imdb imdb_gpt2 "$seed" "${IMDB_HUB[@]}" --alpha 1 --beta 0
   rlhf_job SPPO sppo_rlhf_imdb imdb_gpt2 "$seed" "${IMDB_HUB[@]}" --alpha 0.5 --beta 0.4
 done
+# shellcheck disable=SC2034  # read by benchmark/run.sh, which sources this file
 PRESET_GPUS=1  # with --slurm, one GPU per task (--gres=gpu:1) unless --gpus says otherwise

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # The paper's TL;DR summarisation comparisons, 4 seeds each ("We use 4 different random seeds for each task"):
 #   GPT-J (its RLHF table, TL;DR columns): PPO vs SPPO (alpha 0.5, beta 0.2): 8 jobs;
 #   Qwen2-0.5B (its Qwen figure): PPO vs SPPO with beta 0.2 and with beta 20 (alpha 0.5): 12 jobs. 20 in all.
@@ -32,4 +33,5 @@ for seed in 1 2 3 4; do
   rlhf_job SPPO sppo_rlhf_tldr tldr_qwen2 "$seed" "${TLDR_HUB[@]}" "${QWEN[@]}" --alpha 0.5 --beta 0.2
   rlhf_job SPPO_b20 sppo_rlhf_tldr tldr_qwen2 "$seed" "${TLDR_HUB[@]}" "${QWEN[@]}" --alpha 0.5 --beta 20
 done
+# shellcheck disable=SC2034  # read by benchmark/run.sh, which sources this file
 PRESET_GPUS=1  # with --slurm, one GPU per task (--gres=gpu:1) unless --gpus says otherwise

@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # A study this 2-core machine can run (docs/results.md): the attribution preset cut to 2 continuous environments and
 # one Atari game. Sized from measured steps/s (2 jobs at once, 1 thread each, 2026-12-16): Hopper DPPO 1,385,
 # LunarLanderContinuous DPPO 1,806, Breakout SPPO 274 -> about 75 min of continuous jobs + 70 min of Breakout on
