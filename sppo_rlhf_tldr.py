@@ -276,6 +276,13 @@ def parse_args(argv=None):
         checkpoint["args"].setdefault("rm_input_order", "summary-document")  # what runs before the flag read
         path = checkpoint["path"]
         checkpoint["args"] = cli.args_from_checkpoint(SCRIPT, Args, RESUME_MAY_CHANGE, checkpoint["args"], path)
+        # where the judge's key is sent is the command line's to say, never a checkpoint's: a shared file could name
+        # another address, or another environment variable to send (docs/usage.md#trust)
+        if checkpoint["args"].get("judge_url") and not any(a.startswith("--judge-url") for a in argv):
+            print(f"note: {path!r} ran with a judge: pass --judge-url again to use one (a checkpoint never chooses "
+                  "where the judge's key goes)", file=sys.stderr)  # fmt: skip
+        for name in ("judge_url", "judge_model", "judge_api_key_env"):
+            checkpoint["args"][name] = getattr(Args(), name)
         default = Args(**checkpoint["args"])
     args = cli.tyro_cli(SCRIPT, Args, argv, default, __doc__)
     cli.check_flags(SCRIPT, args)  # finite floats, plain names, wandb for --track

@@ -21,6 +21,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import sppo_rlhf_imdb as m  # noqa: E402
+from symrl_utils.rlhf_assets import pretrained  # noqa: E402  (data only: trust_remote_code=False)
 
 
 def main():
@@ -48,7 +49,7 @@ def main():
     path = m.offline_policy(os.path.expanduser(a.cache_dir)) if a.policy == m.OFFLINE_POLICY else a.policy
     accelerator = Accelerator(cpu=True)
     torch.manual_seed(0)
-    policy = m.PolicyWithValue(AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32)).eval()
+    policy = m.PolicyWithValue(pretrained(AutoModelForCausalLM, path, dtype=torch.float32)).eval()
     vocab = policy.lm.get_output_embeddings().weight.shape[0]
     B, P, G = a.trajectories, a.prompt_len, a.gen_len
     ids = torch.randint(0, vocab, (B, P + G))

@@ -494,8 +494,10 @@ def judge_pair(
         "max_tokens": 256,
         "messages": [{"role": "user", "content": JUDGE_PROMPT.format(document=document, a=a, b=b)}],
     }
-    headers = {"Content-Type": "application/json", **({"Authorization": f"Bearer {api_key}"} if api_key else {})}
-    request = urllib.request.Request(endpoint, data=json.dumps(body).encode(), headers=headers, method="POST")
+    request = urllib.request.Request(endpoint, data=json.dumps(body).encode(), method="POST")
+    request.add_header("Content-Type", "application/json")
+    if api_key:  # unredirected: a redirect (to another host, or from https to http) never carries the key on
+        request.add_unredirected_header("Authorization", f"Bearer {api_key}")
     for attempt in range(retries + 1):
         error, transient = None, False
         try:

@@ -95,65 +95,111 @@ def to_data(obj):
     if isinstance(obj, np.ndarray | np.generic):
         return {NDARRAY: torch.from_numpy(np.array(obj))}  # a copy; a 0-d array for a scalar
     if isinstance(obj, dict):
-        return {k: to_data(v) for k, v in obj.items()}
+        out = type(obj)((k, to_data(v)) for k, v in obj.items())  # an OrderedDict (a state_dict) stays one
+        if hasattr(obj, "_metadata"):  # a state_dict's module versions
+            out._metadata = obj._metadata
+        return out
     if isinstance(obj, list | tuple):
         return type(obj)(to_data(v) for v in obj)
     return obj
 
 
-def from_data(obj):
-    """to_data's inverse: each {NDARRAY: tensor} is the numpy array (or, 0-d, the numpy scalar) it was."""
-    if isinstance(obj, dict):
-        if len(obj) == 1 and isinstance(obj.get(NDARRAY), torch.Tensor):
-            value = obj[NDARRAY].numpy()
-            return value[()] if value.ndim == 0 else value
-        return type(obj)((k, from_data(v)) for k, v in obj.items())  # an OrderedDict (a state_dict) stays one
-    if isinstance(obj, list | tuple):
-        return type(obj)(from_data(v) for v in obj)
-    return obj
+def from_data(obj, seen=None, open_=None):
+    """to_data's inverse: each {NDARRAY: tensor} is the numpy array (or, 0-d, the numpy scalar) it was. Each container
+    is decoded once (a file whose lists share their items costs its size, not the number of paths through it), and
+    a container that holds itself is refused (ValueError)."""
+    seen, open_ = ({}, set()) if seen is None else (seen, open_)
+    if not isinstance(obj, dict | list | tuple):
+        return obj
+    if id(obj) in seen:
+        return seen[id(obj)]
+    if id(obj) in open_:
+        raise ValueError("it holds a container inside itself, which no checkpoint does")
+    open_.add(id(obj))
+    if isinstance(obj, dict) and len(obj) == 1 and isinstance(obj.get(NDARRAY), torch.Tensor):
+        value = obj[NDARRAY].numpy()
+        out = value[()] if value.ndim == 0 else value
+    elif isinstance(obj, dict):
+        out = type(obj)((k, from_data(v, seen, open_)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):
+            out._metadata = obj._metadata
+    else:
+        out = type(obj)(from_data(v, seen, open_) for v in obj)
+    open_.discard(id(obj))
+    seen[id(obj)] = out
+    return out
 
 
-def pickled_globals(payload: bytes) -> list[str] | None:
-    """The names of the objects a torch.save file's pickle would build (module.name), read by parsing its opcodes
-    (pickletools), never by running them. None when the file is not a readable torch zip."""
+# What a checkpoint's pickle may name (torch.save's protocol 2, opcodes read by pickletools, never run): tensors and
+# their storages, a state_dict's OrderedDict, bytes (protocol 2 writes them as _codecs.encode). Anything else is
+# refused before torch.load, even what torch's own safe list allows (e.g. bytearray(N), which allocates N bytes).
+DATA_GLOBALS = {"collections.OrderedDict", "_codecs.encode", "torch.storage.UntypedStorage", "torch._utils._rebuild_tensor_v2",
+                "torch._utils._rebuild_tensor_v3", "torch._utils._rebuild_parameter"}  # fmt: skip
+# What the scripts' checkpoints pickled up to LAST_PICKLING_REVISION (numpy arrays and scalars, ALE states)
+OLD_FORMAT = {"numpy._core.multiarray._reconstruct", "numpy.core.multiarray._reconstruct", "numpy.ndarray",
+              "numpy.dtype", "numpy._core.multiarray.scalar", "numpy.core.multiarray.scalar", "ale_py._ale_py.ALEState"}  # fmt: skip
+
+
+def data_global(name: str) -> bool:
+    if name in DATA_GLOBALS:
+        return True
+    module, _, attr = name.rpartition(".")
+    # torch.FloatStorage and the other typed storages; torch.float32 and the other dtypes (_rebuild_tensor_v3's)
+    return module == "torch" and (attr.endswith("Storage") or isinstance(getattr(torch, attr, None), torch.dtype))
+
+
+def scan_pickle(payload: bytes):
+    """(names, classic) of a torch zip's pickle, from its opcodes (pickletools parses, never runs them): the globals
+    it would build, in order, and whether it is the classic form torch.save writes (protocol <= 2, every global named
+    by a GLOBAL opcode). Raises ValueError(one line) for what is not a plain torch zip."""
+    import zipfile
+
     try:
-        import zipfile
-
         with zipfile.ZipFile(io.BytesIO(payload)) as z:
-            pkl = next(n for n in z.namelist() if n.endswith("/data.pkl") or n == "data.pkl")
-            ops = list(pickletools.genops(z.read(pkl)))
-    except Exception:
+            entries = z.infolist()
+            if any(e.compress_type != zipfile.ZIP_STORED for e in entries):
+                raise ValueError("a compressed zip entry, which torch.save never writes: checkpoints are data only")
+            files = [e.filename for e in entries]
+            roots = {f.split("/", 1)[0] for f in files}
+            pkls = [e for e in entries if e.filename.count("/") == 1 and e.filename.endswith("/data.pkl")]
+            # torch.save writes one folder holding one data.pkl, each name once: anything else could show this
+            # check one pickle and torch.load another
+            if len(set(files)) != len(files) or len(roots) != 1 or len(pkls) != 1:
+                raise ValueError("not a torch file as torch.save writes one (one folder, one data.pkl, no name twice)")
+            pkl = pkls[0]
+            code = z.read(pkl)
+    except zipfile.BadZipFile as e:
+        raise ValueError(f"not a readable torch file (BadZipFile: {e})") from None
+    names, classic = [], True
+    try:
+        for op, arg, _ in pickletools.genops(code):
+            if op.name == "GLOBAL":
+                names.append(arg.replace(" ", "."))
+            elif op.name == "STACK_GLOBAL":  # its name comes off the stack: not the form torch.save writes
+                classic = False
+                names.append("a global named from the stack")
+            elif op.name == "PROTO" and arg > 2:
+                classic = False
+    except Exception as e:  # a damaged pickle: nothing of it is run, and nothing of it is read either
+        raise ValueError(f"not a readable torch file (its pickle: {type(e).__name__})") from None
+    return names, classic
+
+
+def refusal(names: list, classic: bool) -> str | None:
+    """None if every global is plain data's; else the one line that says why the file is refused. Only a file in the
+    classic form that names nothing but what the old format held is told to use the old revision: anything else
+    might be a payload dressed as one, and the old revision would run it."""
+    foreign = [n for n in dict.fromkeys(names) if not data_global(n)]
+    if not foreign:
         return None
-    names, strings = [], []
-    for op, arg, _ in ops:
-        if op.name == "GLOBAL":
-            names.append(arg.replace(" ", "."))
-        elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
-            names.append(f"{strings[-2]}.{strings[-1]}")
-        elif isinstance(arg, str):
-            strings.append(arg)
-    return names
-
-
-def refusal(payload: bytes, error: Exception) -> str:
-    """Why a file that torch.load(weights_only=True) would not read is refused: one line, naming what it holds."""
-    from torch._weights_only_unpickler import _get_allowed_globals  # what weights_only=True builds: not foreign
-
-    safe = set(_get_allowed_globals())
-    names = pickled_globals(payload)
-    if names is None:  # not a zip we can parse: name what torch's own reader said
-        found = re.search(r"GLOBAL ([\w.]+)", str(error))
-        names = [found.group(1)] if found else []
-    foreign = [n for n in dict.fromkeys(names) if not n.startswith("torch.") and n not in safe]
-    if foreign and all(n.startswith(("numpy.", "ale_py.")) for n in foreign):
+    if classic and all(n in OLD_FORMAT for n in foreign):
         return (
             f"it pickles numpy objects ({foreign[0]}): it was written before checkpoints were data only; "
             f"resume it with the revision that wrote it (commit {LAST_PICKLING_REVISION} or earlier), "
             "and only if you trust where it came from"
         )
-    if foreign:
-        return f"contains a pickled object ({foreign[0]}): checkpoints are data only"
-    return f"not plain data ({str(error).strip().splitlines()[0][:120]}): checkpoints are data only"
+    named = next((n for n in foreign if n not in OLD_FORMAT), foreign[0])
+    return f"contains a pickled object ({named}): checkpoints are data only"
 
 
 def save_checkpoint(state: dict, path: str):
@@ -207,16 +253,24 @@ def load_checkpoint(path: str) -> dict:
 
 
 def load_data(payload: bytes):
-    """torch.load's bytes with `weights_only=True` (no object but plain data is ever built), as to_data wrote them.
-    Raises ValueError(one line) for a file that is not plain data, or not a torch file at all."""
+    """torch.load's bytes as data only, as to_data wrote them: the pickle's globals are checked first (scan_pickle),
+    then torch.load(weights_only=True) builds nothing but plain data. Raises ValueError(one line) for a file that is
+    not plain data, or not a torch file at all."""
+    names, classic = scan_pickle(payload)
+    why = refusal(names, classic)
+    if why:
+        raise ValueError(why)
     try:
-        data = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise ValueError(refusal(payload, e)) from None
-    except Exception as e:  # a damaged zip, a truncated record: torch's readers raise RuntimeError, EOFError, ...
+        return from_data(torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True))
+    except pickle.UnpicklingError as e:  # torch's own check, behind ours
+        found = re.search(r"GLOBAL ([\w.]+)", str(e))
+        raise ValueError(f"contains a pickled object ({found.group(1) if found else 'not plain data'}): checkpoints "
+                         "are data only") from None  # fmt: skip
+    except ValueError:
+        raise
+    except Exception as e:  # a damaged record, a truncated storage: torch's readers raise RuntimeError, EOFError, ...
         first = (str(e).strip().splitlines() or [""])[0][:120]
         raise ValueError(f"not a readable torch file ({type(e).__name__}{': ' + first if first else ''})") from None
-    return from_data(data)
 
 
 class StopRequest:

@@ -11,6 +11,7 @@ import hashlib
 import importlib
 import io
 import os
+import pickle
 import random
 import sys
 
@@ -369,3 +370,91 @@ def test_the_judges_key_never_crosses_the_network_in_clear_text(monkeypatch, cap
         sppo_rlhf_tldr.parse_args(["--judge-url", fine])
     monkeypatch.delenv("OPENAI_API_KEY")
     sppo_rlhf_tldr.parse_args(["--judge-url", "http://judge.example.org/v1"])  # no key: nothing to leak
+
+
+# ------------------------------------------------------------------------------------------------
+# Files dressed to get past the check (from a review): each refused in one line, none given the old-revision advice
+# ------------------------------------------------------------------------------------------------
+def torch_zip(pickle_bytes: bytes, *, entries=None, compress=False) -> bytes:
+    """A torch.save zip of {'x': 1} with its data.pkl replaced (and, with `entries`, other files added)."""
+    import zipfile
+
+    buffer = io.BytesIO()
+    torch.save({"x": 1}, buffer)
+    source = zipfile.ZipFile(io.BytesIO(buffer.getvalue()))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED) as z:
+        for name, data in entries or []:
+            z.writestr(name, data)
+        for name in source.namelist():
+            z.writestr(name, pickle_bytes if name.endswith("data.pkl") else source.read(name))
+    return out.getvalue()
+
+
+EVIL = b"\x80\x02cos\ngetpid\n)R."
+OLD_LOOKING = b"\x80\x02cnumpy.core.multiarray\n_reconstruct\n."
+DRESSED = {
+    "a dotted global under numpy's name": (torch_zip(b"\x80\x04cnumpy.lib._datasource\nos.getpid\n)R."), "os.getpid"),
+    "a global named from the stack": (
+        torch_zip(b"\x80\x04\x8c\x02os\x94\x8c\x06getpid\x94\x8c\x05numpy\x8c\x07ndarray00h\x00h\x01\x93)R."),
+        "a global named from the stack",
+    ),
+    "a second data.pkl in another folder": (
+        torch_zip(EVIL, entries=[("decoy/data.pkl", OLD_LOOKING)]),
+        "one folder, one data.pkl",
+    ),
+    "bytearray(N), which torch's own list allows": (
+        torch_zip(b"\x80\x02c__builtin__\nbytearray\nJ\x00\x00\x00\x10\x85R."),
+        "__builtin__.bytearray",
+    ),
+    "a compressed entry": (torch_zip(pickle.dumps({"x": 1}, protocol=2), compress=True), "a compressed zip entry"),
+}
+
+
+@pytest.mark.parametrize("name", list(DRESSED))
+def test_a_dressed_payload_is_refused_without_the_old_revision_advice(name, tmp_path):
+    data, says = DRESSED[name]
+    for header in (True, False):
+        path = tmp_path / "c.pt"
+        head = CHECKPOINT_HEADER + hashlib.sha256(data).hexdigest().encode() + b"\n" if header else b""
+        path.write_bytes(head + data)
+        with pytest.raises(ValueError) as e:
+            load_checkpoint(str(path))
+        assert says in str(e.value) and "revision" not in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_a_file_of_shared_or_self_holding_lists_is_refused_or_read_at_once(tmp_path):
+    import time
+
+    deep = [1]
+    for _ in range(40):  # 2^40 paths through 40 lists: decoding each path would never end
+        deep = [deep, deep]
+    buffer = io.BytesIO()
+    torch.save({"deep": deep}, buffer)  # a crafted file: a few hundred bytes (the pickle shares each list)
+    (tmp_path / "dag.pt").write_bytes(buffer.getvalue())
+    start = time.perf_counter()
+    back = load_checkpoint(str(tmp_path / "dag.pt"))
+    assert time.perf_counter() - start < 5 and back["deep"][0] is back["deep"][1]
+    loop = []
+    loop.append(loop)
+    buffer = io.BytesIO()
+    torch.save({"loop": loop}, buffer)
+    (tmp_path / "loop.pt").write_bytes(buffer.getvalue())
+    with pytest.raises(ValueError, match="a container inside itself"):
+        load_checkpoint(str(tmp_path / "loop.pt"))
+
+
+def test_a_resumed_tldr_run_never_takes_the_judge_from_the_checkpoint(tmp_path, monkeypatch, capsys):
+    """A handed checkpoint could name another judge address and another environment variable to send as the key."""
+    import dataclasses
+
+    import sppo_rlhf_tldr
+
+    args = dataclasses.asdict(sppo_rlhf_tldr.Args())
+    args.update(judge_url="https://judge.example.org/v1", judge_api_key_env="HF_TOKEN", judge_model="x")
+    state = {"script": "sppo_rlhf_tldr", "version": sppo_rlhf_tldr.CHECKPOINT_VERSION, "args": args, "iteration": 1}
+    save_checkpoint(state, str(tmp_path / "checkpoint.pt"))
+    monkeypatch.setenv("HF_TOKEN", "hf-secret")
+    got, _ = sppo_rlhf_tldr.parse_args(["--resume", str(tmp_path / "checkpoint.pt")])
+    assert got.judge_url is None and got.judge_api_key_env == "OPENAI_API_KEY" and got.judge_model != "x"
+    assert "pass --judge-url again" in capsys.readouterr().err
