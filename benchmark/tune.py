@@ -28,6 +28,7 @@ import ast
 import contextlib
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import os
 import re
@@ -230,6 +231,9 @@ def check(args: Args):
         raise TuneError("--env-ids: give at least one env id")
     known = script_fields(args.script)
     params = parse_space(args.space, known)
+    reserved = sorted({p.name for p in params} & {"seed", "env_id", "run_dir", "run_name", "resume"})
+    if reserved:
+        raise TuneError(f"--space {reserved[0]}: the tuner sets --{reserved[0].replace('_', '-')} for every run")
     fixed_names = {t[2:].split("=")[0].replace("-", "_") for t in args.fixed if t.startswith("--")}
     clashes = sorted(fixed_names & ({p.name for p in params} | {"seed", "env_id", "run_dir", "run_name"}))
     if clashes:
@@ -252,6 +256,9 @@ def check(args: Args):
         raise TuneError(f"--sampler {args.sampler!r}: tpe or random")
     if not args.heartbeat > 0:
         raise TuneError(f"--heartbeat {args.heartbeat}: must be > 0")
+    journal = os.path.join(os.path.abspath(args.study_dir), "journal.log")
+    if not args.storage and os.path.exists(journal) and not os.path.exists(os.path.join(args.study_dir, "study.db")):
+        args.storage = "journal:" + journal  # a --slurm study: its re-check and --summary find it without --storage
     if args.slurm and not args.storage:
         args.storage = "journal:" + os.path.join(os.path.abspath(args.study_dir), "journal.log")
     if args.slurm and args.storage.startswith("sqlite"):
@@ -346,6 +353,15 @@ def run_command(args: Args, values: dict, env_id, seed: int, run_name: str) -> l
     return argv + list(args.fixed) + ["--run-dir", os.path.join(args.study_dir, "runs"), "--run-name", run_name]
 
 
+def die_with_parent():
+    """In a run's process, before it starts: a SIGKILL of its worker kills it too (Linux's PR_SET_PDEATHSIG), so a
+    retried trial never finds its run still holding the run directory's lock."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+
+
 class Stopped(Exception):
     """The worker was asked to stop (SIGTERM, SIGINT, Slurm's grace signal): its run checkpointed and exited."""
 
@@ -367,7 +383,7 @@ def one_run(args: Args, values: dict, env_id, seed: int, stop: threading.Event) 
         f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {shlex.join(argv)}\n")
         f.flush()
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env)
+        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent)
         while proc.poll() is None:
             if stop.wait(0.5):
                 proc.send_signal(signal.SIGTERM)  # the script checkpoints at its next update and exits 130
@@ -377,7 +393,10 @@ def one_run(args: Args, values: dict, env_id, seed: int, stop: threading.Event) 
         with open(log) as f:
             last = [line.strip() for line in f if line.strip() and not line.startswith("#")][-1:]
         raise RuntimeError(f"{name} exited {proc.returncode}: {last[0][:200] if last else 'no output'} (log: {log})")
-    _, series = report.open_run(folder)
+    try:
+        _, series = report.open_run(folder)
+    except ValueError as e:
+        raise RuntimeError(f"{name}: {e} (log: {log})") from None
     values_logged = series(args.tag)[1]
     if len(values_logged) == 0:
         raise RuntimeError(f"{name} never logged {args.tag} (log: {log})")
@@ -404,6 +423,21 @@ def seed_score(args, targets, values, seed, stop) -> float:
 # ------------------------------------------------------------------------------------------------
 # A worker: ask, run seed by seed (pruning between seeds), tell; stale trials failed and retried
 # ------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def claim(study_dir: str):
+    """An OS lock on STUDY/claim.lock: one worker at a time fails stale trials, counts and asks (SQLite's reads and
+    writes are not one transaction, so two workers could otherwise both retry one lost trial, or take one waiting
+    trial twice)."""
+    import fcntl
+
+    with open(os.path.join(study_dir, "claim.lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def fail_stale(study, args: Args):
     """Running trials whose heartbeat stopped (their worker was killed) -> failed, and the same values enqueued once."""
     import optuna
@@ -412,7 +446,8 @@ def fail_stale(study, args: Args):
     now = time.time()
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         beat = t.user_attrs.get("heartbeat", t.datetime_start.timestamp() if t.datetime_start else now)
-        if now - beat > HEARTBEAT_GRACE * args.heartbeat or gone(t.user_attrs.get("worker", "")):
+        every = t.user_attrs.get("heartbeat_every", args.heartbeat)  # its own worker's interval, not this one's
+        if now - beat > HEARTBEAT_GRACE * every or gone(t.user_attrs.get("worker", "")):
             try:
                 study._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
             except optuna.exceptions.UpdateFinishedTrialError:
@@ -454,19 +489,37 @@ def beat(study, trial_id: int, every: float, done: threading.Event):
             study._storage.set_trial_user_attr(trial_id, "heartbeat", time.time())
 
 
+def next_trial(study, args: Args, me: str):
+    """The next trial to run (a retried one first), or None when the search has all its trials and none is running
+    elsewhere. A worker whose count is reached waits while other workers' trials run: one of them may have lost its
+    worker, and its retry then needs a taker."""
+    from optuna.trial import TrialState
+
+    while True:
+        with claim(args.study_dir):
+            fail_stale(study, args)
+            waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+            if waiting or counted(study) < args.n_trials:
+                trial = study.ask()
+                trial.set_user_attr("worker", me)
+                trial.set_user_attr("heartbeat", time.time())
+                trial.set_user_attr("heartbeat_every", args.heartbeat)
+                return trial
+            if not study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+                return None
+        time.sleep(args.heartbeat)
+
+
 def work(args: Args, params: list, targets: dict, stop: threading.Event) -> int:
+    import optuna
     from optuna.trial import TrialState
 
     study = open_study(args, create=True)
     me, failures = f"{socket.gethostname()}:{os.getpid()}", 0
     while not stop.is_set():
-        fail_stale(study, args)
-        waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
-        if not waiting and counted(study) >= args.n_trials:
+        trial = next_trial(study, args, me)
+        if trial is None:
             return 0
-        trial = study.ask()
-        trial.set_user_attr("worker", me)
-        trial.set_user_attr("heartbeat", time.time())
         values = {p.name: p.suggest(trial) for p in params}
         done = threading.Event()
         threading.Thread(target=beat, args=(study, trial._trial_id, args.heartbeat, done), daemon=True).start()
@@ -478,28 +531,34 @@ def work(args: Args, params: list, targets: dict, stop: threading.Event) -> int:
                 if step + 1 < args.seeds and trial.should_prune():
                     state = TrialState.PRUNED
                     break
+            done.set()
+            trial.set_user_attr("seed_scores", scores)
+            if state == TrialState.PRUNED:
+                study.tell(trial, state=TrialState.PRUNED)
+            else:
+                study.tell(trial, float(np.mean(scores)))
         except Stopped:
             done.set()
-            study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL)
-            study.enqueue_trial(values, user_attrs={"retry_of": trial.number}, skip_if_exists=False)
+            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
+                study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL)
+                study.enqueue_trial(values, user_attrs={"retry_of": trial.number}, skip_if_exists=False)
             print(f"trial {trial.number} stopped part-way: failed, and enqueued again (its runs resume)", flush=True)
             return 130
+        except optuna.exceptions.UpdateFinishedTrialError:  # judged lost by another worker, which retries it
+            done.set()
+            print(f"trial {trial.number} was taken as lost by another worker (its retry counts instead)", flush=True)
+            continue
         except RuntimeError as e:
             done.set()
-            study.tell(trial, state=TrialState.FAIL)
+            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
+                study.tell(trial, state=TrialState.FAIL)
             print(f"trial {trial.number} failed: {e}", flush=True)
             failures += 1
             if failures == 3:  # a run that cannot start (a bad fixed flag, say) fails every trial alike
                 print("tune.py: error: three trials in a row failed: stopping (see the logs above)", file=sys.stderr)
                 return 1
             continue
-        done.set()
         failures = 0
-        trial.set_user_attr("seed_scores", scores)
-        if state == TrialState.PRUNED:
-            study.tell(trial, state=TrialState.PRUNED)
-        else:
-            study.tell(trial, float(np.mean(scores)))
         shown = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
         outcome = "pruned" if state == TrialState.PRUNED else f"{np.mean(scores):.2f}"
         finished = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
@@ -553,6 +612,8 @@ def verdict(rows) -> str:
             f"**The search's winner does not hold up:** on the fresh seeds trial {by_fresh[0]['trial']} scores "
             f"{by_fresh[0]['fresh'][0]:.2f} and the winner, trial {winner['trial']}, {winner['fresh'][0]:.2f}."
         )
+    if hi < 0.5:  # not for the fresh-seed winner, whose mean is the higher; said plainly should it happen
+        return f"The fresh seeds favour the runner-up: P(best > runner-up) = {p:.2f} [{lo:.2f}, {hi:.2f}]."
     if lo <= 0.5:
         return (
             f"The search's winner keeps its rank on the fresh seeds, but cannot be told from the runner-up: "
@@ -670,6 +731,10 @@ def plot(args, params, study, path):
 def summary(args) -> int:
     from optuna.trial import TrialState
 
+    journal = os.path.join(os.path.abspath(args.study_dir), "journal.log")
+    if not args.storage and os.path.exists(journal):
+        args.storage = "journal:" + journal
+
     study = open_study(args, create=False)
     trials = study.get_trials(deepcopy=False)
     counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
@@ -708,7 +773,7 @@ def parse_args(argv):
 
 def slurm_submit(args, argv: list) -> int:
     os.makedirs(os.path.join(args.study_dir, "slurm"), exist_ok=True)
-    cmd = shlex.join(worker_command([a for a in argv if a != "--slurm"] + ["--storage", args.storage]))
+    cmd = shlex.join(worker_command([a for a in argv if a != "--slurm"], "--storage", args.storage))
     lines = [
         "#!/usr/bin/env bash",
         f"#SBATCH --job-name=tune-{os.path.basename(args.study_dir)}",
@@ -720,14 +785,15 @@ def slurm_submit(args, argv: list) -> int:
     ]
     lines += [f"#SBATCH --{a.lstrip('-')}" for a in args.slurm_args]
     lines += [
-        "# each task is one worker of the study: a grace signal stops its run with a checkpoint and enqueues",
-        "# the trial again; the task then requeues itself and carries on (its run resumes)",
-        f"{cmd} & child=$!",
-        "trap 'kill -TERM $child' TERM",
-        "wait $child; rc=$?",
-        "[ $rc -eq 143 ] || [ $rc -eq 130 ] && wait $child; rc=$?",
+        "# each task is one worker of the study: a grace signal stops its run with a checkpoint and enqueues the",
+        "# trial again (the worker exits 130); the task then requeues itself, and its next start resumes that run",
+        "trap 'kill -TERM \"$child\" 2>/dev/null' TERM",
+        f"{cmd} &",
+        "child=$!",
+        "rc=0",
+        'while kill -0 "$child" 2>/dev/null; do wait "$child"; rc=$?; done  # a trapped signal ends wait early',
         'if [ "$rc" -eq 130 ]; then scontrol requeue "${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"; fi',
-        "exit $rc",
+        'exit "$rc"',
     ]
     script = os.path.join(args.study_dir, "slurm", "tune.sbatch")
     with open(script, "w") as f:
@@ -736,21 +802,23 @@ def slurm_submit(args, argv: list) -> int:
     if p.returncode != 0:
         cli.fail("tune", "--slurm", f"sbatch failed: {(p.stderr or p.stdout).strip()[:200]}")
     print(
-        f"{p.stdout.strip()}: {args.workers} workers joining {args.storage}; then, here: "
-        f"python benchmark/tune.py ... --study-dir {args.study_dir} (the re-check and tune.md)"
+        f"{p.stdout.strip()}: {args.workers} workers joining {args.storage}; when they are done, the same command "
+        f"without --slurm runs the re-check and writes tune.md (it finds the study in {args.study_dir})"
     )
     return 0
 
 
-def worker_command(argv: list) -> list:
-    """This command as one more worker of the same study (the flags after `--` kept after it)."""
+def worker_command(argv: list, *more) -> list:
+    """This command as one more worker of the same study: `more` options added before the flags after `--`."""
     opts, fixed = (argv[: argv.index("--")], argv[argv.index("--") :]) if "--" in argv else (argv, [])
-    return [sys.executable, os.path.abspath(__file__), *opts, "--worker", *fixed]
+    return [sys.executable, os.path.abspath(__file__), *opts, *more, "--worker", *fixed]
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
+    if importlib.util.find_spec("optuna") is None:
+        cli.fail("tune", "optuna", "is not installed: pip install -r requirements-tune.txt")
     try:
         if args.summary:
             return summary(args)
@@ -760,6 +828,11 @@ def main(argv=None) -> int:
     except TuneError as e:
         flag, _, message = str(e).partition(" ") if str(e).startswith("--") else ("--study-dir", "", str(e))
         cli.fail("tune", flag, message)
+    except OSError as e:
+        cli.fail("tune", "--study-dir", f"cannot use {args.study_dir!r}: {e.strerror or e}")
+    except Exception as e:  # a storage URL Optuna cannot open, say
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        cli.fail("tune", "--storage", f"cannot open the study: {type(e).__name__}: {first}")
     if args.slurm:
         return slurm_submit(args, argv)
     stop = threading.Event()
@@ -775,7 +848,8 @@ def main(argv=None) -> int:
     for h in helpers:
         if rc != 0:
             h.send_signal(signal.SIGTERM)
-        rc = max(rc, h.wait())
+        code = h.wait()
+        rc = rc or (code if code >= 0 else 128 - code)  # a helper killed by signal N: 128 + N
     if rc != 0 or stop.is_set():
         return rc or 130
     from optuna.trial import TrialState
@@ -783,15 +857,23 @@ def main(argv=None) -> int:
     if study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
         print("other workers are still running trials: the re-check waits for them (run the command again)")
         return 0
-    fresh = {}
-    if args.recheck_top:
+    import fcntl
+
+    with open(os.path.join(args.study_dir, "recheck.lock"), "w") as lock:
         try:
-            fresh = recheck(args, params, targets, study, stop)
-        except (Stopped, RuntimeError) as e:
-            print(f"the re-check stopped ({e}); the same command resumes it", flush=True)
-            return 130
-        study.set_user_attr("recheck", {str(k): v for k, v in fresh.items()})
-    print(f"report: {write_report(args, params, study, fresh)}")
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print("another tune.py is running this study's re-check: it writes tune.md", flush=True)
+            return 0
+        fresh = {}
+        if args.recheck_top:
+            try:
+                fresh = recheck(args, params, targets, study, stop)
+            except (Stopped, RuntimeError) as e:
+                print(f"the re-check stopped ({e}); the same command resumes it", flush=True)
+                return 130
+            study.set_user_attr("recheck", {str(k): v for k, v in fresh.items()})
+        print(f"report: {write_report(args, params, study, fresh)}")
     return 0
 
 

@@ -42,6 +42,7 @@ def test_bad_input_is_one_line_before_any_trial(tmp_path, capsys):
     assert "two numbers" in refused(capsys, *base, study, "--space", "beta=a:b")
     assert "never logs it" in refused(capsys, *base, study, "--tag", "charts/no_such_thing")
     assert "the tuner sets it" in refused(capsys, *base, study, "--", "--seed", "3")
+    assert "the tuner sets --seed for every run" in refused(capsys, *base, study, "--space", "seed=int:1:9")
     assert "need each one's ENV=LO:HI" in refused(capsys, *base[:3], "A-v1", "B-v1", "--study-dir", study)
     assert "has no environment" in refused(capsys, "--script", "sppo_rlhf_imdb", "--space", "beta=0:1")
     assert "not a preset" in refused(capsys, "--preset", "nope")
@@ -107,6 +108,7 @@ def test_the_verdict_says_when_the_winner_does_not_hold_up():
     assert "does not hold up" in tune.verdict([row(3, 1.0, (0.2, 0.0, 0.5)), row(5, 2.0, None)])
     assert "cannot be told from the runner-up" in tune.verdict([row(3, 2.0, (0.6, 0.4, 0.8)), row(5, 1.0, None)])
     assert "holds up" in tune.verdict([row(3, 2.0, (0.9, 0.7, 1.0)), row(5, 1.0, None)])
+    assert "favour the runner-up" in tune.verdict([row(3, 2.0, (0.3, 0.1, 0.45)), row(5, 1.0, None)])
 
 
 def test_slurm_submits_an_array_of_workers_on_a_journal(tmp_path, monkeypatch, capsys):
@@ -115,10 +117,16 @@ def test_slurm_submits_an_array_of_workers_on_a_journal(tmp_path, monkeypatch, c
     (bin_dir / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted\necho Submitted batch job 7\n')
     (bin_dir / "sbatch").chmod(0o755)
     monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
-    assert tune.main(search(tmp_path, "--slurm", "--workers", "3", "--slurm-args", "partition=cpu")) == 0
+    argv = search(
+        tmp_path, "--slurm", "--workers", "3", "--slurm-args", "partition=cpu", "--", "--total-timesteps", "96"
+    )
+    assert tune.main(argv) == 0
     script = (tmp_path / "submitted").read_text()
-    assert "#SBATCH --array=0-2" in script and "#SBATCH --partition=cpu" in script and "--worker" in script
-    assert f"--storage journal:{tmp_path}/study/journal.log" in script and "scontrol requeue" in script
+    assert "#SBATCH --array=0-2" in script and "#SBATCH --partition=cpu" in script and "scontrol requeue" in script
+    worker = next(line for line in script.splitlines() if "--worker" in line)
+    # the workers' options, then `--` and the runs' flags: --storage must not become a run flag
+    assert worker.index(f"--storage journal:{tmp_path}/study/journal.log") < worker.index(" -- --total-timesteps 96")
+    assert subprocess.run(["bash", "-n", str(tmp_path / "submitted")]).returncode == 0
     sqlite = search(tmp_path, "--slurm", "--storage", f"sqlite:///{tmp_path}/x.db")
     assert "SQLite is not safe on a shared filesystem" in refused(capsys, *sqlite)
 
