@@ -148,7 +148,8 @@ def sections(ours, theirs, skipped, reps):
             if len(x) > 1 and len(y) > 1:
                 c = replication.compare(x, y, reps=reps)
                 diff, welch, _ = fmt(c)
-                lines.append(f"| {ours_arm} | {label} | {diff} | {welch} | {level_reading(c['diff'])} |")
+                reading = level_reading(c["diff"]) if full else "interim: none before 30 runs each"
+                lines.append(f"| {ours_arm} | {label} | {diff} | {welch} | {reading} |")
     lines += ["", "![curves](curves.png)", "", "## Files left out", ""]
     lines += [f"- `{name}`: {why}" for name, why in skipped] or ["None."]
     return lines + [""], comparisons
