@@ -275,7 +275,8 @@ def test_resume_continues_exactly(tiny, two_updates, judge):
     assert "stopped after 1 updates" in p.stdout
     path = only_run(parent)
     assert not os.path.exists(os.path.join(path, "summary.json"))
-    p = here("--resume", path)
+    # the judge is the command line's to name again: a checkpoint never chooses where the key goes (test_trust.py)
+    p = here("--resume", path, "--judge-url", judge)
     assert "resuming" in p.stdout
     b = scalars(path)
     for tag in (*COMPARED, "test/judge_win_rate"):

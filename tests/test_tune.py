@@ -132,9 +132,14 @@ def test_slurm_submits_an_array_of_workers_on_a_journal(tmp_path, monkeypatch, c
 
 
 def trials(study_dir):
-    with sqlite3.connect(os.path.join(study_dir, "study.db")) as db:
-        rows = db.execute("select trial_id, number, state from trials").fetchall()
-        params = dict(db.execute("select trial_id, param_value from trial_params").fetchall())
+    """(number, state, value of the one flag) per trial, read from the study's SQLite file ([] while Optuna is still
+    creating its tables)."""
+    try:
+        with sqlite3.connect(os.path.join(study_dir, "study.db")) as db:
+            rows = db.execute("select trial_id, number, state from trials").fetchall()
+            params = dict(db.execute("select trial_id, param_value from trial_params").fetchall())
+    except sqlite3.OperationalError:
+        return []
     return [(number, state, params.get(tid)) for tid, number, state in rows]
 
 
