@@ -33,7 +33,6 @@ All of these are built once and cached. Where the hub is reachable the paper's s
 
 import contextlib
 import copy
-import ipaddress
 import json
 import math
 import os
@@ -55,6 +54,7 @@ from symrl_utils.rlhf_assets import (
     OFFLINE_RM_BASE,
     JudgeError,
     judge_pair,
+    loopback,
     offline_policy,
     pairwise_reward_model,
     pretrained,
@@ -276,11 +276,9 @@ def parse_args(argv=None):
         checkpoint["args"].setdefault("rm_input_order", "summary-document")  # what runs before the flag read
         path = checkpoint["path"]
         checkpoint["args"] = cli.args_from_checkpoint(SCRIPT, Args, RESUME_MAY_CHANGE, checkpoint["args"], path)
-        # where the judge's key is sent is the command line's to say, never a checkpoint's: a shared file could name
-        # another address, or another environment variable to send (docs/usage.md#trust)
+        # never a checkpoint's: where the judge's key goes (docs/usage.md#trust)
         if checkpoint["args"].get("judge_url") and not any(a.startswith("--judge-url") for a in argv):
-            print(f"note: {path!r} ran with a judge: pass --judge-url again to use one (a checkpoint never chooses "
-                  "where the judge's key goes)", file=sys.stderr)  # fmt: skip
+            print(f"note: {path!r} ran with a judge: pass --judge-url again to use one", file=sys.stderr)
         for name in ("judge_url", "judge_model", "judge_api_key_env"):
             checkpoint["args"][name] = getattr(Args(), name)
         default = Args(**checkpoint["args"])
@@ -914,14 +912,6 @@ def load_data(args: Args, dist: Dist):
     except Exception as e:
         dist.die("--dataset", f"cannot use {args.dataset!r}: {first_line(e)}")
     return documents, summaries, topics, splits
-
-
-def loopback(host: str) -> bool:
-    """Whether `host` names this machine (localhost, 127.0.0.0/8, ::1): plain http there never leaves it."""
-    try:
-        return host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:  # a name other than localhost
-        return False
 
 
 def judge_api_key(args: Args) -> str | None:

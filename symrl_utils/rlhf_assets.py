@@ -23,6 +23,7 @@ The functions take the values they need, or the scripts' `args` duck-typed (each
 import hashlib
 import http.client
 import importlib.metadata
+import ipaddress
 import json
 import math
 import os
@@ -468,6 +469,14 @@ Preferred: <"A" or "B">"""  # noqa: E501 (the prompt verbatim, its lines unbroke
 
 class JudgeError(Exception):
     """The judge could not be reached, or its reply could not be read: one line saying which."""
+
+
+def loopback(host: str) -> bool:
+    """Whether `host` names this machine (localhost, 127.0.0.0/8, ::1): plain http there never leaves it."""
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name other than localhost
+        return False
 
 
 def parse_judgement(text: str) -> str:
