@@ -35,6 +35,7 @@ ours / theirs with its min-max.
 """
 
 import argparse
+import ast
 import contextlib
 import datetime
 import functools
@@ -60,69 +61,237 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLEANRL_REPO = "vwxyzjn/cleanrl"
 CLEANRL_COMMIT = "fe8d8a03c41a7ef5b523e2e354bd01c363e786bb"  # 2026-04-20, "docs: fix PPO title, ..." (#549)
 # the two scripts, and the package ppo_atari.py imports its Atari wrappers from (since #505 it no longer needs SB3)
-CLEANRL_FILES = (
-    "cleanrl/ppo_atari.py",
-    "cleanrl/ppo_continuous_action.py",
-    "cleanrl_utils/__init__.py",
-    "cleanrl_utils/atari_wrappers.py",
-)
+CLEANRL_FILES = ("cleanrl/ppo_atari.py", "cleanrl/ppo_continuous_action.py")
+CLEANRL_FILES += ("cleanrl_utils/__init__.py", "cleanrl_utils/atari_wrappers.py")
 SB3_VERSION = "2.9.2"
 # Exact pins, so that a rerun measures the same code. torch==2.13.0 resolves to the CPU wheel on this project's
 # machines; an open range would pull a multi-GB CUDA build.
 VENVS = {
     # CleanRL's own era: gymnasium 0.29 (its ResizeObservation / GrayScaleObservation / FrameStack), ale-py 0.9,
     # numpy 1.x; opencv for those wrappers, imageio for gymnasium 0.29's MuJoCo envs (CleanRL's extras pin both)
-    "cleanrl": [
-        "torch==2.13.0",
-        "gymnasium==0.29.1",
-        "ale-py==0.9.1",
-        "numpy==1.26.4",
-        "mujoco==3.1.6",
-        "opencv-python-headless==4.10.0.84",
-        "imageio==2.37.0",
-        "tyro==1.0.16",
-        "tensorboard==2.21.0",
-    ],
+    "cleanrl": "torch==2.13.0 gymnasium==0.29.1 ale-py==0.9.1 numpy==1.26.4 mujoco==3.1.6 "
+    "opencv-python-headless==4.10.0.84 imageio==2.37.0 tyro==1.0.16 tensorboard==2.21.0".split(),
     # SB3 on the same env libraries as ours (this environment's versions): the difference measured is SB3 itself;
     # imageio and packaging are what gymnasium 1.x's MuJoCo envs import (its [mujoco] extra)
-    "sb3": [
-        "torch==2.13.0",
-        f"stable-baselines3=={SB3_VERSION}",
-        "gymnasium==1.4.0",
-        "ale-py==0.12.1",
-        "numpy==2.4.6",
-        "mujoco==4.0.1",
-        "opencv-python-headless==5.0.0.93",
-        "imageio==2.38.2",
-        "packaging==26.2",
-    ],
+    "sb3": f"torch==2.13.0 stable-baselines3=={SB3_VERSION} gymnasium==1.4.0 ale-py==0.12.1 numpy==2.4.6 mujoco==4.0.1 "
+    "opencv-python-headless==5.0.0.93 imageio==2.38.2 packaging==26.2".split(),
 }
 
-SETTINGS = ("atari-ppo", "atari-a2c", "hopper-ppo", "halfcheetah-a2c", "atari-env-ceiling")
-# Defaults sized so that every setting, 3 rounds, takes about 20-25 min on 2 idle cores (an estimate from the SPS
-# the README reports, not a measured run time), each run still logging 4-5 updates (3-4 measured intervals).
-DEFAULT_STEPS = {
-    "atari-ppo": 5120,
-    "atari-a2c": 6400,
-    "hopper-ppo": 10240,
-    "halfcheetah-a2c": 16000,
-    "atari-env-ceiling": 4096,
+
+# ------------------------------------------------------------------------------------------------
+# The workloads: WORKLOADS below, one entry per setting, its rows in order. A command is one string, split as a shell
+# would, with {geometry} (the flags the entry's implementations share, written once) and {steps} (the budget) filled
+# in; SB3's config and hyperparameters are spelled key:value, as rl-zoo3's --hyperparams.
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Run:
+    setting: str
+    impl: str  # the row's label
+    ours: bool
+    argv: list
+    metric: str  # "tb": tensorboard charts/SPS under run_dir; "sb3": the driver's stamps; "ceiling": its JSON
+    venv: str = None  # None: this interpreter
+    cwd_is_run_dir: bool = False  # CleanRL writes runs/ under its working directory
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Context:
+    """What a workload's commands are filled in with: one setting at one thread count."""
+
+    setting: str
+    geometry: object  # the workload's
+    steps: int
+    threads: int
+    cuda: bool
+    paths: dict  # paths_for()'s: the side venvs' interpreters, CleanRL's files, the drivers
+
+    def flags(self, command):  # the budget goes into the geometry, the geometry into the command
+        return shlex.split(command.format(geometry=self.geometry.format(steps=self.steps), steps=self.steps))
+
+    def device(self):
+        return ["--cuda"] if self.cuda else ["--no-cuda"]
+
+    def cleanrl_script(self, name):
+        return os.path.join(self.paths["cleanrl_root"], "cleanrl", name)
+
+
+@dataclass
+class Ours:
+    """One of our scripts: a row per variant (its name -> the flags it adds), an Atari script's per env backend."""
+
+    script: str
+    command: str  # the script's flags
+    variants: dict
+
+    def runs(self, ctx):
+        runs = []
+        for name, variant in self.variants.items():
+            label = f"ours: {self.script}.py" + (f" {variant}" if variant else "") + f" ({name})"
+            for backend in backends(self.script):
+                extra = []
+                if backend is not None:
+                    extra = ["--env-backend", backend]
+                    if backend != "gymnasium" and "--env-threads" in help_text(self.script):  # the thread pool's size
+                        extra += ["--env-threads", str(ctx.threads)]
+                flags = [*ctx.flags(f"{self.command} {variant}"), *extra, *ctx.device(), "--checkpoint-every", "0"]
+                argv = [sys.executable, os.path.join(ROOT, f"{self.script}.py"), *flags]
+                runs.append(Run(ctx.setting, label + (f" [{backend}]" if backend else ""), True, argv, "tb"))
+        return runs
+
+
+@dataclass
+class CleanRL:
+    """A CleanRL script, unmodified, through the launcher."""
+
+    script: str
+    command: str  # the script's flags
+
+    def runs(self, ctx):
+        p, label = ctx.paths, f"CleanRL {self.script}"
+        argv = [p["cleanrl_python"], p["launcher"], ctx.cleanrl_script(self.script), *ctx.flags(self.command)]
+        return [Run(ctx.setting, label, False, argv + ctx.device(), "tb", venv="cleanrl", cwd_is_run_dir=True)]
+
+
+@dataclass
+class SB3:
+    """SB3 through SB3_DRIVER."""
+
+    # the driver's: algo, atari (AtariWrapper + CnnPolicy, else VecNormalize + MlpPolicy), env_id, n_envs,
+    # log_interval, and its options linear_schedules and rmsprop_tf
+    config: str
+    hyperparams: str  # the algorithm's keyword arguments
+
+    def runs(self, ctx):
+        cfg = {"threads": ctx.threads, "device": "cuda" if ctx.cuda else "cpu", "seed": 1, "steps": ctx.steps}
+        cfg.update(key_values(self.config), kwargs=key_values(self.hyperparams))
+        argv = [ctx.paths["sb3_python"], ctx.paths["sb3_driver"], cfg]
+        return [Run(ctx.setting, f"SB3 {SB3_VERSION} {cfg['algo']}", False, argv, "sb3", venv="sb3")]
+
+
+def key_values(text):
+    """'n_steps:128 ent_coef:0.01 env_id:Hopper-v4' -> {'n_steps': 128, 'ent_coef': 0.01, 'env_id': 'Hopper-v4'}: a
+    value is a Python literal where it reads as one, else a string."""
+    out = {}
+    for item in text.split():
+        key, value = item.split(":", 1)
+        with contextlib.suppress(ValueError, SyntaxError):
+            value = ast.literal_eval(value)
+        out[key] = value
+    return out
+
+
+@dataclass
+class Ceiling:
+    """CEILING_DRIVER on one stack: "ours" (sppo_atari's vector env, a row per env backend) or "cleanrl" (CleanRL
+    ppo_atari.py's make_env, in a SyncVectorEnv as that script builds it)."""
+
+    stack: str
+
+    def runs(self, ctx):
+        p, cfg = ctx.paths, dict(ctx.geometry, steps=ctx.steps, threads=ctx.threads, stack=self.stack)
+        if self.stack == "cleanrl":
+            cfg.update(cleanrl_root=p["cleanrl_root"], script=ctx.cleanrl_script("ppo_atari.py"))
+            argv = [p["cleanrl_python"], p["ceiling_driver"], cfg]
+            label = "CleanRL ppo_atari.make_env + SyncVectorEnv"
+            return [Run(ctx.setting, label, False, argv, "ceiling", venv="cleanrl", extra={"threads": ctx.threads})]
+        runs = []
+        for backend in backends("sppo_atari"):
+            how = f"make_vector_env [{backend}]" if backend else "make_env + SyncVectorEnv (SAME_STEP)"
+            argv = [sys.executable, p["ceiling_driver"], dict(cfg, root=ROOT, backend=backend or "gymnasium")]
+            runs.append(
+                Run(ctx.setting, "ours: sppo_atari " + how, True, argv, "ceiling", extra={"threads": ctx.threads})
+            )
+        return runs
+
+
+@dataclass
+class Workload:
+    """One setting: a table of the report."""
+
+    title: str  # the report's heading
+    steps: int  # the default budget (--steps)
+    log_period: int  # steps between two logged updates: a run needs 3 (SB3 drops a first dump that precedes training)
+    geometry: object  # the flags its implementations share ({steps}: the budget); the ceiling's: its driver's config
+    impls: tuple  # its rows, in this order
+    thread_sweep: bool = False  # each implementation at 1 thread and at every core (threads-major), not at --threads
+
+
+# The default budgets are sized so that every setting, 3 rounds, takes about 20-25 min on 2 idle cores (an estimate
+# from the SPS the README reports, not a measured run time), each run still logging 4-5 updates (3-4 measured
+# intervals). "--alpha 1 --beta 0" makes our scripts plain PPO / A2C; SB3 runs with rl-zoo3's hyperparameters.
+WORKLOADS = {
+    "atari-ppo": Workload(
+        "Breakout (BreakoutNoFrameskip-v4), PPO: 8 envs x 128 steps, 4 minibatches x 4 epochs",
+        steps=5120,
+        log_period=8 * 128,
+        geometry="--num-envs 8 --num-steps 128 --num-minibatches 4 --update-epochs 4 --total-timesteps {steps}",
+        impls=(
+            Ours("sppo_atari", "--env-id Breakout {geometry} --seed 1", {"SPPO": "", "PPO": "--alpha 1 --beta 0"}),
+            CleanRL("ppo_atari.py", "--env-id BreakoutNoFrameskip-v4 {geometry} --seed 1"),
+            SB3(  # VecFrameStack(4) on the AtariWrapper; rl-zoo3's lin_2.5e-4 and lin_0.1: linear_schedules
+                "algo:PPO atari:True env_id:BreakoutNoFrameskip-v4 n_envs:8 log_interval:1 linear_schedules:True",
+                "n_steps:128 n_epochs:4 batch_size:256 learning_rate:2.5e-4 clip_range:0.1 ent_coef:0.01 vf_coef:0.5",
+            ),
+        ),
+    ),
+    "atari-a2c": Workload(
+        "Breakout, A2C: 16 envs x 5 steps, TF-style RMSprop (eps 1e-5), logged every 20 updates",
+        steps=6400,
+        log_period=16 * 5 * 20,
+        geometry="--num-envs 16 --num-steps 5 --total-timesteps {steps} --log-every 20",
+        impls=(
+            Ours("sa2c_atari", "--env-id Breakout {geometry} --seed 1", {"SA2C": "", "A2C": "--alpha 1 --beta 0"}),
+            SB3(  # rmsprop_tf: SB3's RMSpropTFLike (eps 1e-5), as rl-zoo3 runs A2C on Atari
+                "algo:A2C atari:True env_id:BreakoutNoFrameskip-v4 n_envs:16 log_interval:20 rmsprop_tf:True",
+                "n_steps:5 ent_coef:0.01 vf_coef:0.25",
+            ),
+        ),
+    ),
+    "hopper-ppo": Workload(
+        "Hopper-v4, PPO: 1 env x 2048 steps, 32 minibatches x 10 epochs, obs + reward normalisation",
+        steps=10240,
+        log_period=2048,
+        geometry="--num-envs 1 --num-steps 2048 --num-minibatches 32 --update-epochs 10 --total-timesteps {steps}",
+        impls=(
+            Ours(
+                "sppo_continuous_discrete",
+                "--env-id Hopper {geometry} --eval-every 0 --eval-episodes 1 --seed 1",
+                {"DSPPO": "", "PPO": "--actions gaussian --alpha 1 --beta 0"},
+            ),
+            CleanRL("ppo_continuous_action.py", "--env-id Hopper-v4 {geometry} --seed 1"),
+            SB3(
+                "algo:PPO atari:False env_id:Hopper-v4 n_envs:1 log_interval:1",
+                "n_steps:2048 batch_size:64 n_epochs:10",
+            ),
+        ),
+    ),
+    "halfcheetah-a2c": Workload(
+        "HalfCheetah-v4, A2C: 4 envs x 8 steps, TF-style RMSprop, obs + reward normalisation, logged every 100 updates",
+        steps=16000,
+        log_period=4 * 8 * 100,
+        geometry="--num-envs 4 --num-steps 8 --total-timesteps {steps} --log-every 100",
+        impls=(
+            Ours(
+                "sa2c_continuous_discrete",
+                "--env-id HalfCheetah {geometry} --eval-every 0 --eval-episodes 1 --seed 1",
+                {"DSA2C": "", "A2C": "--actions gaussian --alpha 1 --beta 0"},
+            ),
+            SB3("algo:A2C atari:False env_id:HalfCheetah-v4 n_envs:4 log_interval:100 rmsprop_tf:True", "n_steps:8"),
+        ),
+    ),
+    "atari-env-ceiling": Workload(
+        "Breakout rollout loop, random actions (no policy): env steps/s",
+        steps=4096,
+        log_period=32,  # it logs no updates: the floor of --steps, 3 x 32 env steps, is 3 steps of its 32 envs
+        geometry=dict(env_id="BreakoutNoFrameskip-v4", num_envs=[8, 32]),
+        impls=(Ceiling("ours"), Ceiling("cleanrl")),
+        thread_sweep=True,
+    ),
 }
-# steps between two logged updates: a run needs 3 of them (SB3 drops its first dump when that precedes any training)
-LOG_PERIOD = {
-    "atari-ppo": 8 * 128,
-    "atari-a2c": 16 * 5 * 20,
-    "hopper-ppo": 2048,
-    "halfcheetah-a2c": 4 * 8 * 100,
-    "atari-env-ceiling": 32,
-}
-TITLES = {
-    "atari-ppo": "Breakout (BreakoutNoFrameskip-v4), PPO: 8 envs x 128 steps, 4 minibatches x 4 epochs",
-    "atari-a2c": "Breakout, A2C: 16 envs x 5 steps, TF-style RMSprop (eps 1e-5), logged every 20 updates",
-    "hopper-ppo": "Hopper-v4, PPO: 1 env x 2048 steps, 32 minibatches x 10 epochs, obs + reward normalisation",
-    "halfcheetah-a2c": "HalfCheetah-v4, A2C: 4 envs x 8 steps, TF-style RMSprop, obs + reward normalisation, logged every 100 updates",
-    "atari-env-ceiling": "Breakout rollout loop, random actions (no policy): env steps/s",
-}
+SETTINGS = tuple(WORKLOADS)
+DEFAULT_STEPS = {s: w.steps for s, w in WORKLOADS.items()}
+
 PROFILE_SCRIPTS = {  # script -> its default profile run: a few updates in the paper's geometry
     "sppo_atari": ["--total-timesteps", "4096"],
     "sa2c_atari": ["--total-timesteps", "8000"],
@@ -232,27 +401,11 @@ with open(cfg["out"], "w") as f:
 # ------------------------------------------------------------------------------------------------
 # The plan: which runs, in which order
 # ------------------------------------------------------------------------------------------------
-@dataclass
-class Run:
-    setting: str
-    impl: str  # the row's label
-    ours: bool
-    argv: list
-    metric: str  # "tb": tensorboard charts/SPS under run_dir; "sb3": the driver's stamps; "ceiling": its JSON
-    venv: str = None  # None: this interpreter
-    cwd_is_run_dir: bool = False  # CleanRL writes runs/ under its working directory
-    extra: dict = field(default_factory=dict)
-
-
 def help_text(script):
     """The script's --help (cached): the benchmark passes a flag only where the script has it."""
     if script not in _HELP:
-        p = subprocess.run(
-            [sys.executable, os.path.join(ROOT, f"{script}.py"), "--help"],
-            capture_output=True,
-            text=True,
-            env={**os.environ, "COLUMNS": "200"},
-        )
+        cmd = [sys.executable, os.path.join(ROOT, f"{script}.py"), "--help"]
+        p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
         if p.returncode != 0:
             raise BenchError(f"{script}.py --help failed: {(p.stderr or p.stdout).strip().splitlines()[-1:]}")
         _HELP[script] = p.stdout
@@ -263,357 +416,25 @@ _HELP = {}
 
 
 def backends(script):
-    """Our Atari scripts' env backends, each a row; [None] (no flag passed) for a script without --env-backend."""
-    text = help_text(script)
+    """Our Atari scripts' env backends, each a row; [None] (no flag passed) for a script without --env-backend (the
+    MuJoCo scripts are not even asked)."""
+    text = help_text(script) if script.endswith("atari") else ""
     if "--env-backend" not in text:
         return [None]
     # tyro prints the choices as {ale-vector,gymnasium}
-    start = text.index("--env-backend")
-    brace = text[start:].split("{", 1)[1].split("}", 1)[0]
+    brace = text[text.index("--env-backend") :].split("{", 1)[1].split("}", 1)[0]
     return [b.strip() for b in brace.split(",") if b.strip()]
 
 
 def plan(args, paths):
     """The runs in the order they execute: round-major, A B C ... A B C ..., settings in --only's order."""
-    steps, t, cuda = args.steps, args.threads, args.cuda
-    py = sys.executable
-    dev = ["--cuda"] if cuda else ["--no-cuda"]
-    crl_py, sb3_py = paths["cleanrl_python"], paths["sb3_python"]
-    launcher = paths["launcher"]
-    crl = lambda f: os.path.join(paths["cleanrl_root"], "cleanrl", f)  # noqa: E731
-
-    def ours(script, label, flags):
-        rows = []
-        for backend in backends(script) if script.endswith("atari") else [None]:
-            extra = []
-            if backend is not None:
-                extra = ["--env-backend", backend]
-                if backend != "gymnasium" and "--env-threads" in help_text(script):  # the thread pool's size
-                    extra += ["--env-threads", str(t)]
-            name = label if backend is None else f"{label} [{backend}]"
-            rows.append(
-                (name, [py, os.path.join(ROOT, f"{script}.py"), *flags, *extra, *dev, "--checkpoint-every", "0"])
-            )
-        return rows
-
-    def sb3(setting, cfg):
-        cfg = {"threads": t, "device": "cuda" if cuda else "cpu", "seed": 1, "steps": steps[setting], **cfg}
-        return [sb3_py, paths["sb3_driver"], cfg]
-
     per_setting = {}
-    if "atari-ppo" in args.only:
-        s = steps["atari-ppo"]
-        geo = [
-            "--env-id",
-            "Breakout",
-            "--num-envs",
-            "8",
-            "--num-steps",
-            "128",
-            "--num-minibatches",
-            "4",
-            "--update-epochs",
-            "4",
-            "--total-timesteps",
-            str(s),
-            "--seed",
-            "1",
-        ]
-        rows = [
-            Run("atari-ppo", n, True, a, "tb")
-            for n, a in ours("sppo_atari", "ours: sppo_atari.py (SPPO)", geo)
-            + ours("sppo_atari", "ours: sppo_atari.py --alpha 1 --beta 0 (PPO)", geo + ["--alpha", "1", "--beta", "0"])
-        ]
-        rows.append(
-            Run(
-                "atari-ppo",
-                "CleanRL ppo_atari.py",
-                False,
-                [
-                    crl_py,
-                    launcher,
-                    crl("ppo_atari.py"),
-                    "--env-id",
-                    "BreakoutNoFrameskip-v4",
-                    "--num-envs",
-                    "8",
-                    "--num-steps",
-                    "128",
-                    "--num-minibatches",
-                    "4",
-                    "--update-epochs",
-                    "4",
-                    "--total-timesteps",
-                    str(s),
-                    "--seed",
-                    "1",
-                    *dev,
-                ],
-                "tb",
-                venv="cleanrl",
-                cwd_is_run_dir=True,
-            )
-        )
-        rows.append(
-            Run(
-                "atari-ppo",
-                f"SB3 {SB3_VERSION} PPO",
-                False,
-                sb3(
-                    "atari-ppo",
-                    dict(
-                        algo="PPO",
-                        atari=True,
-                        env_id="BreakoutNoFrameskip-v4",
-                        n_envs=8,
-                        log_interval=1,
-                        linear_schedules=True,
-                        kwargs=dict(
-                            n_steps=128,
-                            n_epochs=4,
-                            batch_size=256,
-                            learning_rate=2.5e-4,
-                            clip_range=0.1,
-                            ent_coef=0.01,
-                            vf_coef=0.5,
-                        ),
-                    ),
-                ),
-                "sb3",
-                venv="sb3",
-            )
-        )
-        per_setting["atari-ppo"] = rows
-
-    if "atari-a2c" in args.only:
-        s = steps["atari-a2c"]
-        geo = [
-            "--env-id",
-            "Breakout",
-            "--num-envs",
-            "16",
-            "--num-steps",
-            "5",
-            "--total-timesteps",
-            str(s),
-            "--log-every",
-            "20",
-            "--seed",
-            "1",
-        ]
-        rows = [
-            Run("atari-a2c", n, True, a, "tb")
-            for n, a in ours("sa2c_atari", "ours: sa2c_atari.py (SA2C)", geo)
-            + ours("sa2c_atari", "ours: sa2c_atari.py --alpha 1 --beta 0 (A2C)", geo + ["--alpha", "1", "--beta", "0"])
-        ]
-        rows.append(
-            Run(
-                "atari-a2c",
-                f"SB3 {SB3_VERSION} A2C",
-                False,
-                sb3(
-                    "atari-a2c",
-                    dict(
-                        algo="A2C",
-                        atari=True,
-                        env_id="BreakoutNoFrameskip-v4",
-                        n_envs=16,
-                        log_interval=20,
-                        rmsprop_tf=True,
-                        kwargs=dict(n_steps=5, ent_coef=0.01, vf_coef=0.25),
-                    ),
-                ),
-                "sb3",
-                venv="sb3",
-            )
-        )
-        per_setting["atari-a2c"] = rows
-
-    if "hopper-ppo" in args.only:
-        s = steps["hopper-ppo"]
-        geo = [
-            "--env-id",
-            "Hopper",
-            "--num-envs",
-            "1",
-            "--num-steps",
-            "2048",
-            "--num-minibatches",
-            "32",
-            "--update-epochs",
-            "10",
-            "--total-timesteps",
-            str(s),
-            "--eval-every",
-            "0",
-            "--eval-episodes",
-            "1",
-            "--seed",
-            "1",
-        ]
-        rows = [
-            Run("hopper-ppo", n, True, a, "tb")
-            for n, a in ours("sppo_continuous_discrete", "ours: sppo_continuous_discrete.py (DSPPO)", geo)
-            + ours(
-                "sppo_continuous_discrete",
-                "ours: sppo_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (PPO)",
-                geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"],
-            )
-        ]
-        rows.append(
-            Run(
-                "hopper-ppo",
-                "CleanRL ppo_continuous_action.py",
-                False,
-                [
-                    crl_py,
-                    launcher,
-                    crl("ppo_continuous_action.py"),
-                    "--env-id",
-                    "Hopper-v4",
-                    "--num-envs",
-                    "1",
-                    "--num-steps",
-                    "2048",
-                    "--num-minibatches",
-                    "32",
-                    "--update-epochs",
-                    "10",
-                    "--total-timesteps",
-                    str(s),
-                    "--seed",
-                    "1",
-                    *dev,
-                ],
-                "tb",
-                venv="cleanrl",
-                cwd_is_run_dir=True,
-            )
-        )
-        rows.append(
-            Run(
-                "hopper-ppo",
-                f"SB3 {SB3_VERSION} PPO",
-                False,
-                sb3(
-                    "hopper-ppo",
-                    dict(
-                        algo="PPO",
-                        atari=False,
-                        env_id="Hopper-v4",
-                        n_envs=1,
-                        log_interval=1,
-                        kwargs=dict(n_steps=2048, batch_size=64, n_epochs=10),
-                    ),
-                ),
-                "sb3",
-                venv="sb3",
-            )
-        )
-        per_setting["hopper-ppo"] = rows
-
-    if "halfcheetah-a2c" in args.only:
-        s = steps["halfcheetah-a2c"]
-        geo = [
-            "--env-id",
-            "HalfCheetah",
-            "--num-envs",
-            "4",
-            "--num-steps",
-            "8",
-            "--total-timesteps",
-            str(s),
-            "--log-every",
-            "100",
-            "--eval-every",
-            "0",
-            "--eval-episodes",
-            "1",
-            "--seed",
-            "1",
-        ]
-        rows = [
-            Run("halfcheetah-a2c", n, True, a, "tb")
-            for n, a in ours("sa2c_continuous_discrete", "ours: sa2c_continuous_discrete.py (DSA2C)", geo)
-            + ours(
-                "sa2c_continuous_discrete",
-                "ours: sa2c_continuous_discrete.py --actions gaussian --alpha 1 --beta 0 (A2C)",
-                geo + ["--actions", "gaussian", "--alpha", "1", "--beta", "0"],
-            )
-        ]
-        rows.append(
-            Run(
-                "halfcheetah-a2c",
-                f"SB3 {SB3_VERSION} A2C",
-                False,
-                sb3(
-                    "halfcheetah-a2c",
-                    dict(
-                        algo="A2C",
-                        atari=False,
-                        env_id="HalfCheetah-v4",
-                        n_envs=4,
-                        log_interval=100,
-                        rmsprop_tf=True,
-                        kwargs=dict(n_steps=8),
-                    ),
-                ),
-                "sb3",
-                venv="sb3",
-            )
-        )
-        per_setting["halfcheetah-a2c"] = rows
-
-    if "atari-env-ceiling" in args.only:
-        rows = []
-        all_threads = os.cpu_count() or 1
-        for threads in sorted({1, all_threads}):
-            common = {
-                "env_id": "BreakoutNoFrameskip-v4",
-                "num_envs": [8, 32],
-                "steps": steps["atari-env-ceiling"],
-                "threads": threads,
-            }
-            ours_stacks = backends("sppo_atari")
-            for backend in ours_stacks:
-                label = "ours: sppo_atari " + ("make_vector_env" if backend else "make_env + SyncVectorEnv (SAME_STEP)")
-                label += f" [{backend}]" if backend else ""
-                rows.append(
-                    Run(
-                        "atari-env-ceiling",
-                        label,
-                        True,
-                        [
-                            py,
-                            paths["ceiling_driver"],
-                            dict(common, stack="ours", root=ROOT, backend=backend or "gymnasium"),
-                        ],
-                        "ceiling",
-                        extra={"threads": threads},
-                    )
-                )
-            rows.append(
-                Run(
-                    "atari-env-ceiling",
-                    "CleanRL ppo_atari.make_env + SyncVectorEnv",
-                    False,
-                    [
-                        crl_py,
-                        paths["ceiling_driver"],
-                        dict(common, stack="cleanrl", cleanrl_root=paths["cleanrl_root"], script=crl("ppo_atari.py")),
-                    ],
-                    "ceiling",
-                    venv="cleanrl",
-                    extra={"threads": threads},
-                )
-            )
-        per_setting["atari-env-ceiling"] = rows
-
-    runs = []
-    for r in range(args.rounds):
-        for name in args.only:
-            runs += [(r, run) for run in per_setting[name]]
-    return runs
+    for setting in args.only:
+        w = WORKLOADS[setting]
+        thread_counts = sorted({1, os.cpu_count() or 1}) if w.thread_sweep else [args.threads]
+        contexts = [Context(setting, w.geometry, args.steps[setting], t, args.cuda, paths) for t in thread_counts]
+        per_setting[setting] = [run for ctx in contexts for impl in w.impls for run in impl.runs(ctx)]
+    return [(r, run) for r in range(args.rounds) for setting in args.only for run in per_setting[setting]]
 
 
 def run_env(threads, cuda, venv):
@@ -667,11 +488,9 @@ def build_venv(cache, name):
 
 
 def venv_version(cache, name, package):
+    code = f"import importlib.metadata as m; print(m.version({package!r}))"
     p = subprocess.run(
-        [venv_python(cache, name), "-c", f"import importlib.metadata as m; print(m.version({package!r}))"],
-        capture_output=True,
-        text=True,
-        env=run_env(1, False, name),
+        [venv_python(cache, name), "-c", code], capture_output=True, text=True, env=run_env(1, False, name)
     )
     return p.stdout.strip() or "?"
 
@@ -694,9 +513,8 @@ def fetch_cleanrl(cache, source, commit):
             import urllib.request
 
             for f in CLEANRL_FILES:
-                with urllib.request.urlopen(
-                    f"https://raw.githubusercontent.com/{CLEANRL_REPO}/{commit}/{f}", timeout=30
-                ) as reply:
+                url = f"https://raw.githubusercontent.com/{CLEANRL_REPO}/{commit}/{f}"
+                with urllib.request.urlopen(url, timeout=30) as reply:
                     files[f] = reply.read()
         except OSError as e:
             raise BenchError(
@@ -745,13 +563,9 @@ def paths_for(cache, commit):
 
 
 def write_helpers(paths):
-    for path, text in (
-        (paths["launcher"], CLEANRL_LAUNCHER),
-        (paths["sb3_driver"], SB3_DRIVER),
-        (paths["ceiling_driver"], CEILING_DRIVER),
-    ):
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(path, "w") as f:
+    for key, text in (("launcher", CLEANRL_LAUNCHER), ("sb3_driver", SB3_DRIVER), ("ceiling_driver", CEILING_DRIVER)):
+        os.makedirs(os.path.dirname(paths[key]), exist_ok=True)
+        with open(paths[key], "w") as f:
             f.write(text)
 
 
@@ -850,32 +664,21 @@ def table(setting, rows, results):
 
 def report(args, results, rows, meta):
     """The whole markdown: header (machine, versions, method), then a table per setting (and per condition)."""
-    out = ["## Paired throughput: ours vs CleanRL and SB3", ""]
-    out += [f"- {k}: {v}" for k, v in meta.items()]
-    out.append("")
+    out = ["## Paired throughput: ours vs CleanRL and SB3", "", *(f"- {k}: {v}" for k, v in meta.items()), ""]
     for setting in args.only:
-        out += [f"### {setting}: {TITLES[setting]}", ""]
+        out += [f"### {setting}: {WORKLOADS[setting].title}", ""]
         if setting == "atari-env-ceiling":
-            out.append(
-                f"{args.steps[setting]:,} env steps per measurement after 20 warm-up steps, {args.rounds} rounds; "
-                "each process measures 8 then 32 envs, at the thread count named (not --threads)."
-            )
-            out.append("")
-            for cond in sorted(results[setting]):
-                n, threads = cond
-                out += [
-                    f"{n} envs, {threads} thread{'s' if threads > 1 else ''}:",
-                    "",
-                    table(setting, rows[setting], results[setting][cond]),
-                    "",
-                ]
-        else:
             out += [
-                f"{args.steps[setting]:,} steps per run, {args.rounds} rounds.",
-                "",
-                table(setting, rows[setting], results[setting][None]),
+                f"{args.steps[setting]:,} env steps per measurement after 20 warm-up steps, {args.rounds} rounds; "
+                "each process measures 8 then 32 envs, at the thread count named (not --threads).",
                 "",
             ]
+            for n, threads in sorted(results[setting]):
+                out += [f"{n} envs, {threads} thread{'s' if threads > 1 else ''}:", ""]
+                out += [table(setting, rows[setting], results[setting][n, threads]), ""]
+        else:
+            out += [f"{args.steps[setting]:,} steps per run, {args.rounds} rounds.", ""]
+            out += [table(setting, rows[setting], results[setting][None]), ""]
     return "\n".join(out)
 
 
@@ -921,7 +724,8 @@ def run_benchmark(args):
     runs = plan(args, paths)
     if args.dry_run:
         for r, run in runs:
-            env = f"OMP_NUM_THREADS={run.extra.get('threads', args.threads)} MKL_NUM_THREADS={run.extra.get('threads', args.threads)}"
+            threads = run.extra.get("threads", args.threads)
+            env = f"OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}"
             env += "" if args.cuda else " CUDA_VISIBLE_DEVICES="
             print(f"[round {r + 1}] {run.setting} | {run.impl} | {env} {shown(run.argv)}")
         return 0
@@ -948,27 +752,23 @@ def run_benchmark(args):
     print(f"{len(runs)} runs, {args.rounds} rounds; logs under {work}", flush=True)
     for i, (r, run) in enumerate(runs):
         tag = f"r{r + 1}_{i:03d}_{run.setting}"
+        head = f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}"
         start = time.time()
         try:
             value = measure(run, os.path.join(work, tag), os.path.join(work, tag + ".log"), args)
         except BenchError as e:
             failures += 1
-            print(f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: FAILED: {e}", flush=True)
+            print(f"{head}: FAILED: {e}", flush=True)
             continue
-        if run.metric == "ceiling":
+        if run.metric == "ceiling":  # one value per env count, each its own table
             for n, v in value.items():
                 results[run.setting][(n, run.extra["threads"])][run.impl][r] = v
-            shown_value = (
-                ", ".join(f"{n} envs {v:,.0f}" for n, v in value.items())
-                + f" env steps/s at {run.extra['threads']} thr"
-            )
+            per_count = ", ".join(f"{n} envs {v:,.0f}" for n, v in value.items())
+            shown_value = f"{per_count} env steps/s at {run.extra['threads']} thr"
         else:
             results[run.setting][None][run.impl][r] = value
             shown_value = f"{value:,.0f} SPS"
-        print(
-            f"[round {r + 1}/{args.rounds}] {run.setting} | {run.impl}: {shown_value} ({time.time() - start:.0f} s)",
-            flush=True,
-        )
+        print(f"{head}: {shown_value} ({time.time() - start:.0f} s)", flush=True)
 
     text = report(args, results, rows, machine_meta(args, cleanrl_how, versions, load_start))
     print("\n" + text)
@@ -1022,9 +822,8 @@ class Profiler:
                 return fn(*a, **k)
             finally:
                 prof.depth -= 1
-                (prof.totals if prof.window_start is not None else prof.setup_totals)[cat] += (
-                    time.perf_counter() - start
-                )
+                totals = prof.totals if prof.window_start is not None else prof.setup_totals
+                totals[cat] += time.perf_counter() - start
                 if on_return is not None:
                     on_return()
 
@@ -1061,13 +860,11 @@ def instrument(prof, module):
     import torch
     from torch.utils.tensorboard import SummaryWriter
 
-    def patch_env_class(cls):
-        if "step" in cls.__dict__ and not getattr(cls.__dict__["step"], "_paired_sps", False):
-            prof.patch(cls, "step", "env step")
-            cls.step._paired_sps = True
-        if "reset" in cls.__dict__ and not getattr(cls.__dict__["reset"], "_paired_sps", False):
-            prof.patch(cls, "reset", "setup: env reset", on_return=prof.start_window)
-            cls.reset._paired_sps = True
+    def patch_env_class(cls):  # a class's own step and reset, once (marked)
+        for name, category, on_return in (("step", "env step", None), ("reset", "setup: env reset", prof.start_window)):
+            if name in cls.__dict__ and not getattr(cls.__dict__[name], "_paired_sps", False):
+                prof.patch(cls, name, category, on_return)
+                getattr(cls, name)._paired_sps = True
 
     patch_env_class(gym.vector.SyncVectorEnv)
     if hasattr(module, "make_vector_env"):  # the training env may be another class (the C++ backend's wrapper)
@@ -1127,9 +924,8 @@ def profile(script, argv, threads, cuda=False):
     base = [x for i in range(0, len(defaults), 2) if defaults[i] not in flags for x in defaults[i : i + 2]]
     prof = Profiler()
     with tempfile.TemporaryDirectory() as tmp:
-        shown_argv = [*base, *argv] + (
-            [] if "--cuda" in flags or "--no-cuda" in flags else ["--cuda" if cuda else "--no-cuda"]
-        )
+        device = [] if "--cuda" in flags or "--no-cuda" in flags else ["--cuda" if cuda else "--no-cuda"]
+        shown_argv = [*base, *argv, *device]
         full = [*shown_argv, "--run-dir", tmp]
         try:
             parsed = module.parse_args(full)
@@ -1149,12 +945,9 @@ def profile(script, argv, threads, cuda=False):
     if prof.window_start is None:
         raise BenchError(f"{script}: the training env's reset was not seen; cannot time the updates")
     window = end - prof.window_start
-    cats = {
-        c: prof.totals.get(c, 0.0)
-        for c in CATEGORIES
-        if not c.startswith("rest") and (c != "evaluation" or callable(getattr(module, "evaluate", None)))
-    }
-    cats = {**cats, CATEGORIES[-1]: window - sum(cats.values())}
+    evaluates = callable(getattr(module, "evaluate", None))
+    cats = {c: prof.totals.get(c, 0.0) for c in CATEGORIES[:-1] if c != "evaluation" or evaluates}
+    cats[CATEGORIES[-1]] = window - sum(cats.values())  # the rest: what no timer saw
     return {
         "script": script,
         "argv": shown_argv,
@@ -1266,10 +1059,10 @@ def parse_args(argv=None):
         raise BenchError(f"--threads must be >= 1 (got {args.threads})")
     args.steps = parse_steps(args.steps)
     for s in args.only:
-        if args.steps[s] < 3 * LOG_PERIOD[s]:
+        period = WORKLOADS[s].log_period
+        if args.steps[s] < 3 * period:
             raise BenchError(
-                f"--steps: {s} needs at least {3 * LOG_PERIOD[s]} (3 logged updates of {LOG_PERIOD[s]} steps), "
-                f"got {args.steps[s]}"
+                f"--steps: {s} needs at least {3 * period} (3 logged updates of {period} steps), got {args.steps[s]}"
             )
     return args
 
