@@ -78,6 +78,24 @@ def test_dry_run_interleaves_rounds_a_b_c_a_b_c(tmp_path, capsys, monkeypatch):
     assert ["--env-threads 2" in line for line in backend_rows] == [True, False, True, False]  # the pool's size
 
 
+GOLDEN = os.path.join(ROOT, "tests", "data", "paired_sps_dry_run.txt")
+
+
+def test_the_dry_run_is_the_recorded_command_list(tmp_path, capsys, monkeypatch):
+    """Every workload's commands, in order, as tests/data/paired_sps_dry_run.txt recorded them (at ac1f6b6, before the
+    workloads became a table): a change to how paired_sps.py is written must leave them alone. A change meant to alter
+    the commands rewrites the file: `UPDATE_GOLDEN=1 python -m pytest tests/test_paired_sps.py -k recorded`."""
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)  # the env ceiling runs at 1 thread and at every core
+    for script in ("sppo_atari", "sa2c_atari"):
+        monkeypatch.setitem(paired_sps._HELP, script, "--env-backend {ale-vector,gymnasium}  --env-threads INT")
+    assert paired_sps.main(["--dry-run", "--threads", "2", "--cache-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out.replace(str(tmp_path), "CACHE").replace(sys.executable, "PYTHON")
+    out = out.replace(ROOT, "ROOT")
+    if os.environ.get("UPDATE_GOLDEN"):
+        open(GOLDEN, "w").write(out)
+    assert out == open(GOLDEN).read()
+
+
 def test_no_env_backend_flag_where_the_script_has_none(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(paired_sps._HELP, "sppo_atari", "--num-envs INT")
     assert paired_sps.main(["--dry-run", "--only", "atari-ppo", "--cache-dir", str(tmp_path)]) == 0
