@@ -73,9 +73,34 @@ def make_batch(script, module, n):
     return agent, optimizer, (obs, actions, logprobs, torch.randn(n), torch.randn(n), values)
 
 
+# each script's loss as its defaults and the paper have it (alpha 0.5, Z = -1): only beta differs between the arms
+LOSS_FLAGS = {
+    "sppo_atari": dict(clip_coef=0.1, ent_coef=0.01, vf_coef=0.5),
+    "sa2c_atari": dict(ent_coef=0.01, vf_coef=0.25),
+    "sppo_continuous_discrete": dict(clip_coef=0.2, ent_coef=0.0, vf_coef=0.5),
+    "sa2c_continuous_discrete": dict(ent_coef=0.0, vf_coef=0.5),
+}
+
+
+def minibatch_loss(script, module, agent, batch, mb, beta):
+    """The script's own loss function on one minibatch: the Atari losses take the logits, the continuous ones the
+    joint log-probability and entropy of the factorised head."""
+    obs, actions, logprobs, advantages, returns, values = (t[mb] for t in batch)
+    if script.endswith("atari"):
+        logits, newvalue = agent.get_logits_and_value(obs)
+        head = (logits, actions)
+    else:
+        newlogprob, entropy, newvalue = agent.evaluate(obs, actions)
+        head = (newlogprob, entropy)
+    kw = dict(alpha=0.5, beta=beta, z=-1.0, **LOSS_FLAGS[script])
+    if script.startswith("sppo"):
+        return module.sppo_loss(*head, logprobs, advantages, newvalue, returns, values, **kw)[0]
+    return module.sa2c_loss(*head, advantages, newvalue, returns, **kw)[0]
+
+
 def time_update(script, module, agent, optimizer, batch, beta, epochs, size, updates=None):
-    obs, actions, logprobs, advantages, returns, values = batch
-    n = len(actions)
+    """Seconds for the update phase: PPO's epochs over shuffled minibatches, or A2C's `updates` single steps."""
+    n = len(batch[0])
     start = time.perf_counter()
     for _ in range(epochs):
         perm = torch.randperm(n)
@@ -85,70 +110,7 @@ def time_update(script, module, agent, optimizer, batch, beta, epochs, size, upd
             else [torch.arange(u * size, (u + 1) * size) % n for u in range(updates)]
         )
         for mb in chunks:
-            if script.endswith("atari"):
-                logits, newvalue = agent.get_logits_and_value(obs[mb])
-                dist = torch.distributions.Categorical(logits=logits)
-                newlogprob, entropy = dist.log_prob(actions[mb]), dist.entropy()
-            else:
-                newlogprob, entropy, newvalue = agent.evaluate(obs[mb], actions[mb])
-            if script == "sppo_atari":
-                loss, _ = module.sppo_loss(
-                    logits,
-                    actions[mb],
-                    logprobs[mb],
-                    advantages[mb],
-                    newvalue,
-                    returns[mb],
-                    values[mb],
-                    alpha=0.5,
-                    beta=beta,
-                    z=-1.0,
-                    clip_coef=0.1,
-                    ent_coef=0.01,
-                    vf_coef=0.5,
-                )
-            elif script == "sa2c_atari":
-                loss, _ = module.sa2c_loss(
-                    logits,
-                    actions[mb],
-                    advantages[mb],
-                    newvalue,
-                    returns[mb],
-                    alpha=0.5,
-                    beta=beta,
-                    z=-1.0,
-                    ent_coef=0.01,
-                    vf_coef=0.25,
-                )
-            elif script == "sppo_continuous_discrete":
-                loss, _ = module.sppo_loss(
-                    newlogprob,
-                    entropy,
-                    logprobs[mb],
-                    advantages[mb],
-                    newvalue,
-                    returns[mb],
-                    values[mb],
-                    alpha=0.5,
-                    beta=beta,
-                    z=-1.0,
-                    clip_coef=0.2,
-                    ent_coef=0.0,
-                    vf_coef=0.5,
-                )
-            else:
-                loss, _ = module.sa2c_loss(
-                    newlogprob,
-                    entropy,
-                    advantages[mb],
-                    newvalue,
-                    returns[mb],
-                    alpha=0.5,
-                    beta=beta,
-                    z=-1.0,
-                    ent_coef=0.0,
-                    vf_coef=0.5,
-                )
+            loss = minibatch_loss(script, module, agent, batch, mb, beta)
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
@@ -175,23 +137,10 @@ def end_to_end_sps(script, beta, repeats, timesteps):
         for r in range(repeats):
             for b in (0.0, beta) if r % 2 == 0 else (beta, 0.0):
                 run_dir = os.path.join(tmp, f"{b}_{r}")
-                subprocess.run(
-                    [
-                        sys.executable,
-                        os.path.join(ROOT, f"{script}.py"),
-                        *SCRIPTS[script][2],
-                        "--total-timesteps",
-                        str(timesteps),
-                        "--beta",
-                        str(b),
-                        "--run-dir",
-                        run_dir,
-                        "--checkpoint-every",
-                        "0",
-                    ],
-                    check=True,
-                    capture_output=True,
-                )
+                flags = [*SCRIPTS[script][2], "--total-timesteps", str(timesteps), "--beta", str(b)]
+                script_path = os.path.join(ROOT, f"{script}.py")
+                cmd = [sys.executable, script_path, *flags, "--run-dir", run_dir, "--checkpoint-every", "0"]
+                subprocess.run(cmd, check=True, capture_output=True)
                 (path,) = [os.path.join(run_dir, d) for d in os.listdir(run_dir)]
                 acc = EventAccumulator(path)
                 acc.Reload()
