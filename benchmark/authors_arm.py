@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import results  # noqa: E402  (benchmark/results.py: thin(), code_version())
+import results  # noqa: E402  (benchmark/results.py: thin(), code_version(), write_json())
 
 AUTHORS_REPO = "shashacks/Symmetric_RL"
 AUTHORS_COMMIT = "9274694aadc9f059b4f894231cd5ccde1546c497"  # the repository's only commit ("Initial commit")
@@ -342,16 +342,6 @@ def result(job_dir, arm, seed, steps=STEPS):
     }
 
 
-def write_json(data, out):
-    tmp = f"{out}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, out)
-
-
 # ------------------------------------------------------------------------------------------------
 # The sweep
 # ------------------------------------------------------------------------------------------------
@@ -382,7 +372,7 @@ def finish(job, proc, log, t0, sweep, out_dir, versions):
         return f"FAILED ({e})"
     data["versions"] = versions
     data["wall_s"] = round(time.time() - t0, 1)
-    write_json(data, os.path.join(out_dir, f"{name}.json"))
+    results.write_json(os.path.join(out_dir, f"{name}.json"), data)
     return f"final evaluation {data['final_eval']:.1f}, last 10 episodes {data['last10']:.1f}, {data['wall_s']:.0f} s"
 
 

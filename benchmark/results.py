@@ -99,15 +99,21 @@ def result(run_dir):
     }
 
 
-def write(run_dir, out):
-    data = result(run_dir)
-    tmp = f"{out}.tmp{os.getpid()}"
+def write_json(path, data):
+    """`data` as JSON at `path`, atomically: a temporary file, synced, renamed over it (benchmark/authors_arm.py's
+    result files too). The format (indent 1, sorted keys, a final newline) is that of the committed result files."""
+    tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump(data, f, indent=1, sort_keys=True)
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, out)
+    os.replace(tmp, path)
+
+
+def write(run_dir, out):
+    data = result(run_dir)
+    write_json(out, data)
     return data
 
 
