@@ -26,7 +26,6 @@ import json
 import math
 import os
 import sys
-import warnings
 
 import numpy as np
 
@@ -38,22 +37,11 @@ STEPS = 2_000_000
 PAPER = {"DA2C": (106.0, 20.0), "DSA2C": (179.0, 12.0)}  # mean, s.e. over 30 seeds (the paper's a2c_noise_result)
 PAPER_DIFF = PAPER["DSA2C"][0] - PAPER["DA2C"][0]  # 73
 # the pre-registered setting of each arm: the logged arguments a result must carry (as the scripts log them)
-COMMON = {
-    "env_id": "LunarLanderContinuous-v3",
-    "reward_noise_std": "0.05",
-    "total_timesteps": str(STEPS),
-    "optimizer": "torch-rmsprop",
-    "num_envs": "4",
-    "num_steps": "8",
-    "bins": "11",
-    "actions": "discrete",
-    "norm_adv": "False",
-}
-ARMS = {
-    "DA2C": {"alpha": "1.0", "beta": "0.0"},
-    "DSA2C": {"alpha": "0.5", "beta": "5.0"},
-    "DA2C_scaled": {"alpha": "5.5", "beta": "0.0"},
-}
+COMMON = {"env_id": "LunarLanderContinuous-v3", "reward_noise_std": "0.05", "total_timesteps": str(STEPS),
+          "optimizer": "torch-rmsprop", "num_envs": "4", "num_steps": "8", "bins": "11", "actions": "discrete",
+          "norm_adv": "False"}  # fmt: skip
+ARMS = {"DA2C": {"alpha": "1.0", "beta": "0.0"}, "DSA2C": {"alpha": "0.5", "beta": "5.0"},
+        "DA2C_scaled": {"alpha": "5.5", "beta": "0.0"}}  # fmt: skip
 METRICS = [
     ("last10", "primary: mean raw return of the last 10 training episodes"),
     ("final_eval", "secondary: final deterministic evaluation (10 episodes)"),
@@ -155,9 +143,11 @@ def check(data):
     return None
 
 
-def load(folder):
-    """-> ({arm: {seed: result}}, [(file, reason)]): the usable results, and the files left out."""
-    arms, skipped = {arm: {} for arm in ARMS}, []
+def load(folder, arms=ARMS, check=check):
+    """-> ({arm: {seed: result}}, [(file, reason)]): the results in `folder` of each of `arms` that pass `check` (it
+    returns None, or the reason a result is left out), one per seed, and the files left out. The default is our arms;
+    benchmark/replication_authors.py reads the authors' with their own check."""
+    arms, skipped = {arm: {} for arm in arms}, []
     for path in sorted(glob.glob(os.path.join(folder, "*.json"))):
         try:
             with open(path) as f:
@@ -175,11 +165,6 @@ def load(folder):
     return arms, skipped
 
 
-def mean_se(v):
-    v = np.asarray(v, dtype=np.float64)
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan")
-
-
 def scores(arm_results, metric):
     return np.array([r[metric] for _, r in sorted(arm_results.items()) if r[metric] is not None], dtype=np.float64)
 
@@ -187,21 +172,22 @@ def scores(arm_results, metric):
 COLORS = {"DA2C": "C0", "DSA2C": "C1", "DA2C_scaled": "C2"}
 
 
-def mean_band(grid, runs):
-    """Mean and standard error over runs of step-function curves [(steps, values)] read at `grid` (NaN before a
-    run's first point)."""
-    ys = []
-    for s, v in runs:
-        s, v = np.asarray(s), np.asarray(v, dtype=np.float64)
-        idx = np.searchsorted(s, grid, side="right") - 1
-        ys.append(np.where(idx >= 0, v[np.clip(idx, 0, None)], np.nan))
-    y = np.array(ys)
-    n = np.sum(~np.isnan(y), axis=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # grid points before a run's first episode, or one run
-        m = np.nanmean(y, axis=0)
-        se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
-    return m, se
+def plot_finals(ax, arms, colors, paper=True):
+    """Every run's two final scores per arm (last 10: o, evaluation: s; jittered), each one's mean in black, and with
+    `paper` the paper's mean dotted. -> the arms drawn, in order (benchmark/replication_authors.py's panel too)."""
+    rng = np.random.default_rng(0)  # the jitter only
+    names = [arm for arm, results in arms.items() if results]
+    for k, arm in enumerate(names):
+        for off, metric, marker in ((-0.17, "last10", "o"), (0.17, "final_eval", "s")):
+            v = scores(arms[arm], metric)
+            if not len(v):  # no run of this arm has the metric: nothing to draw
+                continue
+            x = k + off + rng.uniform(-0.07, 0.07, len(v))
+            ax.scatter(x, v, s=10, marker=marker, color=colors[arm], alpha=0.6, lw=0)
+            ax.hlines(v.mean(), k + off - 0.12, k + off + 0.12, color="k", lw=1.5)
+        if paper and arm in PAPER:
+            ax.hlines(PAPER[arm][0], k - 0.35, k + 0.35, color=colors[arm], ls=":", lw=1)
+    return names
 
 
 def plot_curves(arms, path):
@@ -218,11 +204,11 @@ def plot_curves(arms, path):
         if not results:
             continue
         c, label = COLORS[arm], f"{arm} ({len(results)} seeds)"
-        m, se = mean_band(grid, [(r["curve"]["step"], r["curve"]["return_last10"]) for r in results.values()])
+        m, se = stats.mean_band(grid, [(r["curve"]["step"], r["curve"]["return_last10"]) for r in results.values()])
         train.plot(grid, m, color=c, label=label)
         train.fill_between(grid, m - se, m + se, color=c, alpha=0.25)
         steps = sorted({s for r in results.values() for s in r["eval"]["step"]})
-        m, se = mean_band(np.asarray(steps), [(r["eval"]["step"], r["eval"]["return"]) for r in results.values()])
+        m, se = stats.mean_band(np.asarray(steps), [(r["eval"]["step"], r["eval"]["return"]) for r in results.values()])
         evals.errorbar(steps, m, yerr=se, color=c, marker="o", ms=3, capsize=2, label=label)
     for ax in (train, evals):
         for arm, (value, _) in PAPER.items():
@@ -232,25 +218,11 @@ def plot_curves(arms, path):
     train.set_ylabel("raw return")
     train.set_title("training: running mean of the last 10 episodes (primary)", fontsize=9)
     evals.set_title("deterministic evaluation, 10 episodes (secondary)", fontsize=9)
-    rng = np.random.default_rng(0)  # the jitter only
-    names = [arm for arm, results in arms.items() if results]
-    for k, arm in enumerate(names):
-        for off, metric, marker in ((-0.17, "last10", "o"), (0.17, "final_eval", "s")):
-            v = scores(arms[arm], metric)
-            if not len(v):  # no run of this arm has the metric: nothing to draw
-                continue
-            x = k + off + rng.uniform(-0.07, 0.07, len(v))
-            finals.scatter(x, v, s=10, marker=marker, color=COLORS[arm], alpha=0.6, lw=0)
-            finals.hlines(v.mean(), k + off - 0.12, k + off + 0.12, color="k", lw=1.5)
-        if arm in PAPER:
-            finals.hlines(PAPER[arm][0], k - 0.35, k + 0.35, color=COLORS[arm], ls=":", lw=1)
+    names = plot_finals(finals, arms, COLORS)
     finals.set_xticks(range(len(names)), names, fontsize=8)
     finals.set_title("each run's final scores: last 10 (o), evaluation (s);\nblack: our means", fontsize=9)
-    fig.suptitle(
-        "LunarLanderContinuous-v3, N(0, 0.05²) reward noise: mean ± 1 s.e. over seeds (dotted: the paper's means at 2M "
-        "steps)",
-        fontsize=10,
-    )
+    fig.suptitle("LunarLanderContinuous-v3, N(0, 0.05²) reward noise: mean ± 1 s.e. over seeds (dotted: the paper's "
+                 "means at 2M steps)", fontsize=10)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -258,6 +230,60 @@ def plot_curves(arms, path):
 
 def fmt_interval(point, lo, hi, digits=1):
     return f"{point:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def metric_section(arms, metric, label, reps):
+    """One metric's section: each arm's n and mean ± s.e. beside the paper's, then the pre-registered statistics of
+    each pair with two runs or more. -> (markdown lines, summary.csv rows, the comparison DSA2C - DA2C or None)."""
+    title = label[0].upper() + label[1:]
+    lines = [f"## {title}", "", f"| arm | n | mean ± s.e. (ours) | {PAPER_COLUMN} |", "|---|---|---|---|"]
+    rows = []
+    for arm, results in arms.items():
+        v = scores(results, metric)
+        if len(v) == 0:
+            continue
+        m, se = stats.mean_se(v)
+        paper = f"{PAPER[arm][0]:.0f} ± {PAPER[arm][1]:.0f}" if arm in PAPER else "–"
+        ours = f"{m:.1f} ± {se:.1f}" if len(v) > 1 else f"{m:.1f}"
+        lines.append(f"| {arm} | {len(v)} | {ours} | {paper} |")
+        seeds = " ".join(str(s) for s in sorted(results))
+        rows.append({"metric": metric, "arm": arm, "n": len(v), "mean": m, "se": se, "seeds": seeds})
+    lines.append("")
+    table, primary = [], None
+    for a, b in [("DSA2C", "DA2C"), ("DA2C_scaled", "DA2C"), ("DSA2C", "DA2C_scaled")]:
+        x, y = scores(arms[a], metric), scores(arms[b], metric)
+        if len(x) < 2 or len(y) < 2:
+            continue
+        c = compare(x, y, reps=reps)
+        t, df, p = c["welch"]
+        diff, prob = fmt_interval(*c["diff"]), fmt_interval(*c["prob"], digits=2)
+        table.append(f"| {a} − {b} | {len(x)} / {len(y)} | {diff} | t {t:.2f}, df {df:.1f}, p {p:.3g} | {prob} |")
+        if (a, b) == ("DSA2C", "DA2C"):
+            primary = c
+    if table:
+        lines += [
+            "| comparison | n | difference of means [95 % bootstrap] | Welch's t-test (two-sided) | P(first > second) [95 % bootstrap] |",
+            "|---|---|---|---|---|",
+            *table,
+            "",
+        ]
+    return lines, rows, primary
+
+
+def decision_section(verdicts):
+    """The rule's outcome on the primary metric, and beside it, not pre-registered, on the secondary."""
+    lines = ["## Decision (pre-registered rule, primary metric, DSA2C − DA2C)", ""]
+    if "last10" not in verdicts:
+        return lines + ["None yet: not every primary run has a result.", ""]
+    lines += ["**{}**: {}.".format(*verdicts["last10"]), ""]
+    if "final_eval" in verdicts:
+        outcome, why = verdicts["final_eval"]
+        lines += [
+            "Not pre-registered: the same rule on the secondary metric, the score the authors' code logs "
+            f"(see the replication page): **{outcome}**: {why}.",
+            "",
+        ]
+    return lines
 
 
 def main(argv=None):
@@ -275,9 +301,10 @@ def main(argv=None):
     arms, skipped = load(args.folder)
     done = {arm: len(r) for arm, r in arms.items()}
     complete = done["DA2C"] >= SEEDS and done["DSA2C"] >= SEEDS
-    lines = ["# Replication: DA2C vs DSA2C, LunarLanderContinuous-v3, N(0, 0.05²) reward noise", ""]
-    lines += [
-        "Written by `python benchmark/replication.py " + args.folder + "` from the committed result files; the "
+    lines = [
+        "# Replication: DA2C vs DSA2C, LunarLanderContinuous-v3, N(0, 0.05²) reward noise",
+        "",
+        f"Written by `python benchmark/replication.py {args.folder}` from the committed result files; the "
         "pre-registration is [docs/replication.md](../../replication.md).",
         "",
         "Runs with a result: " + ", ".join(f"{arm} {n} / {SEEDS}" for arm, n in done.items()) + ".",
@@ -289,78 +316,25 @@ def main(argv=None):
             "done so far; the sweep runs to 30 seeds per arm whatever they say.",
             "",
         ]
-    rows = []
-    verdicts = {}  # metric -> the rule's (outcome, reason) on DSA2C - DA2C, once both primary arms are complete
+    rows, verdicts = [], {}  # verdicts: metric -> the rule's (outcome, reason), once both primary arms are complete
     for metric, label in METRICS:
-        lines += [
-            f"## {label[0].upper() + label[1:]}",
-            "",
-            f"| arm | n | mean ± s.e. (ours) | {PAPER_COLUMN} |",
-            "|---|---|---|---|",
-        ]
-        for arm, results in arms.items():
-            v = scores(results, metric)
-            if len(v) == 0:
-                continue
-            m, se = mean_se(v)
-            paper = f"{PAPER[arm][0]:.0f} ± {PAPER[arm][1]:.0f}" if arm in PAPER else "–"
-            ours = f"{m:.1f} ± {se:.1f}" if len(v) > 1 else f"{m:.1f}"
-            lines.append(f"| {arm} | {len(v)} | {ours} | {paper} |")
-            rows.append(
-                {
-                    "metric": metric,
-                    "arm": arm,
-                    "n": len(v),
-                    "mean": m,
-                    "se": se,
-                    "seeds": " ".join(str(s) for s in sorted(results)),
-                }
-            )
-        lines += [""]
-        pairs = [("DSA2C", "DA2C"), ("DA2C_scaled", "DA2C"), ("DSA2C", "DA2C_scaled")]
-        table = []
-        for a, b in pairs:
-            x, y = scores(arms[a], metric), scores(arms[b], metric)
-            if len(x) < 2 or len(y) < 2:
-                continue
-            c = compare(x, y, reps=args.reps)
-            t, df, p = c["welch"]
-            diff, prob = fmt_interval(*c["diff"]), fmt_interval(*c["prob"], digits=2)
-            table.append(f"| {a} − {b} | {len(x)} / {len(y)} | {diff} | t {t:.2f}, df {df:.1f}, p {p:.3g} | {prob} |")
-            if (a, b) == ("DSA2C", "DA2C") and complete:
-                verdicts[metric] = decide(c)
-        if table:
-            lines += [
-                "| comparison | n | difference of means [95 % bootstrap] | Welch's t-test (two-sided) | P(first > second) [95 % bootstrap] |",
-                "|---|---|---|---|---|",
-                *table,
-                "",
-            ]
-    verdict = verdicts.get("last10")
-    lines += ["## Decision (pre-registered rule, primary metric, DSA2C − DA2C)", ""]
-    if verdict:
-        lines += [f"**{verdict[0]}**: {verdict[1]}.", ""]
-        if "final_eval" in verdicts:
-            outcome, why = verdicts["final_eval"]
-            lines += [
-                "Not pre-registered: the same rule on the secondary metric, the score the authors' code logs "
-                f"(see the replication page): **{outcome}**: {why}.",
-                "",
-            ]
-    else:
-        lines += ["None yet: not every primary run has a result.", ""]
+        metric_lines, metric_rows, primary = metric_section(arms, metric, label, args.reps)
+        lines += metric_lines
+        rows += metric_rows
+        if primary and complete:
+            verdicts[metric] = decide(primary)
+    lines += decision_section(verdicts)
     if not args.no_plots and any(arms.values()):
         plot_curves(arms, os.path.join(out, "curves.png"))
         lines += ["![learning curves](curves.png)", ""]
-    lines += ["## Result files left out", ""]
-    lines += [f"- `{name}`: {why}" for name, why in skipped] if skipped else ["None."]
-    lines += [""]
+    lines += ["## Result files left out", ""] + ([f"- `{name}`: {why}" for name, why in skipped] or ["None."]) + [""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))
     with open(os.path.join(out, "summary.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["metric", "arm", "n", "mean", "se", "seeds"])
         w.writeheader()
         w.writerows(rows)
+    verdict = verdicts.get("last10")
     print(
         f"replication: {', '.join(f'{a} {n}/{SEEDS}' for a, n in done.items())}; "
         f"decision: {verdict[0] if verdict else 'none yet (interim)'}; wrote {os.path.join(out, 'report.md')}"

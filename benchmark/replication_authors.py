@@ -16,8 +16,6 @@ a 95 % percentile bootstrap interval, Welch's t-test, P(X > Y)):
 
 import argparse
 import csv
-import glob
-import json
 import os
 import sys
 
@@ -25,7 +23,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import authors_arm  # noqa: E402
-import replication  # noqa: E402  (our arms' reader, the statistics and the decision rule)
+import replication  # noqa: E402  (the result files' reader, the statistics and the decision rule)
+import stats  # noqa: E402
 
 THEIRS = {"DA2C": "DA2C_authors", "DSA2C": "DSA2C_authors"}
 METRICS = [
@@ -57,25 +56,6 @@ def check(data):
     return None
 
 
-def load_theirs(folder):
-    arms, skipped = {arm: {} for arm in authors_arm.ARMS}, []
-    for path in sorted(glob.glob(os.path.join(folder, "*.json"))):
-        try:
-            with open(path) as f:
-                data = json.load(f)
-        except (OSError, ValueError) as e:
-            skipped.append((os.path.basename(path), f"unreadable ({e})"))
-            continue
-        reason = check(data)
-        if reason is None and data["seed"] in arms[data["method"]]:
-            reason = f"a second result for seed {data['seed']}"
-        if reason:
-            skipped.append((os.path.basename(path), reason))
-        else:
-            arms[data["method"]][data["seed"]] = data
-    return arms, skipped
-
-
 def level_reading(diff) -> str:
     _, lo, hi = diff
     if lo <= 0 <= hi:
@@ -89,7 +69,7 @@ def fmt(c):
 
 
 def sections(ours, theirs, skipped, reps):
-    """The report's lines: the runs, the levels, Q1, Q2, the files left out."""
+    """The report's lines: the runs, the levels, Q1, Q2, the files left out. -> (lines, Q1's comparisons)."""
     arms = {**{a: ours[a] for a in THEIRS}, **theirs}
     full = all(len(theirs[a]) == len(authors_arm.SEEDS) for a in theirs)
     lines = ["# The authors' code on the replicated cell", ""]
@@ -107,13 +87,23 @@ def sections(ours, theirs, skipped, reps):
         for metric, _ in METRICS:
             v = replication.scores(results, metric)
             if len(v) > 1:
-                cells.append("{:.1f} ± {:.1f}".format(*replication.mean_se(v)))
+                cells.append("{:.1f} ± {:.1f}".format(*stats.mean_se(v)))
             else:
                 cells.append(f"{v[0]:.1f}" if len(v) else "-")
         code = "theirs" if arm.endswith("_authors") else "ours"
         lines.append(f"| {arm.removesuffix('_authors')} | {code} | {len(results)} | " + " | ".join(cells) + " |")
     lines += ["", "Mean ± standard error over seeds. The paper (30 seeds): DA2C 106 ± 20, DSA2C 179 ± 12.", ""]
-    lines += ["## Q1: does the authors' code show the paper's gap (DSA2C − DA2C = +73)?", ""]
+    q1, comparisons = q1_section(theirs, full, reps)
+    lines += q1 + q2_section(ours, theirs, full, reps)
+    lines += ["", "![curves](curves.png)", "", "## Files left out", ""]
+    lines += [f"- `{name}`: {why}" for name, why in skipped] or ["None."]
+    return lines + [""], comparisons
+
+
+def q1_section(theirs, full, reps):
+    """DSA2C_authors - DA2C_authors on both metrics, and once both arms are full the rule's answer on their primary
+    metric. -> (lines, {metric: comparison})."""
+    lines = ["## Q1: does the authors' code show the paper's gap (DSA2C − DA2C = +73)?", ""]
     lines += ["| metric | DSA2C − DA2C [95 % CI] | Welch | P(DSA2C > DA2C) [95 % CI] |", "|---|---|---|---|"]
     comparisons = {}
     for metric, label in METRICS:
@@ -140,7 +130,12 @@ def sections(ours, theirs, skipped, reps):
         if "last10" in comparisons:
             outcome2, _ = replication.decide(comparisons["last10"])
             lines += [f"The same rule on the last 10 training episodes, outside the answer: {outcome2}.", ""]
-    lines += ["## Q2: per arm, is our level the authors' level? (ours − theirs)", ""]
+    return lines, comparisons
+
+
+def q2_section(ours, theirs, full, reps):
+    """Per arm and metric, ours - theirs, read as a difference in level once both arms are full."""
+    lines = ["## Q2: per arm, is our level the authors' level? (ours − theirs)", ""]
     lines += ["| arm | metric | ours − theirs [95 % CI] | Welch | reading |", "|---|---|---|---|---|"]
     for ours_arm, their_arm in THEIRS.items():
         for metric, label in METRICS:
@@ -150,9 +145,7 @@ def sections(ours, theirs, skipped, reps):
                 diff, welch, _ = fmt(c)
                 reading = level_reading(c["diff"]) if full else "interim: none before 30 runs each"
                 lines.append(f"| {ours_arm} | {label} | {diff} | {welch} | {reading} |")
-    lines += ["", "![curves](curves.png)", "", "## Files left out", ""]
-    lines += [f"- `{name}`: {why}" for name, why in skipped] or ["None."]
-    return lines + [""], comparisons
+    return lines
 
 
 def plot(arms, path):
@@ -166,23 +159,13 @@ def plot(arms, path):
     for arm, results in arms.items():
         if not results:
             continue
-        m, se = replication.mean_band(
-            grid, [(r["curve"]["step"], r["curve"]["return_last10"]) for r in results.values()]
-        )
+        m, se = stats.mean_band(grid, [(r["curve"]["step"], r["curve"]["return_last10"]) for r in results.values()])
         ls = "--" if arm.endswith("_authors") else "-"
         train.plot(grid, m, color=COLORS[arm], ls=ls, label=f"{arm} ({len(results)} seeds)")
         train.fill_between(grid, m - se, m + se, color=COLORS[arm], alpha=0.2)
     train.set(xlabel="environment steps", ylabel="raw return", title="training: running mean of the last 10 episodes")
     train.legend(fontsize=8)
-    rng = np.random.default_rng(0)
-    names = [a for a, r in arms.items() if r]
-    for k, arm in enumerate(names):
-        for off, metric, marker in ((-0.17, "last10", "o"), (0.17, "final_eval", "s")):
-            v = replication.scores(arms[arm], metric)
-            finals.scatter(k + off + rng.uniform(-0.07, 0.07, len(v)), v, s=10, marker=marker, color=COLORS[arm],
-                           alpha=0.6, lw=0)  # fmt: skip
-            if len(v):
-                finals.hlines(v.mean(), k + off - 0.12, k + off + 0.12, color="k", lw=1.5)
+    names = replication.plot_finals(finals, arms, COLORS, paper=False)
     finals.set_xticks(range(len(names)), [n.replace("_authors", "\n(theirs)") for n in names], fontsize=8)
     finals.set_title("each run's final scores: last 10 (o), evaluation (s); black: means", fontsize=9)
     fig.suptitle("LunarLanderContinuous, N(0, 0.05²) reward noise: ours (v3, solid) and the authors' code (v2, dashed)",
@@ -202,19 +185,20 @@ def main(argv=None):
     if not os.path.isdir(theirs_dir):
         p.error(f"{a.folder!r} has no authors/ folder: pass the folder that holds both arms' result files")
     ours, _ = replication.load(a.folder)
-    theirs, skipped = load_theirs(theirs_dir)
+    theirs, skipped = replication.load(theirs_dir, authors_arm.ARMS, check)
     lines, _ = sections(ours, theirs, skipped, a.reps)
     with open(os.path.join(theirs_dir, "report.md"), "w") as f:
         f.write("\n".join(lines))
+    arms = {**{k: ours[k] for k in THEIRS}, **theirs}
     with open(os.path.join(theirs_dir, "summary.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["arm", "code", "seed", "final_eval", "last10"])
-        for arm, results in {**{k: ours[k] for k in THEIRS}, **theirs}.items():
+        for arm, results in arms.items():
             for seed, r in sorted(results.items()):
                 w.writerow([arm.removesuffix("_authors"), "theirs" if arm.endswith("_authors") else "ours", seed,
                             r["final_eval"], r["last10"]])  # fmt: skip
     if not a.no_plots:
-        plot({**{k: ours[k] for k in THEIRS}, **theirs}, os.path.join(theirs_dir, "curves.png"))
+        plot(arms, os.path.join(theirs_dir, "curves.png"))
     print(f"report: {os.path.join(theirs_dir, 'report.md')} ({sum(map(len, theirs.values()))} of the authors' runs)")
     return 0
 

@@ -10,6 +10,9 @@ stack installs. tests/test_stats.py checks each definition on scores where the a
 A score matrix is (runs x tasks): scores[n, m] is run n's final score on task m.
 """
 
+import math
+import warnings
+
 import numpy as np
 
 # Random-agent and human reference scores per Atari game: the table of Mnih et al. (2015), "Human-level control
@@ -197,3 +200,27 @@ def performance_profile(x, taus, reps=2000, size=0.95, seed=0):
     boot = frac(resample(x, reps, rng))
     lo, hi = np.percentile(boot, [50 * (1 - size), 50 * (1 + size)], axis=0)
     return frac(x), lo, hi
+
+
+# ---- across seeds: a mean with its standard error, of scores and of curves ------------------------------------------
+def mean_se(values):
+    """(mean, standard error of the mean); the error is nan for a single value."""
+    values = np.asarray(values, dtype=np.float64)
+    se = values.std(ddof=1) / math.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return float(values.mean()), float(se)
+
+
+def mean_band(grid, curves):
+    """Mean and standard error over runs of step-function curves [(steps, values)] read at `grid` (each the last
+    value at or before a grid point; NaN before a run's first point, and for a run with no point at all)."""
+    y = np.full((len(curves), len(grid)), np.nan)
+    for i, (steps, values) in enumerate(curves):
+        if len(steps):
+            idx = np.searchsorted(steps, grid, side="right") - 1
+            y[i] = np.where(idx >= 0, np.asarray(values, dtype=np.float64)[np.clip(idx, 0, None)], np.nan)
+    n = np.sum(~np.isnan(y), axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # grid points before a run's first episode, or one run
+        mean = np.nanmean(y, axis=0)
+        se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
+    return mean, se

@@ -102,3 +102,13 @@ def test_performance_profile():
     profile, lo, hi = stats.performance_profile(x, [-1.0, 0.5, 2.5, 5.0], reps=200)
     np.testing.assert_allclose(profile, [1.0, 0.75, 0.25, 0.0])
     assert np.all(lo <= profile + 1e-12) and np.all(profile <= hi + 1e-12)
+
+
+def test_mean_se_and_the_band_of_step_curves():
+    assert stats.mean_se([1.0, 2.0, 3.0]) == pytest.approx((2.0, 1.0 / math.sqrt(3)))
+    mean, se = stats.mean_se([5.0])
+    assert mean == 5.0 and math.isnan(se)  # one value: no error
+    # three runs read at 0, 10, 20, 30: none has a point at 0; at 10 only the first; the third has none at all
+    m, se = stats.mean_band(np.array([0, 10, 20, 30]), [([10, 20], [1.0, 3.0]), ([20], [5.0]), ([], [])])
+    assert np.isnan(m[0]) and m[1] == 1.0 and se[1] == 0.0
+    assert m[2] == m[3] == 4.0 and se[2] == se[3] == pytest.approx(1.0)  # (3, 5): the last value held at 30
