@@ -48,7 +48,6 @@ import math
 import os
 import re
 import sys
-import warnings
 from collections import defaultdict
 
 import numpy as np
@@ -95,6 +94,14 @@ RLHF_METRICS = {
     ),
 }
 ARROW = {+1: " ↑", -1: " ↓", 0: ""}
+# the robust statistics of each method's score matrix (benchmark/stats.py), as robust.csv names them
+ROBUST = {"IQM": stats.iqm, "mean": stats.mean, "optimality gap": stats.optimality_gap}
+# the CSV files and their columns; the sections append their rows to rows[file] (metrics.csv: RLHF runs only)
+CSV = {
+    "scores.csv": ["env", "noise", "method", "n", "mean", "se", "score", "seeds"],
+    "metrics.csv": ["env", "noise", "method", "metric", "n", "mean", "se", "initial", "seeds"],
+    "robust.csv": ["noise", "method", "statistic", "point", "lo", "hi", "tasks", "runs", "scores"],
+}
 
 
 def find_runs(root):
@@ -128,65 +135,63 @@ def open_run(path):
     return params, series
 
 
+def last10_curve(returns):
+    """The training curve: the mean of the last 10 episodes at each (results.py and authors_arm.py keep it too)."""
+    return np.array([returns[max(0, i - 9) : i + 1].mean() for i in range(len(returns))])
+
+
+def noise_level(params):
+    """A run's noise from its logged arguments: --bsc (the discrete scripts) or --reward-noise-std (the continuous)."""
+    return float(params.get("bsc", 0) or 0) or float(params.get("reward_noise_std", 0) or 0)
+
+
 def read_run(path):
-    """-> dict(env, method, noise, seed, final, kind, curve, sign_change) or raises ValueError(reason)."""
+    """-> dict(env, method, noise, seed, final, kind, curve, sign_change, path, written; an RLHF run's `rlhf` too) or
+    raises ValueError(reason)."""
     params, series = open_run(path)
     written = max(os.path.getmtime(f) for f in glob.glob(os.path.join(path, "events.out.tfevents.*")))
     if "env_id" not in params and "reward_model" in params:  # an RLHF run: no environment, a policy and a reward model
-        task = "tldr" if "sft_steps" in params else "imdb"
-        primary, metrics = RLHF_METRICS[task]
-        steps, values = series(primary)
-        if len(values) == 0:
-            raise ValueError(f"no evaluation yet ({primary})")
-        table = {}
-        for tag, _ in metrics:
-            s, v = series(tag)
-            if len(v):
-                table[tag] = {
-                    "final": float(v[-1]),
-                    "initial": float(v[0]) if s[0] == 0 else float("nan"),
-                    "curve": (s, v),
-                }
-        policy = str(params.get("policy", "?")).rstrip("/")
-        return {
-            "env": f"{task}:{os.path.basename(policy) or policy}",
-            "method": params.get("exp_name", "?"),
-            "noise": float(params.get("rm_label_noise", 0) or 0),
-            "seed": params.get("seed", "?"),
-            "final": float(values[-1]),
-            "kind": f"last evaluation ({primary})",
-            "curve": (steps, values),
-            "sign_change": series("charts/adv_sign_change_rate"),
-            "path": path,
-            "written": written,
-            "rlhf": {
-                "task": task,
-                "metrics": table,
-                "setting": {k: params.get(k, "?") for k in ("policy", "dataset", "reward_model")},
-            },
-        }
-    steps, values = series("eval/episodic_return")
-    if len(values):
-        final, kind = float(values[-1]), "last evaluation"
+        run = read_rlhf(params, series)
     else:
-        steps, values = series("charts/episodic_return")
-        if len(values) == 0:
-            raise ValueError("no finished training episode yet")
-        final, kind = float(values[-10:].mean()), "mean of the last 10 training episodes"
-        # the curve: the running mean of the last 10 episodes
-        values = np.array([values[max(0, i - 9) : i + 1].mean() for i in range(len(values))])
-    noise = float(params.get("bsc", 0) or 0) or float(params.get("reward_noise_std", 0) or 0)
+        steps, values = series("eval/episodic_return")
+        if len(values):
+            final, kind = float(values[-1]), "last evaluation"
+        else:
+            steps, values = series("charts/episodic_return")
+            if len(values) == 0:
+                raise ValueError("no finished training episode yet")
+            final, kind = float(values[-10:].mean()), "mean of the last 10 training episodes"
+            values = last10_curve(values)
+        run = {"env": params.get("env_id", "?"), "noise": noise_level(params), "final": final, "kind": kind}
+        run["curve"] = (steps, values)
+    run.update(method=params.get("exp_name", "?"), seed=params.get("seed", "?"), path=path, written=written)
+    run["sign_change"] = series("charts/adv_sign_change_rate")
+    return run
+
+
+def read_rlhf(params, series):
+    """An RLHF run's environment (the task and the policy), noise (the TL;DR reward model's label noise), final score
+    and curve (its task's primary metric), and in `rlhf` every metric of RLHF_METRICS it logged: the last value, the
+    value at update 0 (nan if not logged there) and the curve."""
+    task = "tldr" if "sft_steps" in params else "imdb"
+    primary, metrics = RLHF_METRICS[task]
+    steps, values = series(primary)
+    if len(values) == 0:
+        raise ValueError(f"no evaluation yet ({primary})")
+    table = {}
+    for tag, _ in metrics:
+        s, v = series(tag)
+        if len(v):
+            table[tag] = {"final": float(v[-1]), "initial": float(v[0]) if s[0] == 0 else float("nan"), "curve": (s, v)}
+    policy = str(params.get("policy", "?")).rstrip("/")
+    setting = {k: params.get(k, "?") for k in ("policy", "dataset", "reward_model")}
     return {
-        "env": params.get("env_id", "?"),
-        "method": params.get("exp_name", "?"),
-        "noise": noise,
-        "seed": params.get("seed", "?"),
-        "final": final,
-        "kind": kind,
+        "env": f"{task}:{os.path.basename(policy) or policy}",
+        "noise": float(params.get("rm_label_noise", 0) or 0),
+        "final": float(values[-1]),
+        "kind": f"last evaluation ({primary})",
         "curve": (steps, values),
-        "sign_change": series("charts/adv_sign_change_rate"),
-        "path": path,
-        "written": written,
+        "rlhf": {"task": task, "metrics": table, "setting": setting},
     }
 
 
@@ -199,6 +204,39 @@ def one_per_seed(runs):
             dropped.append(newest[key])
         newest[key] = r
     return list(newest.values()), [(d, newest[(d["env"], d["method"], d["noise"], d["seed"])]) for d in dropped]
+
+
+def read_sweep(sweep, out):
+    """-> (runs, unreadable [(path, reason)], duplicates [(dropped, kept)]): every run below `sweep` but not in `out`,
+    one per (env, method, noise, seed), each other one named in a warning."""
+    runs, unreadable = [], []
+    for path in find_runs(sweep):
+        if os.path.abspath(path).startswith(os.path.abspath(out)):
+            continue
+        try:
+            runs.append(read_run(path))
+        except ValueError as e:
+            unreadable.append((path, str(e)))
+    # a run folder with no event file at all (a job that died before logging) is a failure to report too
+    seen = [os.path.abspath(p) for p in [r["path"] for r in runs] + [p for p, _ in unreadable]]
+    for job in sorted(glob.glob(os.path.join(sweep, "jobs", "*"))):
+        if os.path.isdir(job) and not any(p.startswith(os.path.abspath(job)) for p in seen):
+            unreadable.append((job, "no event file (the job did not start logging)"))
+    # a seed counts once, however many runs of it a folder holds (a copied run, a rerun under another name)
+    runs, duplicates = one_per_seed(runs)
+    for d, kept in duplicates:
+        print(
+            f"report.py: warning: {d['path']} is another run of {d['env']} {d['method']} noise {d['noise']:g} seed "
+            f"{d['seed']}; using the newer {kept['path']}",
+            file=sys.stderr,
+        )
+    return runs, unreadable, duplicates
+
+
+def reference(methods, baseline):
+    """The method a group's scores are set against: `baseline` (--baseline) where it has runs, else the first
+    baseline of PAIRS that has, else the first method."""
+    return baseline if baseline in methods else next((b for b, _ in PAIRS if b in methods), methods[0])
 
 
 def score_matrices(cells, noise, methods, reference):
@@ -237,16 +275,185 @@ def ci(point, lo, hi):
     return f"{point:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
-def robust_section(cells, noise, methods, baseline, reps, out, family):
-    """Markdown lines and CSV rows: IQM, mean, optimality gap with 95 % stratified-bootstrap intervals, and the
-    probability of improvement over `baseline`; a performance-profile PNG."""
+def fmt(mean, se, n, digits=1):
+    return f"{mean:.{digits}f} ± {se:.{digits}f} ({n})" if not math.isnan(se) else f"{mean:.{digits}f} ({n})"
+
+
+def score_table(cells, noise, envs, methods, rlhf_envs, rows):
+    """A noise level's heading and its table env x method, mean ± s.e. across seeds (n), and which score each env's
+    runs give. -> (markdown lines, {(env, method): mean})."""
+    lines = [
+        f"## Noise {noise:g}",
+        "",
+        "Final score of each run as the last column says; mean ± standard error across seeds (number of seeds).",
+        "",
+        "| env | " + " | ".join(methods) + " | final score |",
+        "|---|" + "---|" * (len(methods) + 1),
+    ]
+    means = {}
+    for env in envs:
+        row = [env]
+        for m in methods:
+            rs = cells.get((noise, env, m), [])
+            if not rs:
+                row.append("–")
+                continue
+            mean, se = stats.mean_se([r["final"] for r in rs])
+            means[(env, m)] = mean
+            row.append(fmt(mean, se, len(rs), digits=3 if env in rlhf_envs else 1))
+            score = rs[0]["kind"] if len({r["kind"] for r in rs}) == 1 else "mixed"
+            seeds = " ".join(sorted(str(r["seed"]) for r in rs))
+            rows["scores.csv"].append(dict(env=env, noise=noise, method=m, n=len(rs), mean=mean, se=se, score=score,
+                                           seeds=seeds))  # fmt: skip
+        kinds = {r["kind"] for m in methods for r in cells.get((noise, env, m), [])}
+        lines.append("| " + " | ".join(row) + " | " + " / ".join(sorted(kinds)) + " |")
+    return lines + [""], means
+
+
+def improvement_section(means, envs, methods, baseline, exclude_above):
+    """The wins of each symmetric method over its baseline, and the % improvement of every method over `baseline`
+    (None: over each baseline of PAIRS present), improvements above `exclude_above` % left out of the mean."""
+    lines = []
+    for base, sym in ((b, s) for b, s in PAIRS if b in methods and s in methods):
+        both = [e for e in envs if (e, base) in means and (e, sym) in means]
+        wins = sum(means[(e, sym)] > means[(e, base)] for e in both)
+        lines.append(f"- {sym} beats {base} on **{wins} / {len(both)}** environments")
+    rule = f"; improvements above {exclude_above:g} % left out" if exclude_above is not None else ""
+    for base in (b for b in ([baseline] if baseline else [b for b, _ in PAIRS]) if b in methods):
+        table = []
+        for m in methods:
+            gains = [
+                100.0 * (means[(e, m)] - means[(e, base)]) / abs(means[(e, base)])
+                for e in envs
+                if (e, m) in means and (e, base) in means and means[(e, base)] != 0
+            ]
+            if m == base or not gains:  # no environment in common with the baseline
+                continue
+            kept = [g for g in gains if exclude_above is None or g <= exclude_above]
+            value = f"{np.mean(kept):+.2f} %" if kept else "n/a"
+            table.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
+        if table:
+            lines += [
+                "",
+                f"% improvement over {base} (mean over environments of (method − {base}) / |{base}|{rule}):",
+                "",
+                "| method | improvement | environments used |",
+                "|---|---|---|",
+                *table,
+            ]
+    return lines + [""]
+
+
+def logged(runs, tag, key="final"):
+    """The `key` (final, initial, curve) of the RLHF metric `tag` in each of `runs` that logged it."""
+    return [r["rlhf"]["metrics"][tag][key] for r in runs if tag in r["rlhf"]["metrics"]]
+
+
+def rlhf_section(cells, noise, env, methods, baseline, reps, rows):
+    """An RLHF environment's table of every metric its runs logged (the last value of each, mean ± s.e. across seeds,
+    and the value at update 0, before any training) and the probability of improvement over `baseline` on each
+    (lower is better for a perplexity: P(method < baseline) there), with 95 % stratified-bootstrap intervals.
+    -> markdown lines."""
+    runs = {m: cells[(noise, env, m)] for m in methods if (noise, env, m) in cells}
+    task = next(iter(runs.values()))[0]["rlhf"]["task"]
+    tags = [
+        (t, d) for t, d in RLHF_METRICS[task][1] if any(t in r["rlhf"]["metrics"] for rs in runs.values() for r in rs)
+    ]
+    setting = ", ".join(
+        f"{k} `{'`/`'.join(sorted({str(r['rlhf']['setting'][k]) for rs in runs.values() for r in rs}))}`"
+        for k in ("policy", "dataset", "reward_model")
+    )
+    lines = [
+        f"### {env}: RLHF metrics",
+        "",
+        f"{setting}. The last value of each metric (`eval/*`: validation prompts; `test/*`: the test split after the "
+        "last update), mean ± standard error across seeds (number of seeds); ↑ higher is better, ↓ lower. "
+        '"update 0" is the evaluation before the first update (the starting policy), averaged over all runs.',
+        "",
+        "| method | " + " | ".join(f"{t}{ARROW[d]}" for t, d in tags) + " |",
+        "|---|" + "---|" * len(tags),
+    ]
+    start = []
+    for t, _ in tags:
+        v = [x for x in logged([r for rs in runs.values() for r in rs], t, "initial") if np.isfinite(x)]
+        start.append(f"{np.mean(v):.3f}" if v else "–")
+    lines.append("| update 0 | " + " | ".join(start) + " |")
+    for m, rs in runs.items():
+        cols = []
+        for t, _ in tags:
+            finals, initial = logged(rs, t), logged(rs, t, "initial")
+            if not finals:
+                cols.append("–")
+                continue
+            mean, se = stats.mean_se(finals)
+            cols.append(fmt(mean, se, len(finals), digits=3))
+            initial = float(np.nanmean(initial)) if np.isfinite(initial).any() else float("nan")
+            seeds = " ".join(sorted(str(r["seed"]) for r in rs if t in r["rlhf"]["metrics"]))
+            rows["metrics.csv"].append(dict(env=env, noise=noise, method=m, metric=t, n=len(finals), mean=mean, se=se,
+                                            initial=initial, seeds=seeds))  # fmt: skip
+        lines.append(f"| {m} | " + " | ".join(cols) + " |")
+    directed = [(t, d) for t, d in tags if d != 0]
+    if baseline in runs and len(runs) > 1 and directed:
+        lines += ["", *rlhf_improvement(runs, baseline, directed, reps)]
+    return lines + [""]
+
+
+def rlhf_improvement(runs, baseline, directed, reps):
+    """The probability of improvement of each method over `baseline` on each metric with a direction."""
+    lines = [
+        f"Probability of improvement over {baseline} per metric (P(method > {baseline}) over seed pairs, ties ½; "
+        f"for a ↓ metric P(method < {baseline})), 95 % intervals from {reps} bootstrap replicates:",
+        "",
+        "| method | " + " | ".join(f"{t}{ARROW[d]}" for t, d in directed) + " |",
+        "|---|" + "---|" * len(directed),
+    ]
+    for i, m in enumerate(m for m in runs if m != baseline):
+        cols = []
+        for t, d in directed:
+            x, y = [d * v for v in logged(runs[m], t)], [d * v for v in logged(runs[baseline], t)]
+            if not x or not y:
+                cols.append("–")
+                continue
+            poi = stats.interval(
+                stats.probability_of_improvement, np.asarray(x)[:, None], np.asarray(y)[:, None], reps=reps, seed=i
+            )
+            cols.append(ci(*poi))
+        lines.append(f"| {m} | " + " | ".join(cols) + " |")
+    return lines
+
+
+def robust_sections(cells, noise, envs, rlhf_envs, args, out, rows):
+    """The robust statistics per family of environments (Atari scores are human-normalised; the others are not
+    comparable with them), over the environments where every method of the family has runs; with --attribution,
+    each family's attribution. -> markdown lines."""
+    lines = []
+    for family, family_envs in (
+        ("Atari", [e for e in envs if stats.atari_game(e)]),
+        ("continuous", [e for e in envs if not stats.atari_game(e) and e not in rlhf_envs]),
+        *((e, [e]) for e in rlhf_envs),  # an RLHF task is its own family: a reward is not comparable across tasks
+    ):
+        sub = {k: v for k, v in cells.items() if k[0] == noise and k[1] in family_envs}
+        methods = sorted({k[2] for k in sub})
+        if not methods:
+            continue
+        lines += [f"### {family}: robust statistics", ""]
+        baseline, plots = reference(methods, args.baseline), None if args.no_plots else family
+        lines += robust_section(sub, noise, methods, baseline, args.reps, out, plots, rows["robust.csv"])
+        if args.attribution:
+            lines += attribution_section(sub, noise, methods, args.reps)
+    return lines
+
+
+def robust_section(cells, noise, methods, baseline, reps, out, family, rows):
+    """Markdown lines (and rows of robust.csv): IQM, mean, optimality gap with 95 % stratified-bootstrap intervals,
+    and the probability of improvement over `baseline`; a performance-profile PNG (`family` names it; None: none)."""
     matrices, tasks, runs, how = score_matrices(cells, noise, methods, baseline)
     if not tasks or any(not np.isfinite(x).all() for x in matrices.values()):
         return [
             f"Robust statistics: no environment where all of {', '.join(methods)} have runs with a usable "
             f"reference ({baseline}).",
             "",
-        ], []
+        ]
     lines = [
         f"Robust statistics over {len(tasks)} environments × {runs} runs, scores {how}; 95 % percentile "
         f"intervals from {reps} stratified bootstrap replicates (Agarwal et al., 2021):",
@@ -254,13 +461,9 @@ def robust_section(cells, noise, methods, baseline, reps, out, family):
         f"| method | IQM | mean | optimality gap | P(method > {baseline}) |",
         "|---|---|---|---|---|",
     ]
-    rows = []
+    size = {"tasks": len(tasks), "runs": runs, "scores": how}
     for i, m in enumerate(methods):
-        cols = {
-            "IQM": stats.interval(stats.iqm, matrices[m], reps=reps, seed=i),
-            "mean": stats.interval(stats.mean, matrices[m], reps=reps, seed=i),
-            "optimality gap": stats.interval(stats.optimality_gap, matrices[m], reps=reps, seed=i),
-        }
+        cols = {k: stats.interval(func, matrices[m], reps=reps, seed=i) for k, func in ROBUST.items()}
         if m != baseline and baseline in matrices:
             cols[f"P(> {baseline})"] = stats.interval(
                 stats.probability_of_improvement, matrices[m], matrices[baseline], reps=reps, seed=i
@@ -271,43 +474,19 @@ def robust_section(cells, noise, methods, baseline, reps, out, family):
             f"{ci(*poi) if poi else '–'} |"
         )
         rows += [
-            {
-                "noise": noise,
-                "method": m,
-                "statistic": k,
-                "point": v[0],
-                "lo": v[1],
-                "hi": v[2],
-                "tasks": len(tasks),
-                "runs": runs,
-                "scores": how,
-            }
-            for k, v in cols.items()
+            dict(noise=noise, method=m, statistic=k, point=p, lo=lo, hi=hi, **size) for k, (p, lo, hi) in cols.items()
         ]
     lines.append("")
-    if family:  # the PNG's name part; None: no plots
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+    if family:
+        name = re.sub(r"[^\w.-]+", "_", f"profile_{family}_{noise:g}") + ".png"
         top = max(float(np.max(x)) for x in matrices.values())
         taus = np.linspace(min(0.0, min(float(np.min(x)) for x in matrices.values())), max(top, 1e-9), 101)
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for m in methods:
-            profile, lo, hi = stats.performance_profile(matrices[m], taus, reps=reps)
-            ax.plot(taus, profile, label=m)
-            ax.fill_between(taus, lo, hi, alpha=0.2)
-        ax.set_xlabel(f"score τ ({how.split(' (')[0]})")
-        ax.set_ylabel("fraction of runs with score > τ")
-        ax.set_title(f"performance profile, {family}, noise {noise:g}")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        name = re.sub(r"[^\w.-]+", "_", f"profile_{family}_{noise:g}") + ".png"
-        fig.savefig(os.path.join(out, name), dpi=100)
-        plt.close(fig)
+        bands = {m: stats.performance_profile(matrices[m], taus, reps=reps) for m in methods}
+        title = f"performance profile, {family}, noise {noise:g}"
+        xlabel = f"score τ ({how.split(' (')[0]})"
+        plot_bands(taus, bands, 0.2, xlabel, "fraction of runs with score > τ", title, os.path.join(out, name))
         lines += [f"Performance profile: `{name}`.", ""]
-    return lines, rows
+    return lines
 
 
 def attribution_section(cells, noise, methods, reps):
@@ -356,131 +535,17 @@ def attribution_section(cells, noise, methods, reps):
     return lines
 
 
-def mean_se(values):
-    values = np.asarray(values, dtype=np.float64)
-    se = values.std(ddof=1) / math.sqrt(len(values)) if len(values) > 1 else float("nan")
-    return float(values.mean()), float(se)
-
-
-def fmt(mean, se, n, digits=1):
-    return f"{mean:.{digits}f} ± {se:.{digits}f} ({n})" if not math.isnan(se) else f"{mean:.{digits}f} ({n})"
-
-
-def rlhf_section(cells, noise, env, methods, baseline, reps):
-    """An RLHF environment's table of every metric its runs logged (the last value of each, mean ± s.e. across seeds,
-    and the value at update 0, before any training) and the probability of improvement over `baseline` on each
-    (lower is better for a perplexity: P(method < baseline) there), with 95 % stratified-bootstrap intervals.
-    -> (markdown lines, CSV rows)."""
-    runs = {m: cells[(noise, env, m)] for m in methods if (noise, env, m) in cells}
-    first = next(iter(runs.values()))[0]
-    task = first["rlhf"]["task"]
-    tags = [
-        (t, d) for t, d in RLHF_METRICS[task][1] if any(t in r["rlhf"]["metrics"] for rs in runs.values() for r in rs)
-    ]
-    setting = ", ".join(
-        f"{k} `{'`/`'.join(sorted({str(r['rlhf']['setting'][k]) for rs in runs.values() for r in rs}))}`"
-        for k in ("policy", "dataset", "reward_model")
-    )
-    lines = [
-        f"### {env}: RLHF metrics",
-        "",
-        f"{setting}. The last value of each metric (`eval/*`: validation prompts; `test/*`: the test split after the "
-        "last update), mean ± standard error across seeds (number of seeds); ↑ higher is better, ↓ lower. "
-        '"update 0" is the evaluation before the first update (the starting policy), averaged over all runs.',
-        "",
-        "| method | " + " | ".join(f"{t}{ARROW[d]}" for t, d in tags) + " |",
-        "|---|" + "---|" * len(tags),
-    ]
-    rows = []
-    start = []
-    for t, _ in tags:
-        v = [r["rlhf"]["metrics"][t]["initial"] for rs in runs.values() for r in rs if t in r["rlhf"]["metrics"]]
-        v = [x for x in v if np.isfinite(x)]
-        start.append(f"{np.mean(v):.3f}" if v else "–")
-    lines.append("| update 0 | " + " | ".join(start) + " |")
-    for m, rs in runs.items():
-        cols = []
-        for t, _ in tags:
-            finals = [r["rlhf"]["metrics"][t]["final"] for r in rs if t in r["rlhf"]["metrics"]]
-            initial = [r["rlhf"]["metrics"][t]["initial"] for r in rs if t in r["rlhf"]["metrics"]]
-            if not finals:
-                cols.append("–")
-                continue
-            mean, se = mean_se(finals)
-            cols.append(fmt(mean, se, len(finals), digits=3))
-            rows.append(
-                {
-                    "env": env,
-                    "noise": noise,
-                    "method": m,
-                    "metric": t,
-                    "n": len(finals),
-                    "mean": mean,
-                    "se": se,
-                    "initial": float(np.nanmean(initial)) if np.isfinite(initial).any() else float("nan"),
-                    "seeds": " ".join(sorted(str(r["seed"]) for r in rs if t in r["rlhf"]["metrics"])),
-                }
-            )
-        lines.append(f"| {m} | " + " | ".join(cols) + " |")
-    lines.append("")
-    directed = [(t, d) for t, d in tags if d != 0]
-    if baseline in runs and len(runs) > 1 and directed:
-        lines += [
-            f"Probability of improvement over {baseline} per metric (P(method > {baseline}) over seed pairs, ties ½; "
-            f"for a ↓ metric P(method < {baseline})), 95 % intervals from {reps} bootstrap replicates:",
-            "",
-            "| method | " + " | ".join(f"{t}{ARROW[d]}" for t, d in directed) + " |",
-            "|---|" + "---|" * len(directed),
-        ]
-        for i, m in enumerate(m for m in runs if m != baseline):
-            cols = []
-            for t, d in directed:
-                x = [d * r["rlhf"]["metrics"][t]["final"] for r in runs[m] if t in r["rlhf"]["metrics"]]
-                y = [d * r["rlhf"]["metrics"][t]["final"] for r in runs[baseline] if t in r["rlhf"]["metrics"]]
-                if not x or not y:
-                    cols.append("–")
-                    continue
-                point = stats.interval(
-                    stats.probability_of_improvement,
-                    np.asarray(x)[:, None],
-                    np.asarray(y)[:, None],
-                    reps=reps,
-                    seed=i,
-                )
-                cols.append(ci(*point))
-            lines.append(f"| {m} | " + " | ".join(cols) + " |")
-        lines.append("")
-    return lines, rows
-
-
-def on_grid(curves, grid):
-    """Each (steps, values) as a step function on the grid (the last value at or before each point; nan before)."""
-    out = np.full((len(curves), len(grid)), np.nan)
-    for i, (steps, values) in enumerate(curves):
-        if len(steps):
-            idx = np.searchsorted(steps, grid, side="right") - 1
-            out[i] = np.where(idx >= 0, values[np.clip(idx, 0, None)], np.nan)
-    return out
-
-
-def plot(groups, ylabel, title, path, xlabel="environment steps"):
+def plot_bands(x, bands, alpha, xlabel, ylabel, title, path):
+    """One PNG: a line per label with its band around it (bands: {label: (y, lo, hi)}, drawn in that order)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    top = max((c[0][-1] for runs in groups.values() for c in runs if len(c[0])), default=1)
-    grid = np.linspace(0, top, GRID)
-    for method, curves in sorted(groups.items()):
-        y = on_grid(curves, grid)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-nan columns before the first episode
-            n = np.sum(~np.isnan(y), axis=0)
-            mean = np.nanmean(y, axis=0)
-            se = np.where(n > 1, np.nanstd(y, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
-        ax.plot(grid, mean, label=f"{method} ({len(curves)} seeds)")
-        ax.fill_between(grid, mean - se, mean + se, alpha=0.25)
+    for label, (y, lo, hi) in bands.items():
+        ax.plot(x, y, label=label)
+        ax.fill_between(x, lo, hi, alpha=alpha)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -490,19 +555,86 @@ def plot(groups, ylabel, title, path, xlabel="environment steps"):
     plt.close(fig)
 
 
-def main(argv=None):
+def plot(groups, ylabel, title, path, xlabel="environment steps"):
+    """Curves {method: [(steps, values) per seed]} on a common grid: mean ± s.e. across seeds, one line per method."""
+    top = max((c[0][-1] for runs in groups.values() for c in runs if len(c[0])), default=1)
+    grid = np.linspace(0, top, GRID)
+    bands = {}
+    for method, curves in sorted(groups.items()):
+        mean, se = stats.mean_band(grid, curves)
+        bands[f"{method} ({len(curves)} seeds)"] = (mean, mean - se, mean + se)
+    plot_bands(grid, bands, 0.25, xlabel, ylabel, title, path)
+
+
+def plot_curves(cells, noise, envs, methods, rlhf_envs, out):
+    """A noise level's PNGs per environment: the learning curves and the advantage sign changes (an RLHF
+    environment's against the update, and a curve per validation metric beside its primary one)."""
+    for env in envs:
+        groups = {m: cells[(noise, env, m)] for m in methods if (noise, env, m) in cells}
+        kinds = {r["kind"] for rs in groups.values() for r in rs}
+        title, safe = f"{env}, noise {noise:g}", re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
+        label = "evaluation return" if kinds == {"last evaluation"} else "training return (mean of last 10)"
+        xlabel = "environment steps"
+        if env in rlhf_envs:
+            label, xlabel = next(iter(kinds)).split("(")[-1].rstrip(")"), "update"
+            primary, metrics = RLHF_METRICS[next(iter(groups.values()))[0]["rlhf"]["task"]]
+            for tag in (t for t, _ in metrics if t.startswith("eval/") and t != primary):
+                tagged = {m: c for m, rs in groups.items() if (c := logged(rs, tag, "curve"))}
+                if tagged:
+                    name = re.sub(r"[^\w.-]+", "_", f"curves_{env}_{noise:g}_{tag.split('/')[-1]}") + ".png"
+                    plot(tagged, tag, title, os.path.join(out, name), xlabel="update")
+        curves = {m: [r["curve"] for r in rs] for m, rs in groups.items()}
+        plot(curves, label, title, os.path.join(out, f"curves_{safe}.png"), xlabel=xlabel)
+        signs = {m: [r["sign_change"] for r in rs] for m, rs in groups.items()}
+        plot(signs, "advantage sign change (%)", title, os.path.join(out, f"sign_change_{safe}.png"), xlabel=xlabel)
+
+
+def noise_section(cells, noise, args, out, rows):
+    """A noise level's part of report.md (the score table, the wins and improvements, each RLHF environment's metrics,
+    the robust statistics), its rows of the CSV files and its PNGs. -> markdown lines."""
+    envs = sorted({k[1] for k in cells if k[0] == noise})
+    methods = sorted({k[2] for k in cells if k[0] == noise})
+    rlhf_envs = [e for e in envs if any("rlhf" in r for m in methods for r in cells.get((noise, e, m), []))]
+    lines, means = score_table(cells, noise, envs, methods, rlhf_envs, rows)
+    lines += improvement_section(means, envs, methods, args.baseline, args.exclude_above)
+    for env in rlhf_envs:
+        env_methods = [m for m in methods if (noise, env, m) in cells]
+        lines += rlhf_section(cells, noise, env, env_methods, reference(env_methods, args.baseline), args.reps, rows)
+    lines += robust_sections(cells, noise, envs, rlhf_envs, args, out, rows)
+    if not args.no_plots:
+        plot_curves(cells, noise, envs, methods, rlhf_envs, out)
+    return lines
+
+
+def left_out_section(duplicates, unreadable):
+    """The runs left out: duplicates of a seed, and what could not be read, with the reason."""
+    lines = []
+    if duplicates:
+        lines += ["## Runs left out as duplicates", "", "Each (env, method, noise, seed) counts once, its newest run:"]
+        lines += [""] + [f"- `{d['path']}`: same as `{kept['path']}`" for d, kept in duplicates] + [""]
+    if unreadable:
+        lines += ["## Runs that could not be read", ""] + [f"- `{p}`: {why}" for p, why in unreadable] + [""]
+    return lines
+
+
+def write_csv(path, fieldnames, rows):
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fieldnames)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", help="a sweep directory (or any folder holding runs)")
     parser.add_argument("--out", help="output folder (default: <sweep>/report)")
     parser.add_argument(
         "--baseline",
-        default=None,
         help="method the %% improvements are computed against (default: each of PPO, A2C, DPPO, DA2C present)",
     )
     parser.add_argument(
         "--exclude-above",
         type=float,
-        default=None,
         help="leave improvements above this many %% out of the averages (the paper's outlier rule)",
     )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
@@ -522,219 +654,30 @@ def main(argv=None):
         parser.error(f"--exclude-above must be a finite number (got {args.exclude_above})")
     if args.reps < 100:
         parser.error(f"--reps must be >= 100 (got {args.reps})")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     out = args.out or os.path.join(args.sweep, "report")
     os.makedirs(out, exist_ok=True)
-
-    runs, unreadable = [], []
-    for path in find_runs(args.sweep):
-        if os.path.abspath(path).startswith(os.path.abspath(out)):
-            continue
-        try:
-            runs.append(read_run(path))
-        except ValueError as e:
-            unreadable.append((path, str(e)))
-    # a run folder with no event file at all (a job that died before logging) is a failure to report too
-    for job in sorted(glob.glob(os.path.join(args.sweep, "jobs", "*"))):
-        if (
-            os.path.isdir(job)
-            and not any(os.path.abspath(r["path"]).startswith(os.path.abspath(job)) for r in runs)
-            and not any(os.path.abspath(p).startswith(os.path.abspath(job)) for p, _ in unreadable)
-        ):
-            unreadable.append((job, "no event file (the job did not start logging)"))
-
-    # a seed counts once, however many runs of it a folder holds (a copied run, a rerun under another name)
-    runs, duplicates = one_per_seed(runs)
-    for d, kept in duplicates:
-        print(
-            f"report.py: warning: {d['path']} is another run of {d['env']} {d['method']} noise {d['noise']:g} seed "
-            f"{d['seed']}; using the newer {kept['path']}",
-            file=sys.stderr,
-        )
+    runs, unreadable, duplicates = read_sweep(args.sweep, out)
     cells = defaultdict(list)  # (noise, env, method) -> runs
     for r in runs:
         cells[(r["noise"], r["env"], r["method"])].append(r)
     lines = [f"# Report: {args.sweep}", "", f"{len(runs)} runs read, {len(unreadable)} could not be read.", ""]
-    rows, robust_rows, metric_rows = [], [], []
+    rows = {name: [] for name in CSV}
     for noise in sorted({k[0] for k in cells}):
-        envs = sorted({k[1] for k in cells if k[0] == noise})
-        methods = sorted({k[2] for k in cells if k[0] == noise})
-        lines += [
-            f"## Noise {noise:g}",
-            "",
-            "Final score of each run as the last column says; mean ± standard error across seeds (number of seeds).",
-            "",
-            "| env | " + " | ".join(methods) + " | final score |",
-            "|---|" + "---|" * (len(methods) + 1),
-        ]
-        means, env_kinds = {}, {}
-        rlhf_envs = [e for e in envs if any("rlhf" in r for m in methods for r in cells.get((noise, e, m), []))]
-        for env in envs:
-            row = [env]
-            for m in methods:
-                rs = cells.get((noise, env, m), [])
-                if not rs:
-                    row.append("–")
-                    continue
-                mean, se = mean_se([r["final"] for r in rs])
-                means[(env, m)] = mean
-                row.append(fmt(mean, se, len(rs), digits=3 if env in rlhf_envs else 1))
-                rows.append(
-                    {
-                        "env": env,
-                        "noise": noise,
-                        "method": m,
-                        "n": len(rs),
-                        "mean": mean,
-                        "se": se,
-                        "score": rs[0]["kind"] if len({r["kind"] for r in rs}) == 1 else "mixed",
-                        "seeds": " ".join(sorted(str(r["seed"]) for r in rs)),
-                    }
-                )
-            env_kinds[env] = {r["kind"] for m in methods for r in cells.get((noise, env, m), [])}
-            lines.append("| " + " | ".join(row) + " | " + " / ".join(sorted(env_kinds[env])) + " |")
-        lines.append("")
-
-        pairs = [(b, s) for b, s in PAIRS if b in methods and s in methods]
-        for base, sym in pairs:
-            both = [e for e in envs if (e, base) in means and (e, sym) in means]
-            wins = sum(means[(e, sym)] > means[(e, base)] for e in both)
-            lines.append(f"- {sym} beats {base} on **{wins} / {len(both)}** environments")
-        baselines = [args.baseline] if args.baseline else [b for b, _ in PAIRS if b in methods]
-        for baseline in (b for b in baselines if b in methods):
-            table = []
-            for m in methods:
-                gains = [
-                    100.0 * (means[(e, m)] - means[(e, baseline)]) / abs(means[(e, baseline)])
-                    for e in envs
-                    if (e, m) in means and (e, baseline) in means and means[(e, baseline)] != 0
-                ]
-                if m == baseline or not gains:  # no environment in common with the baseline
-                    continue
-                kept = [g for g in gains if args.exclude_above is None or g <= args.exclude_above]
-                value = f"{np.mean(kept):+.2f} %" if kept else "n/a"
-                table.append(f"| {m} | {value} | {len(kept)} of {len(gains)} |")
-            if table:
-                rule = (
-                    f"; improvements above {args.exclude_above:g} % left out" if args.exclude_above is not None else ""
-                )
-                lines += [
-                    "",
-                    f"% improvement over {baseline} (mean over environments of (method − {baseline}) / "
-                    f"|{baseline}|{rule}):",
-                    "",
-                    "| method | improvement | environments used |",
-                    "|---|---|---|",
-                    *table,
-                ]
-        lines.append("")
-        for env in rlhf_envs:
-            env_methods = [m for m in methods if (noise, env, m) in cells]
-            reference = (
-                args.baseline
-                if args.baseline in env_methods
-                else next((b for b, _ in PAIRS if b in env_methods), env_methods[0])
-            )
-            metric_lines, metric = rlhf_section(cells, noise, env, env_methods, reference, args.reps)
-            lines += metric_lines
-            metric_rows += metric
-
-        # robust statistics per family of environments (Atari scores are human-normalised; the others are not comparable
-        # with them), over the environments where every method of the family has runs
-        for family, family_envs in (
-            ("Atari", [e for e in envs if stats.atari_game(e)]),
-            ("continuous", [e for e in envs if not stats.atari_game(e) and e not in rlhf_envs]),
-            *((e, [e]) for e in rlhf_envs),  # an RLHF task is its own family: a reward is not comparable across tasks
-        ):
-            sub = {k: v for k, v in cells.items() if k[0] == noise and k[1] in family_envs}
-            family_methods = sorted({k[2] for k in sub})
-            if not family_methods:
-                continue
-            reference = (
-                args.baseline
-                if args.baseline in family_methods
-                else next((b for b, _ in PAIRS if b in family_methods), family_methods[0])
-            )
-            lines += [f"### {family}: robust statistics", ""]
-            robust_lines, robust = robust_section(
-                sub, noise, family_methods, reference, args.reps, out, None if args.no_plots else family
-            )
-            lines += robust_lines
-            robust_rows += robust
-            if args.attribution:
-                lines += attribution_section(sub, noise, family_methods, args.reps)
-
-        if not args.no_plots:
-            for env in envs:
-                curves = {m: [r["curve"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells}
-                label = (
-                    "evaluation return"
-                    if env_kinds[env] == {"last evaluation"}
-                    else "training return (mean of last 10)"
-                )
-                xlabel = "environment steps"
-                safe = re.sub(r"[^\w.-]+", "_", f"{env}_{noise:g}")
-                if env in rlhf_envs:
-                    label, xlabel = next(iter(env_kinds[env])).split("(")[-1].rstrip(")"), "update"
-                    runs_here = [r for m in methods for r in cells.get((noise, env, m), [])]
-                    for tag, _ in RLHF_METRICS[runs_here[0]["rlhf"]["task"]][1]:
-                        if not tag.startswith("eval/") or tag == RLHF_METRICS[runs_here[0]["rlhf"]["task"]][0]:
-                            continue
-                        groups = {
-                            m: [
-                                r["rlhf"]["metrics"][tag]["curve"]
-                                for r in cells[(noise, env, m)]
-                                if tag in r["rlhf"]["metrics"]
-                            ]
-                            for m in methods
-                            if (noise, env, m) in cells
-                        }
-                        groups = {m: c for m, c in groups.items() if c}
-                        if groups:
-                            name = re.sub(r"[^\w.-]+", "_", f"curves_{env}_{noise:g}_{tag.split('/')[-1]}") + ".png"
-                            plot(groups, tag, f"{env}, noise {noise:g}", os.path.join(out, name), xlabel="update")
-                plot(curves, label, f"{env}, noise {noise:g}", os.path.join(out, f"curves_{safe}.png"), xlabel=xlabel)
-                signs = {
-                    m: [r["sign_change"] for r in cells[(noise, env, m)]] for m in methods if (noise, env, m) in cells
-                }
-                plot(
-                    signs,
-                    "advantage sign change (%)",
-                    f"{env}, noise {noise:g}",
-                    os.path.join(out, f"sign_change_{safe}.png"),
-                    xlabel=xlabel,
-                )
-    if duplicates:
-        lines += [
-            "## Runs left out as duplicates",
-            "",
-            "Each (env, method, noise, seed) counts once, its newest run:",
-            "",
-        ]
-        lines += [f"- `{d['path']}`: same as `{kept['path']}`" for d, kept in duplicates] + [""]
-    if unreadable:
-        lines += ["## Runs that could not be read", ""] + [f"- `{p}`: {why}" for p, why in unreadable] + [""]
+        lines += noise_section(cells, noise, args, out, rows)
+    lines += left_out_section(duplicates, unreadable)
 
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))
-    with open(os.path.join(out, "scores.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["env", "noise", "method", "n", "mean", "se", "score", "seeds"])
-        writer.writeheader()
-        writer.writerows(rows)
-    if metric_rows:
-        with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
-            writer = csv.DictWriter(
-                f, fieldnames=["env", "noise", "method", "metric", "n", "mean", "se", "initial", "seeds"]
-            )
-            writer.writeheader()
-            writer.writerows(metric_rows)
-    with open(os.path.join(out, "robust.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(
-            f, fieldnames=["noise", "method", "statistic", "point", "lo", "hi", "tasks", "runs", "scores"]
-        )
-        writer.writeheader()
-        writer.writerows(robust_rows)
+    for name, fields in CSV.items():
+        if rows[name] or name != "metrics.csv":
+            write_csv(os.path.join(out, name), fields, rows[name])
     print("\n".join(lines))
-    written = ", metrics.csv" if metric_rows else ""
+    written = ", metrics.csv" if rows["metrics.csv"] else ""
     print(f"written to {out}/ (report.md, scores.csv, robust.csv{written}{', PNGs' if not args.no_plots else ''})")
     return 0 if runs else 1
 
