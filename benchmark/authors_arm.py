@@ -40,6 +40,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import report  # noqa: E402  (benchmark/report.py: last10_curve(), the curve results.py keeps)
 import results  # noqa: E402  (benchmark/results.py: thin(), code_version(), write_json())
 
 AUTHORS_REPO = "shashacks/Symmetric_RL"
@@ -304,8 +305,7 @@ def result(job_dir, arm, seed, steps=STEPS):
     ep_steps, returns, _ = read_monitors(os.path.dirname(progress))
     if len(returns) == 0:
         raise ValueError("no finished training episode")
-    running = np.array([returns[max(0, i - 9) : i + 1].mean() for i in range(len(returns))])
-    curve_steps, curve = results.thin(ep_steps, running)
+    curve_steps, curve = results.thin(ep_steps, report.last10_curve(returns))
     alpha, beta = ARMS[arm]
     return {
         "method": arm,

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import report  # noqa: E402  (benchmark/report.py: the event-file reader)
+import report  # noqa: E402  (benchmark/report.py: the event-file reader, the curve, the noise)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CURVE_POINTS = 200
@@ -73,10 +73,10 @@ def result(run_dir):
     steps, returns = series("charts/episodic_return")
     if len(returns) == 0:
         raise ValueError("no finished training episode")
-    running = np.array([returns[max(0, i - 9) : i + 1].mean() for i in range(len(returns))])
+    running = report.last10_curve(returns)
     eval_steps, eval_returns = series("eval/episodic_return")
     sign_steps, sign = series("charts/adv_sign_change_rate")
-    noise = float(params.get("bsc", 0) or 0) or float(params.get("reward_noise_std", 0) or 0)
+    noise = report.noise_level(params)
     curve_steps, curve = thin(steps, running)
     return {
         "method": params.get("exp_name", "?"),
