@@ -6,6 +6,7 @@ import copy
 import itertools
 import json
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -19,6 +20,7 @@ from symrl_utils.continuous import Normalizer
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import replication  # noqa: E402
+import replication_authors  # noqa: E402
 import replication_pi  # noqa: E402
 import results  # noqa: E402
 
@@ -149,6 +151,33 @@ def test_figure_skips_an_arm_without_the_metric(tmp_path):
         warnings.simplefilter("error", RuntimeWarning)  # numpy's "Mean of empty slice"
         replication.plot_curves(arms, str(tmp_path / "curves.png"))
     assert (tmp_path / "curves.png").stat().st_size > 0
+
+
+@pytest.mark.slow  # draws both figures and bootstraps 10,000 times: seconds
+def test_the_committed_reports_are_what_the_committed_results_give(tmp_path, monkeypatch):
+    """docs/results/replication's report.md and summary.csv (ours, and the authors' arm's in authors/) are rebuilt from
+    the committed result files byte for byte: a report that drifted from its results, or a change to the report code
+    that moves a number, fails here."""
+    committed = os.path.join(ROOT, "docs", "results", "replication")
+    folder = tmp_path / "docs" / "results" / "replication"  # the reports name the folder as it was given
+    shutil.copytree(committed, folder)
+    monkeypatch.chdir(tmp_path)
+    for name in (
+        "report.md",
+        "summary.csv",
+        os.path.join("authors", "report.md"),
+        os.path.join("authors", "summary.csv"),
+    ):
+        os.remove(folder / name)
+    assert replication.main(["docs/results/replication"]) == 0  # with its figure: report.md links it
+    assert replication_authors.main(["docs/results/replication"]) == 0
+    for name in (
+        "report.md",
+        "summary.csv",
+        os.path.join("authors", "report.md"),
+        os.path.join("authors", "summary.csv"),
+    ):
+        assert (folder / name).read_bytes() == open(os.path.join(committed, name), "rb").read(), name
 
 
 def test_the_preset_is_the_preregistered_job_list():
