@@ -2,18 +2,14 @@
 both action modes, where the reward noise goes, checkpoint -> resume -> evaluation, determinism, the NaN guard,
 SIGTERM, and every bad input's one-line error."""
 
-import glob
 import os
-import signal
-import subprocess
-import sys
 
-import fork_server
 import numpy as np
 import pytest
+import script_runs
 import torch
 from conftest import ROOT
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from script_runs import only_run, refused, scalars
 
 import sa2c_continuous_discrete as sa2c
 import sppo_continuous_discrete as sppo
@@ -44,30 +40,8 @@ COMMON_TAGS = {
 
 
 def run(script, *argv, check=True, plain=False):
-    """The script in a process of its own: through the fork server (tests/fork_server.py), or `plain`."""
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    python, env = ([sys.executable], env) if plain else (fork_server.command(), fork_server.environment(env))
-    p = subprocess.run(
-        [*python, os.path.join(ROOT, f"{script}.py"), *argv],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-    )
-    if check and p.returncode != 0:
-        raise AssertionError(f"exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
-    return p
-
-
-def scalars(run_dir):
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-
-
-def only_run(parent):
-    (path,) = glob.glob(os.path.join(parent, "*"))
-    return path
+    """The script in a process of its own (tests/script_runs.py)."""
+    return script_runs.run(os.path.join(ROOT, f"{script}.py"), *argv, check=check, plain=plain)
 
 
 CASES = [
@@ -350,33 +324,10 @@ def test_non_finite_loss_saves_a_checkpoint_and_stops(script, tmp_path, monkeypa
 
 @pytest.mark.parametrize("script", MODULES)
 def test_sigterm_saves_a_checkpoint(script, tmp_path):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            os.path.join(ROOT, f"{script}.py"),
-            "--env-id",
-            "InvertedDoublePendulum",
-            *GEOMETRY[script],
-            "--total-timesteps",
-            "100000",
-            "--run-dir",
-            str(tmp_path),
-            "--checkpoint-every",
-            "0",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
-    updates = 0
-    for line in proc.stdout:  # the second progress line: update 1's state is complete by then
-        updates += line.startswith("update ")
-        if updates == 2:
-            proc.send_signal(signal.SIGTERM)
-            break
-    _, err = proc.communicate(timeout=120)
+    # at the second progress line: update 1's state is complete by then
+    flags = ["--env-id", "InvertedDoublePendulum", *GEOMETRY[script], "--total-timesteps", "100000"]
+    argv = [*flags, "--run-dir", str(tmp_path), "--checkpoint-every", "0"]
+    proc, err = script_runs.interrupted(os.path.join(ROOT, f"{script}.py"), *argv, plain=True)
     assert proc.returncode == 130 and "interrupted; saved the state after update" in err, err
     assert load_checkpoint(os.path.join(only_run(tmp_path), "checkpoint.pt"))["iteration"] >= 1
 
@@ -442,13 +393,8 @@ def test_bad_input_one_line_error_exit_2(script, argv, flag, message, trained, c
     # in-process (parse_args is all that runs before any work); test_bad_input_from_the_command_line runs one as a process
     other = "sa2c_continuous_discrete" if script.startswith("sppo") else "sppo_continuous_discrete"
     argv = [a.format(d=trained, run=only_run(trained / script), other=only_run(trained / other)) for a in argv]
-    with pytest.raises(SystemExit) as exit_info:
-        MODULES[script].parse_args(argv)
-    assert exit_info.value.code == 2
-    out, err = capsys.readouterr()
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith(f"{script}.py: error: {flag}") and message in lines[0], lines[0]
+    line, out = refused(MODULES[script].parse_args, argv, capsys)
+    assert line.startswith(f"{script}.py: error: {flag}") and message in line, line
     assert out == ""  # nothing started
 
 

@@ -31,6 +31,9 @@ import sppo_rlhf_imdb
 import sppo_rlhf_tldr
 from symrl_utils.run import WriteError, load_checkpoint, quiet_writer_thread, save_checkpoint
 
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import report  # noqa: E402  (benchmark/report.py)
+
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
 MODULES = {
@@ -633,7 +636,7 @@ def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(script, tmp_pa
     one_line(p, 2, "--run-name", "already holds a run", "--resume")
 
 
-def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path):
+def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path, capsys):
     sweep = str(tmp_path / "sweep")
     argv = [
         "bash",
@@ -686,30 +689,27 @@ def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path):
             time.sleep(0.1)
     os.close(fd)
     assert not os.path.exists(os.path.join(run, "checkpoint.pt")) and glob.glob(os.path.join(run, "events.*"))
-    p = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    # the rerun's job through the fork server (nothing is killed now)
+    p = subprocess.run(
+        argv, cwd=ROOT, env=fork_server.run_sh_environment(argv, env), capture_output=True, text=True, timeout=600
+    )
     assert "1 done (0 resumed)" in p.stdout, p.stdout + p.stderr
     assert glob.glob(os.path.join(sweep, "jobs", "*")) == [run]  # the rerun reused the job's directory
     assert steps(run) == [64 * i for i in range(1, 201)]  # each update once
-    r = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+    # the report in this process (benchmark/report.py's main(): the command line adds only imports)
+    capsys.readouterr()
+    assert report.main([sweep, "--no-plots"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" not in err, err
     assert "(1) |" in open(os.path.join(sweep, "report", "report.md")).read()
     # a copy of the run (another folder, same job) is counted once too: the newer one, the other named
     os.makedirs(os.path.join(sweep, "copies"))
     subprocess.run(["cp", "-r", run, os.path.join(sweep, "copies", "again")], check=True)
-    r = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    report = open(os.path.join(sweep, "report", "report.md")).read()
-    assert "(1) |" in report and "(2) |" not in report and "Runs left out as duplicates" in report
-    assert "warning:" in r.stderr and "another run of InvertedDoublePendulum-v4 DPPO noise 0 seed 1" in r.stderr
+    assert report.main([sweep, "--no-plots"]) == 0
+    err = capsys.readouterr().err
+    md = open(os.path.join(sweep, "report", "report.md")).read()
+    assert "(1) |" in md and "(2) |" not in md and "Runs left out as duplicates" in md
+    assert "warning:" in err and "another run of InvertedDoublePendulum-v4 DPPO noise 0 seed 1" in err
 
 
 # ---- 7. the sweep driver's --help ----------------------------------------------------------------------------------

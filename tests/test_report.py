@@ -97,6 +97,7 @@ def test_outlier_exclusion_and_plots(sweep, tmp_path):
     assert "| SPPO | +10.00 % | 1 of 2 |" in md.split("## Noise 0.1")[1]  # the +9900 % left out
     pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
     assert "curves_Alien_0.png" in pngs and "sign_change_Alien_0.png" in pngs and "curves_Hopper-v4_0.png" in pngs
+    assert "profile_Atari_0.png" in pngs  # the robust statistics' performance profile (its numbers: the next test)
     assert all(os.path.getsize(os.path.join(out, f)) > 5000 for f in pngs)
 
 
@@ -150,14 +151,14 @@ def test_attribution_splits_the_gap_into_three_steps_that_add_up(tmp_path):
     assert len(rows) == 1 and float(rows[0]["point"]) == pytest.approx(0.7)
 
 
-def test_robust_statistics_have_intervals_that_contain_their_points_and_a_profile(sweep, tmp_path):
+def test_robust_statistics_have_intervals_that_contain_their_points(sweep, tmp_path):
     out = str(tmp_path / "out")
-    assert report.main([sweep, "--out", out, "--reps", "300"]) == 0
+    # --no-plots: test_outlier_exclusion_and_plots draws this sweep's figures, the profile among them
+    assert report.main([sweep, "--no-plots", "--out", out, "--reps", "300"]) == 0
     with open(os.path.join(out, "robust.csv")) as f:
         rows = list(csv.DictReader(f))
     assert {r["statistic"] for r in rows} >= {"IQM", "mean", "optimality gap", "P(> PPO)"}
     assert all(float(r["lo"]) <= float(r["point"]) + 1e-9 <= float(r["hi"]) + 2e-9 for r in rows)
-    assert os.path.getsize(os.path.join(out, "profile_Atari_0.png")) > 5000
     missing = [a for a in ("PPO_authors", "PPO_scaled")]
     assert report.main([sweep, "--no-plots", "--attribution", "--out", out, "--reps", "200"]) == 0
     md = open(os.path.join(out, "report.md")).read()

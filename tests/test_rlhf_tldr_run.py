@@ -7,19 +7,16 @@ import glob
 import http.server
 import json
 import os
-import signal
 import socket
-import subprocess
-import sys
 import threading
 
-import fork_server
 import in_process
 import pytest
 import rlhf_fixtures
+import script_runs
 import torch
 from conftest import ROOT
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from script_runs import only_run, refused, scalars, two_processes
 
 import sppo_rlhf_tldr
 from symrl_utils.run import load_checkpoint, save_checkpoint
@@ -27,38 +24,11 @@ from symrl_utils.run import load_checkpoint, save_checkpoint
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
 SCRIPT = os.path.join(ROOT, "sppo_rlhf_tldr.py")
-GEOMETRY = [
-    "--val-size",
-    "8",
-    "--test-size",
-    "8",
-    "--trajectories-per-update",
-    "8",
-    "--minibatch-size",
-    "4",
-    "--micro-batch-size",
-    "2",
-    "--update-epochs",
-    "2",
-    "--prompt-len",
-    "32",
-    "--gen-len",
-    "8",
-    "--eval-prompts",
-    "4",
-    "--test-prompts",
-    "4",
-    "--eval-batch-size",
-    "4",
-    "--sft-steps",
-    "3",
-    "--sft-batch-size",
-    "4",
-    "--rm-max-len",
-    "48",
-    "--learning-rate",
-    "1e-3",
-]
+GEOMETRY = (
+    "--val-size 8 --test-size 8 --trajectories-per-update 8 --minibatch-size 4 --micro-batch-size 2 "
+    "--update-epochs 2 --prompt-len 32 --gen-len 8 --eval-prompts 4 --test-prompts 4 --eval-batch-size 4 "
+    "--sft-steps 3 --sft-batch-size 4 --rm-max-len 48 --learning-rate 1e-3"
+).split()
 TAGS = {
     "charts/reward",
     "charts/kl",
@@ -146,32 +116,16 @@ def tiny(tmp_path_factory):
     }
 
 
-def run(*argv, check=True, launcher=None, timeout=300, plain=False):
-    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false")
+def run(*argv, **kw):
+    """The script in a process of its own (tests/script_runs.py), offline, its tokenizers on one thread."""
+    env = dict(os.environ, HF_HUB_OFFLINE="1", TOKENIZERS_PARALLELISM="false")
     env.pop("OPENAI_API_KEY", None)
-    if launcher is None and not plain:  # through the fork server (tests/fork_server.py): no import time
-        launcher, env = fork_server.command(), fork_server.environment(env)
-    cmd = [*(launcher or [sys.executable]), SCRIPT, *argv]
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
-    if check and p.returncode != 0:
-        raise AssertionError(f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
-    return p
+    return script_runs.run(SCRIPT, *argv, env=env, **kw)
 
 
 def here(*argv, check=True):
     """run() in this process (tests/in_process.py): for the tests that need no process of their own."""
     return in_process.call(sppo_rlhf_tldr, *argv, check=check)
-
-
-def scalars(run_dir):
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-
-
-def only_run(parent):
-    (path,) = glob.glob(os.path.join(parent, "*"))
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -325,22 +279,7 @@ def test_the_reward_model_reads_a_summary_longer_than_its_window(tiny):
 
 def test_two_process_accelerate_launch(tiny, judge):
     parent = os.path.join(tiny["root"], "ddp")
-    launcher = [
-        sys.executable,
-        "-m",
-        "accelerate.commands.launch",
-        "--multi_gpu",
-        "--num_processes",
-        "2",
-        "--num_machines",
-        "1",
-        "--mixed_precision",
-        "no",
-        "--dynamo_backend",
-        "no",
-        "--main_process_port",
-        "29527",
-    ]
+    launcher = two_processes(29527)  # through the fork server: the real launcher, without the imports
     p = run(
         *tiny["flags"], "--num-updates", "2", "--run-dir", parent, "--judge-url", judge, launcher=launcher, timeout=400
     )
@@ -377,21 +316,8 @@ def test_nan_guard_stops_before_the_step(tiny, monkeypatch, capsys):
 
 def test_sigterm_checkpoints_at_the_end_of_the_update_and_resumes(tiny):
     parent = os.path.join(tiny["root"], "term")
-    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
-    proc = subprocess.Popen(
-        [*fork_server.command(), SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=fork_server.environment(env),
-    )
-    seen = 0
-    for line in proc.stdout:
-        seen += line.startswith("update ")
-        if seen == 2:  # the checkpoint of update 1 is on disk before update 2 prints
-            break
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    # at the second progress line: the checkpoint of update 1 is on disk before update 2 prints
+    proc, err = script_runs.interrupted(SCRIPT, *tiny["flags"], "--num-updates", "50", "--run-dir", parent)
     assert proc.returncode == 130 and "interrupted; saved the state after update" in err and "Traceback" not in err, err
     path = only_run(parent)
     done = load_checkpoint(os.path.join(path, "checkpoint.pt"))["update"]
@@ -437,14 +363,10 @@ BAD = [
 
 @pytest.mark.parametrize("extra,message", BAD, ids=[b[1].split(":")[0] + str(i) for i, b in enumerate(BAD)])
 def test_bad_inputs_fail_in_one_line(tiny, extra, message, capfd):
-    # in-process: parse_args is all that runs before any work (a process per case cost seconds of imports each);
-    # test_a_bad_input_from_the_command_line below runs one as a process
-    with pytest.raises(SystemExit) as exit_info:
-        sppo_rlhf_tldr.parse_args([*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad")])
-    out, err = capfd.readouterr()
-    assert exit_info.value.code == 2, err[-2000:]
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sppo_rlhf_tldr.py: error: ") and message in lines[0], err
+    # in-process; test_a_bad_input_from_the_command_line below runs one as a process
+    argv = [*tiny["flags"], *extra, "--run-dir", os.path.join(tiny["root"], "bad")]
+    line, _ = refused(sppo_rlhf_tldr.parse_args, argv, capfd)
+    assert line.startswith("sppo_rlhf_tldr.py: error: ") and message in line, line
     assert not os.path.exists(os.path.join(tiny["root"], "bad"))
 
 

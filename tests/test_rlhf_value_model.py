@@ -4,8 +4,6 @@ reaches, that the policy's pass is the same function either way, and that `adapt
 
 import pytest
 import torch
-from peft import LoraConfig, get_peft_model
-from transformers import GPT2Config, GPT2LMHeadModel
 
 import sppo_rlhf_imdb
 import sppo_rlhf_tldr
@@ -14,6 +12,10 @@ SCRIPTS = [sppo_rlhf_imdb, sppo_rlhf_tldr]
 
 
 def tiny_policy(module, value_model, seed=0):
+    # imported here, not at the top: every xdist worker collects every file, and transformers + peft take seconds
+    from peft import LoraConfig, get_peft_model
+    from transformers import GPT2Config, GPT2LMHeadModel
+
     torch.manual_seed(seed)
     lm = GPT2LMHeadModel(
         GPT2Config(n_layer=2, n_embd=16, n_head=2, vocab_size=40, n_positions=32, bos_token_id=0, eos_token_id=0)

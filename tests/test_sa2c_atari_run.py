@@ -2,19 +2,16 @@
 even from mid-way through a logging window, determinism), the Adam option, the NaN guard, and bad inputs.
 (The environment pipeline is the one of sppo_atari.py; tests/test_sppo_atari_run.py checks its semantics.)"""
 
-import glob
+import functools
 import os
 import shutil
-import signal
-import subprocess
-import sys
 
-import fork_server
 import numpy as np
 import pytest
+import script_runs
 import torch
 from conftest import ROOT
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from script_runs import events, only_run, refused, scalars
 
 import sa2c_atari
 from symrl_utils.run import load_checkpoint
@@ -24,19 +21,7 @@ pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the q
 SCRIPT = os.path.join(ROOT, "sa2c_atari.py")
 # 60 updates of 4 envs x 5 steps (300 steps per env: random Breakout games end, so episodic_return is logged),
 # scalars every 10 updates
-GEOMETRY = [
-    "--env-id",
-    "Breakout",
-    "--num-envs",
-    "4",
-    "--num-steps",
-    "5",
-    "--log-every",
-    "10",
-    "--checkpoint-every",
-    "10",
-    "--no-cuda",
-]
+GEOMETRY = "--env-id Breakout --num-envs 4 --num-steps 5 --log-every 10 --checkpoint-every 10 --no-cuda".split()
 TINY = [*GEOMETRY, "--total-timesteps", "1200"]
 STEPS = [200, 400, 600, 800, 1000, 1200]
 TAGS = {
@@ -55,32 +40,14 @@ TAGS = {
 }
 
 
-def run(*argv, check=True, plain=False):
-    """The script in a process of its own: through the fork server (tests/fork_server.py), or `plain`."""
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    python, env = ([sys.executable], env) if plain else (fork_server.command(), fork_server.environment(env))
-    p = subprocess.run([*python, SCRIPT, *argv], capture_output=True, text=True, env=env, timeout=300)
-    if check and p.returncode != 0:
-        raise AssertionError(f"exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
-    return p
-
-
-def scalars(run_dir):
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0, "tensors": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}, acc
-
-
-def only_run(parent):
-    (path,) = glob.glob(os.path.join(parent, "*"))
-    return path
+run = functools.partial(script_runs.run, SCRIPT)  # the script in a process of its own (tests/script_runs.py)
 
 
 def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     noisy = ["--bsc", "0.1", "--norm-adv", "--env-backend", "gymnasium"]  # its emulators' state is checkpointed: exact
     full = run(*TINY, "--run-dir", str(tmp_path / "full"), *noisy)
     assert full.stdout.count("update ") == 6 and "update 60/60" in full.stdout
-    full_scalars, acc = scalars(only_run(tmp_path / "full"))
+    full_scalars, acc = scalars(only_run(tmp_path / "full")), events(only_run(tmp_path / "full"))
     assert TAGS <= set(full_scalars), TAGS - set(full_scalars)
     assert "clip_coef" not in " ".join(full_scalars) and "approx_kl" not in " ".join(full_scalars)
     assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
@@ -101,7 +68,7 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
     assert "resuming" in resumed.stdout and "update 20/60" in resumed.stdout and "update 10/60" not in resumed.stdout
     assert "update 60/60" in resumed.stdout
 
-    part_scalars, _ = scalars(run_dir)
+    part_scalars = scalars(run_dir)
     for tag in (
         "losses/value_loss",
         "losses/policy_loss",
@@ -118,7 +85,7 @@ def test_end_to_end_tags_resume_mid_window_and_determinism(tmp_path):
 
     # a crash after the checkpoint at update 15 left events after it; resuming from it again must not duplicate them
     run("--resume", os.path.join(run_dir, "at15.pt"), "--stop-after-updates", "100")
-    again, _ = scalars(run_dir)
+    again = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == STEPS
     np.testing.assert_allclose(
         [v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5
@@ -132,7 +99,7 @@ def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_pa
     assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["window"]["updates"] == 5
     resumed = run("--resume", run_dir, "--stop-after-updates", "100")
     assert "resuming" in resumed.stdout and "update 60/60" in resumed.stdout
-    after, _ = scalars(run_dir)
+    after = scalars(run_dir)
     for tag in ("losses/value_loss", "losses/reverse_loss", "charts/SPS", "charts/bsc_flip_rate"):
         assert [s for s, _ in after[tag]] == STEPS, tag  # no gap, no duplicate
     returns = after["charts/episodic_return"]
@@ -143,14 +110,14 @@ def test_same_seed_same_losses_plain_a2c_path_and_adam(tmp_path):
     args = [*GEOMETRY, "--total-timesteps", "400", "--alpha", "1", "--beta", "0"]
     run(*args, "--run-dir", str(tmp_path / "a"), plain=True)  # a fresh interpreter (its own hash seed)
     run(*args, "--run-dir", str(tmp_path / "b"))  # a child of the fork server
-    a, b = scalars(only_run(tmp_path / "a"))[0], scalars(only_run(tmp_path / "b"))[0]
+    a, b = scalars(only_run(tmp_path / "a")), scalars(only_run(tmp_path / "b"))
     for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/reverse_loss"):
         assert a[tag] == b[tag]
     assert a["losses/actor_loss"] == a["losses/policy_loss"]  # plain A2C: -A log pi alone
     assert all(v == 0 for _, v in a["charts/adv_sign_change_rate"])  # raw advantages: no sign change
 
     run(*args, "--run-dir", str(tmp_path / "adam"), "--optimizer", "adam")
-    adam = scalars(only_run(tmp_path / "adam"))[0]
+    adam = scalars(only_run(tmp_path / "adam"))
     assert adam["losses/value_loss"] != a["losses/value_loss"]  # another optimiser, other steps
     ckpt = load_checkpoint(os.path.join(only_run(tmp_path / "adam"), "checkpoint.pt"))
     assert "exp_avg" in ckpt["optimizer"]["state"][0]
@@ -218,18 +185,11 @@ BAD = [
 
 @pytest.mark.parametrize("argv,flag,message", BAD, ids=[" ".join(b[0]) for b in BAD])
 def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints, capfd):
-    # in-process: parse_args is all that runs before any work (a process per case cost seconds of imports each);
-    # test_bad_input_from_the_command_line below runs one as a process
+    # in-process; test_bad_input_from_the_command_line below runs one as a process
     d = foreign_checkpoints
-    argv = [a.format(d=d, run=only_run(d / "runs")) for a in argv]
-    with pytest.raises(SystemExit) as exit_info:
-        sa2c_atari.parse_args(argv)
-    out, err = capfd.readouterr()
-    assert exit_info.value.code == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("sa2c_atari.py: error: " + flag) and message in lines[0], lines[0]
-    assert "A.L.E" not in out + err  # refused before any environment was made
+    line, out = refused(sa2c_atari.parse_args, [a.format(d=d, run=only_run(d / "runs")) for a in argv], capfd)
+    assert line.startswith("sa2c_atari.py: error: " + flag) and message in line, line
+    assert "A.L.E" not in out + line  # refused before any environment was made (its banner would be a second line)
 
 
 def test_bad_input_from_the_command_line():
@@ -239,26 +199,15 @@ def test_bad_input_from_the_command_line():
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(
-        [*fork_server.command(), SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=fork_server.environment(env),
-    )
-    for line in proc.stdout:  # a cluster's time limit arrives mid-run
-        if line.startswith("update 20/60"):
-            proc.send_signal(signal.SIGTERM)
-            break
-    _, err = proc.communicate(timeout=120)
+    # a cluster's time limit arrives mid-run, at the second progress line (update 20/60)
+    proc, err = script_runs.interrupted(SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0")
     assert proc.returncode == 130, err
     assert "interrupted; saved the state after update" in err
     run_dir = only_run(tmp_path)
     done = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
     assert 1 <= done < 60  # the last update whose state was complete
     run("--resume", run_dir)
-    assert [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]] == STEPS
+    assert [s for s, _ in scalars(run_dir)["losses/value_loss"]] == STEPS
 
 
 def test_eval_only_plays_full_games_and_never_trains(foreign_checkpoints):
@@ -268,4 +217,4 @@ def test_eval_only_plays_full_games_and_never_trains(foreign_checkpoints):
     p = run("--resume", run_dir, "--eval-only", "--eval-episodes", "2", "--eval-sample")
     assert "(step 200, sampled actions)" in p.stdout and "over 2 full games" in p.stdout and "update " not in p.stdout
     assert open(ckpt, "rb").read() == before
-    assert [s for s, _ in scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]] == [200]
+    assert [s for s, _ in scalars(os.path.join(run_dir, "eval"))["eval/episodic_return"]] == [200]

@@ -1,19 +1,16 @@
 """sppo_atari.py on a real ALE game: env-id resolution, episodic-life/score semantics, an end-to-end run
 (tags, checkpoint -> resume with no gap or duplicate, determinism), the NaN guard, and bad inputs."""
 
-import glob
+import functools
 import os
 import shutil
-import signal
-import subprocess
-import sys
 
-import fork_server
 import numpy as np
 import pytest
+import script_runs
 import torch
 from conftest import ROOT
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from script_runs import events, only_run, refused, scalars
 
 import sppo_atari
 from symrl_utils.run import load_checkpoint, to_data
@@ -22,21 +19,9 @@ pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the q
 
 SCRIPT = os.path.join(ROOT, "sppo_atari.py")
 # 4 updates of 4 envs x 64 steps: long enough for random Breakout games to end (episodic_return is logged)
-GEOMETRY = [
-    "--env-id",
-    "Breakout",
-    "--num-envs",
-    "4",
-    "--num-steps",
-    "64",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "2",
-    "--checkpoint-every",
-    "1",
-    "--no-cuda",
-]
+GEOMETRY = (
+    "--env-id Breakout --num-envs 4 --num-steps 64 --num-minibatches 2 --update-epochs 2 --checkpoint-every 1 --no-cuda"
+).split()
 TINY = [*GEOMETRY, "--total-timesteps", "1024"]
 TAGS = {
     "charts/episodic_return",
@@ -58,25 +43,7 @@ TAGS = {
 }
 
 
-def run(*argv, check=True, plain=False):
-    """The script in a process of its own: through the fork server (tests/fork_server.py), or `plain`."""
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    python, env = ([sys.executable], env) if plain else (fork_server.command(), fork_server.environment(env))
-    p = subprocess.run([*python, SCRIPT, *argv], capture_output=True, text=True, env=env, timeout=300)
-    if check and p.returncode != 0:
-        raise AssertionError(f"exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
-    return p
-
-
-def scalars(run_dir):
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0, "tensors": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}, acc
-
-
-def only_run(parent):
-    (path,) = glob.glob(os.path.join(parent, "*"))
-    return path
+run = functools.partial(script_runs.run, SCRIPT)  # the script in a process of its own (tests/script_runs.py)
 
 
 def test_env_id_resolution():
@@ -127,7 +94,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     noisy = ["--beta", "10", "--bsc", "0.1", "--env-backend", "gymnasium"]
     full = run(*TINY, "--run-dir", str(tmp_path / "full"), *noisy)
     assert full.stdout.count("update ") == 4 and "update 4/4" in full.stdout
-    full_scalars, acc = scalars(only_run(tmp_path / "full"))
+    full_scalars, acc = scalars(only_run(tmp_path / "full")), events(only_run(tmp_path / "full"))
     assert TAGS <= set(full_scalars), TAGS - set(full_scalars)
     assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
     steps = [s for s, _ in full_scalars["losses/value_loss"]]
@@ -145,7 +112,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
     resumed = run("--resume", run_dir)  # no other flags: the checkpoint's arguments are the defaults
     assert "resuming" in resumed.stdout and "update 3/4" in resumed.stdout and "update 2/4" not in resumed.stdout
 
-    part_scalars, _ = scalars(run_dir)
+    part_scalars = scalars(run_dir)
     for tag in (
         "losses/value_loss",
         "losses/policy_loss",
@@ -168,7 +135,7 @@ def test_end_to_end_tags_resume_and_determinism(tmp_path):
         del old["args"][key]
     torch.save(to_data(old), os.path.join(run_dir, "at2.pt"))  # as plain data, as the scripts write it
     run("--resume", os.path.join(run_dir, "at2.pt"))
-    again, _ = scalars(run_dir)
+    again = scalars(run_dir)
     assert [s for s, _ in again["losses/value_loss"]] == steps
     np.testing.assert_allclose(
         [v for _, v in again["losses/value_loss"]], [v for _, v in full_scalars["losses/value_loss"]], rtol=1e-5
@@ -182,12 +149,12 @@ def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_pa
     run_dir = only_run(tmp_path)
     ckpt = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     assert ckpt["args"]["env_backend"] == "ale-vector" and ckpt["envs"] is None and ckpt["iteration"] == 2
-    before, _ = scalars(run_dir)
+    before = scalars(run_dir)
     resumed = run(
         "--resume", run_dir, "--env-threads", "1", "--stop-after-updates", "100"
     )  # bookkeeping flags: may change
     assert "resuming" in resumed.stdout and "update 3/6" in resumed.stdout and "update 6/6" in resumed.stdout
-    after, _ = scalars(run_dir)
+    after = scalars(run_dir)
     for tag in ("losses/value_loss", "losses/reverse_loss", "charts/SPS", "charts/adv_sign_change_rate"):
         assert [s for s, _ in after[tag]] == [256 * i for i in range(1, 7)], tag  # no gap, no duplicate
         assert after[tag][:2] == before[tag][:2]  # the first process's logs kept
@@ -198,7 +165,7 @@ def test_ale_vector_resume_restarts_the_games_and_keeps_counters_and_logs(tmp_pa
 
 def test_bf16_is_an_opt_in_that_trains(tmp_path):
     p = run(*GEOMETRY, "--total-timesteps", "256", "--bf16", "--run-dir", str(tmp_path))
-    losses = scalars(only_run(tmp_path))[0]
+    losses = scalars(only_run(tmp_path))
     assert all(np.isfinite(v) for tag in ("losses/value_loss", "losses/policy_loss") for _, v in losses[tag]), p.stdout
 
 
@@ -206,7 +173,7 @@ def test_same_seed_same_first_update_and_plain_ppo_path(tmp_path):
     args = [*GEOMETRY, "--total-timesteps", "256", "--alpha", "1", "--beta", "0"]
     run(*args, "--run-dir", str(tmp_path / "a"), plain=True)  # a fresh interpreter (its own hash seed)
     run(*args, "--run-dir", str(tmp_path / "b"))  # a child of the fork server
-    a, b = scalars(only_run(tmp_path / "a"))[0], scalars(only_run(tmp_path / "b"))[0]
+    a, b = scalars(only_run(tmp_path / "a")), scalars(only_run(tmp_path / "b"))
     for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl"):
         assert a[tag] == b[tag]
     # plain PPO: the actor loss is the clipped surrogate alone
@@ -277,18 +244,11 @@ BAD = [
 
 @pytest.mark.parametrize("argv,flag,message", BAD, ids=[" ".join(b[0]) for b in BAD])
 def test_bad_input_one_line_error_exit_2(argv, flag, message, foreign_checkpoints, capfd):
-    # in-process: parse_args is all that runs before any work (a process per case cost seconds of imports each);
-    # test_bad_input_from_the_command_line below runs one as a process
+    # in-process; test_bad_input_from_the_command_line below runs one as a process
     d = foreign_checkpoints
-    argv = [a.format(d=d, run=only_run(d / "runs")) for a in argv]
-    with pytest.raises(SystemExit) as exit_info:
-        sppo_atari.parse_args(argv)
-    out, err = capfd.readouterr()
-    assert exit_info.value.code == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("sppo_atari.py: error: " + flag) and message in lines[0], lines[0]
-    assert "A.L.E" not in out + err  # refused before any environment was made
+    line, out = refused(sppo_atari.parse_args, [a.format(d=d, run=only_run(d / "runs")) for a in argv], capfd)
+    assert line.startswith("sppo_atari.py: error: " + flag) and message in line, line
+    assert "A.L.E" not in out + line  # refused before any environment was made (its banner would be a second line)
 
 
 def test_bad_input_from_the_command_line():
@@ -298,26 +258,15 @@ def test_bad_input_from_the_command_line():
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes_without_duplicates(tmp_path):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(
-        [*fork_server.command(), SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=fork_server.environment(env),
-    )
-    for line in proc.stdout:  # a cluster's time limit arrives mid-run
-        if line.startswith("update 2/4"):
-            proc.send_signal(signal.SIGTERM)
-            break
-    _, err = proc.communicate(timeout=120)
+    # a cluster's time limit arrives mid-run, at the second progress line (update 2/4)
+    proc, err = script_runs.interrupted(SCRIPT, *TINY, "--run-dir", str(tmp_path), "--checkpoint-every", "0")
     assert proc.returncode == 130, err
     assert "interrupted; saved the state after update" in err
     run_dir = only_run(tmp_path)
     done = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))["iteration"]
     assert 1 <= done < 4
     run("--resume", run_dir)
-    steps = [s for s, _ in scalars(run_dir)[0]["losses/value_loss"]]
+    steps = [s for s, _ in scalars(run_dir)["losses/value_loss"]]
     assert steps == [256, 512, 768, 1024]
 
 
@@ -331,7 +280,7 @@ def test_eval_only_plays_full_games_logs_them_and_never_trains(foreign_checkpoin
     assert line and "(step 256, sampled actions)" in line[0] and "over 3 full games" in line[0], first.stdout
     assert line[0] in second.stdout  # seeded: the same games again
     assert (open(ckpt, "rb").read(), sorted(os.listdir(run_dir))) == (before[0], sorted(before[1] + ["eval"]))
-    evals = scalars(os.path.join(run_dir, "eval"))[0]["eval/episodic_return"]
+    evals = scalars(os.path.join(run_dir, "eval"))["eval/episodic_return"]
     assert [s for s, _ in evals] == [256, 256] and evals[0][1] == evals[1][1]
     assert "update " not in first.stdout  # no training
 

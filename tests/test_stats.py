@@ -8,7 +8,6 @@ import sys
 
 import numpy as np
 import pytest
-import scipy.stats
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
@@ -22,6 +21,8 @@ def test_iqm_is_the_mean_of_the_middle_half():
     assert stats.iqm(outliers) == 1.0  # the tails do not move it
     rng = np.random.default_rng(0)
     y = rng.normal(size=(5, 22))
+    import scipy.stats  # here, not at the top: every xdist worker collects every file
+
     assert stats.iqm(y) == pytest.approx(scipy.stats.trim_mean(y, 0.25, axis=None))  # rliable's aggregate_iqm
     batch = rng.normal(size=(7, 5, 22))
     np.testing.assert_allclose(stats.iqm(batch), [scipy.stats.trim_mean(b, 0.25, axis=None) for b in batch])
@@ -35,6 +36,8 @@ def test_mean_and_optimality_gap():
 
 def test_probability_of_improvement_matches_mann_whitney_and_the_normal_closed_form():
     rng = np.random.default_rng(1)
+    import scipy.stats
+
     x, y = rng.normal(1.0, 1.0, size=(5, 3)), rng.normal(0.0, 1.0, size=(4, 3))
     expected = np.mean(
         [scipy.stats.mannwhitneyu(x[:, t], y[:, t], alternative="greater").statistic / 20 for t in range(3)]

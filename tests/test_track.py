@@ -2,6 +2,7 @@
 is the Args; a resume continues the same W&B run; without wandb installed, --track is one line before any work."""
 
 import glob
+import importlib.util
 import os
 import struct
 import subprocess
@@ -12,8 +13,9 @@ from conftest import ROOT
 
 import sppo_continuous_discrete
 
-wandb = pytest.importorskip("wandb")
-from wandb.proto import wandb_internal_pb2  # noqa: E402
+if importlib.util.find_spec("wandb") is None:  # found, not imported: wandb takes a second or two to import
+    pytest.skip("wandb is not installed", allow_module_level=True)
+
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
 
@@ -42,6 +44,8 @@ TINY = [
 def records(path):
     """The protobuf records of a .wandb file: a 7-byte header (":W&B", magic, version), then LevelDB-log blocks of
     32 KiB holding records (crc32: 4, length: 2, type: 1 full / 2 first / 3 middle / 4 last) + payload."""
+    from wandb.proto import wandb_internal_pb2
+
     data = open(path, "rb").read()
     assert data[:4] == b":W&B"
     pos, block, pending = 7, 32768, b""
@@ -102,9 +106,7 @@ def test_track_writes_an_offline_wandb_run_with_our_tags_and_a_resume_continues_
 
 
 def test_track_without_wandb_is_one_line_before_any_work(monkeypatch, capsys):
-    import importlib.util  # symrl_utils.cli asks it whether wandb is installed
-
-    real = importlib.util.find_spec
+    real = importlib.util.find_spec  # symrl_utils.cli asks it whether wandb is installed
     monkeypatch.setattr(
         importlib.util,
         "find_spec",

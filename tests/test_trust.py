@@ -24,14 +24,9 @@ from in_process import call
 from symrl_utils import cli
 from symrl_utils.run import CHECKPOINT_HEADER, from_data, load_checkpoint, save_checkpoint, to_data
 
-SCRIPTS = [
-    "sppo_atari",
-    "sa2c_atari",
-    "sppo_continuous_discrete",
-    "sa2c_continuous_discrete",
-    "sppo_rlhf_imdb",
-    "sppo_rlhf_tldr",
-]
+# every training script in the repository's root, so that a new one is covered without an edit here
+SCRIPTS = sorted(f[:-3] for f in os.listdir(ROOT) if f.startswith(("sppo_", "sa2c_")) and f.endswith(".py"))
+assert len(SCRIPTS) == 6, SCRIPTS
 EVAL_ONLY = ["sppo_atari", "sa2c_atari", "sppo_continuous_discrete", "sa2c_continuous_discrete"]
 
 
@@ -124,33 +119,16 @@ def test_a_checkpoint_that_pickles_numpy_names_the_revision_that_wrote_it(tmp_pa
 
 
 @pytest.fixture(scope="module")
-def real_checkpoint(tmp_path_factory):
-    """A real checkpoint of sa2c_continuous_discrete.py after its first update (normaliser, RNGs, optimiser)."""
+def real_run(tmp_path_factory):
+    """A real run of sa2c_continuous_discrete.py, two updates: its checkpoint (normaliser, RNGs, optimiser) and its
+    --save-model file."""
     import sa2c_continuous_discrete
 
     run = tmp_path_factory.mktemp("real") / "run"
-    call(
-        sa2c_continuous_discrete,
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "8",
-        "--total-timesteps",
-        "32",
-        "--log-every",
-        "2",
-        "--eval-episodes",
-        "1",
-        "--eval-every",
-        "0",
-        "--checkpoint-every",
-        "1",
-        "--run-dir",
-        str(run.parent),
-        "--run-name",
-        run.name,
-    )
-    return open(run / "checkpoint.pt", "rb").read()
+    flags = "--num-envs 2 --num-steps 8 --total-timesteps 32 --log-every 2 --eval-episodes 1 --eval-every 0"
+    flags += " --checkpoint-every 1 --save-model"
+    call(sa2c_continuous_discrete, *flags.split(), "--run-dir", str(run.parent), "--run-name", run.name)
+    return run
 
 
 def mutations(data: bytes, n: int, seed=0):
@@ -182,9 +160,9 @@ def mutations(data: bytes, n: int, seed=0):
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_damaged_checkpoints_are_refused_in_one_line_or_load_never_a_traceback(real_checkpoint, tmp_path, capsys):
+def test_damaged_checkpoints_are_refused_in_one_line_or_load_never_a_traceback(real_run, tmp_path, capsys):
     path, kinds = str(tmp_path / "c.pt"), {}
-    for kind, data in mutations(real_checkpoint, 300):
+    for kind, data in mutations((real_run / "checkpoint.pt").read_bytes(), 300):
         with open(path, "wb") as f:
             f.write(data)
         try:
@@ -202,31 +180,9 @@ def test_damaged_checkpoints_are_refused_in_one_line_or_load_never_a_traceback(r
 
 
 @pytest.mark.slow
-def test_the_saved_model_loads_with_torchs_default_reader(tmp_path):
+def test_the_saved_model_loads_with_torchs_default_reader(real_run):
     """--save-model's portable file: `torch.load(path)`, weights_only=True by default, reads it as it is."""
-    import sa2c_continuous_discrete
-
-    call(
-        sa2c_continuous_discrete,
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "8",
-        "--total-timesteps",
-        "16",
-        "--log-every",
-        "2",
-        "--eval-episodes",
-        "1",
-        "--eval-every",
-        "0",
-        "--save-model",
-        "--run-dir",
-        str(tmp_path),
-        "--run-name",
-        "m",
-    )
-    saved = torch.load(tmp_path / "m" / "model.pt")
+    saved = torch.load(real_run / "model.pt")
     assert saved["kind"] == "model" and saved["script"] == "sa2c_continuous_discrete"
     assert saved["model"] and all(isinstance(v, torch.Tensor) for v in saved["model"].values())
     assert from_data(saved["normalizer"])["obs_rms"]["mean"].dtype == np.float64  # numpy, stored as a tensor
