@@ -2,7 +2,6 @@
 process), a run's tensorboard scalars, and the one run a `--run-dir` holds."""
 
 import glob
-import importlib.util
 import os
 import signal
 import subprocess
@@ -32,8 +31,8 @@ def two_processes(port, plain=False):
     flags += ["--main_process_port", str(port)]
     if plain:
         return [sys.executable, "-m", "accelerate.commands.launch", *flags]
-    launch = os.path.join(importlib.util.find_spec("accelerate").submodule_search_locations[0], "commands", "launch.py")
-    return [*fork_server.command(), launch, *flags, "--no_python", fork_server.PYTHON]
+    launch = "from accelerate.commands.launch import main; main()"  # as `-m` would: sys.path[0] stays ""
+    return [*fork_server.command(), "-c", launch, *flags, "--no_python", fork_server.PYTHON]
 
 
 def run(script, *argv, check=True, plain=False, launcher=None, env=None, timeout=300):

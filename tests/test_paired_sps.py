@@ -93,6 +93,7 @@ def test_the_dry_run_is_the_recorded_command_list(tmp_path, capsys, monkeypatch)
     out = out.replace(ROOT, "ROOT")
     if os.environ.get("UPDATE_GOLDEN"):
         open(GOLDEN, "w").write(out)
+        pytest.fail(f"{GOLDEN} rewritten: read its diff, then run the test without UPDATE_GOLDEN")
     assert out == open(GOLDEN).read()
 
 

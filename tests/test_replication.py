@@ -153,6 +153,16 @@ def test_figure_skips_an_arm_without_the_metric(tmp_path):
     assert (tmp_path / "curves.png").stat().st_size > 0
 
 
+def untracked(tracked):
+    """shutil.copytree's `ignore`: the files under docs/results/replication that git does not track."""
+    keep = {os.path.join(ROOT, t) for t in tracked}
+
+    def ignore(folder, names):
+        return [n for n in names if os.path.isfile(os.path.join(folder, n)) and os.path.join(folder, n) not in keep]
+
+    return ignore
+
+
 @pytest.mark.slow  # draws both figures and bootstraps 10,000 times: seconds
 def test_the_committed_reports_are_what_the_committed_results_give(tmp_path, monkeypatch):
     """docs/results/replication's report.md and summary.csv (ours, and the authors' arm's in authors/) are rebuilt from
@@ -160,7 +170,10 @@ def test_the_committed_reports_are_what_the_committed_results_give(tmp_path, mon
     that moves a number, fails here."""
     committed = os.path.join(ROOT, "docs", "results", "replication")
     folder = tmp_path / "docs" / "results" / "replication"  # the reports name the folder as it was given
-    shutil.copytree(committed, folder)
+    # what git tracks: a sweep running in this checkout writes its result files here before they are committed
+    listed = subprocess.run(["git", "ls-files", "docs/results/replication"], cwd=ROOT, capture_output=True, text=True)
+    tracked = listed.stdout.split() if listed.returncode == 0 and listed.stdout else None
+    shutil.copytree(committed, folder, ignore=None if tracked is None else untracked(tracked))
     monkeypatch.chdir(tmp_path)
     for name in (
         "report.md",

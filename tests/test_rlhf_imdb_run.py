@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 
 import fork_server
 import in_process
@@ -158,7 +159,7 @@ def test_two_process_accelerate_launch(tiny):
     p = run(*argv, "--stop-after-updates", "1", launcher=two_processes(29518), timeout=400)
     path2 = only_run(os.path.join(tiny["root"], "ddp2"))
     run(
-        "--resume", path2, "--stop-after-updates", "5", launcher=two_processes(29518), timeout=400
+        "--resume", path2, "--stop-after-updates", "5", launcher=two_processes(29520), timeout=400
     )  # the flag is inherited
     assert json.load(open(os.path.join(path2, "summary.json")))["final"]["update"] == 3
 
@@ -252,9 +253,10 @@ def test_the_offline_policy_conversion_keeps_the_logits(tmp_path, monkeypatch):
     # the model the conversion read from the GGUF is kept and compared with what it wrote (loading the GGUF a second
     # time, through the same transformers loader, took half a minute)
     read, real = [], rlhf_assets.pretrained
-    monkeypatch.setattr(rlhf_assets, "pretrained", lambda *a, **k: read.append(real(*a, **k)) or read[-1])
+    monkeypatch.setattr(rlhf_assets, "pretrained", lambda *a, **k: read.append((real(*a, **k), k)) or read[-1][0])
     path = sppo_rlhf_imdb.offline_policy(str(tmp_path))
-    (gguf_model,) = [m for m in read if isinstance(m, torch.nn.Module)]
+    ((gguf_model, how),) = [(m, k) for m, k in read if isinstance(m, torch.nn.Module)]
+    assert how["gguf_file"] == "SmolLM2-135M-Instruct.Q4_1.gguf" and gguf_model.dtype == torch.float32
     tok = AutoTokenizer.from_pretrained(path)
     x = tok("This movie was", return_tensors="pt")
     with torch.no_grad():
@@ -332,13 +334,8 @@ def test_two_processes_take_the_one_process_step(tiny, tmp_path):
     policy = tiny["flags"][1]
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     one, two = str(tmp_path / "one.pt"), str(tmp_path / "two.pt")
-    subprocess.run(
-        [*fork_server.command(), check, policy, one],
-        check=True,
-        env=fork_server.environment(env),
-        timeout=300,
-        capture_output=True,
-    )
+    # the one-process reference in a plain interpreter (its own hash seed); the two processes are the server's children
+    subprocess.run([sys.executable, check, policy, one], check=True, env=env, timeout=300, capture_output=True)
     p = subprocess.run(
         [*two_processes(29519), check, policy, two],
         env=fork_server.environment(env),

@@ -26,8 +26,8 @@ from symrl_utils.run import CHECKPOINT_HEADER, from_data, load_checkpoint, save_
 
 # every training script in the repository's root, so that a new one is covered without an edit here
 SCRIPTS = sorted(f[:-3] for f in os.listdir(ROOT) if f.startswith(("sppo_", "sa2c_")) and f.endswith(".py"))
-assert len(SCRIPTS) == 6, SCRIPTS
 EVAL_ONLY = ["sppo_atari", "sa2c_atari", "sppo_continuous_discrete", "sa2c_continuous_discrete"]
+assert set(SCRIPTS) >= {*EVAL_ONLY, "sppo_rlhf_imdb", "sppo_rlhf_tldr"}, SCRIPTS  # the glob found them
 
 
 class Payload:
