@@ -139,6 +139,7 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     assert rows[0] == "metric,arm,n,mean,se,seeds" and len(rows) == 5  # 2 metrics x 2 arms
 
 
+@pytest.mark.slow  # draws the figure: seconds
 def test_figure_skips_an_arm_without_the_metric(tmp_path):
     # an arm whose runs all lack the final evaluation: the figure is still drawn, and no mean of an empty array
     arms = {arm: {} for arm in replication.ARMS}

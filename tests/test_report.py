@@ -90,6 +90,7 @@ def test_report_numbers_wins_improvements_and_broken_runs(sweep):
     assert "no finished training episode yet" in md
 
 
+@pytest.mark.slow  # draws every figure of the sweep: seconds
 def test_outlier_exclusion_and_plots(sweep, tmp_path):
     out = str(tmp_path / "out")
     assert report.main([sweep, "--exclude-above", "1000", "--out", out, "--reps", "200"]) == 0
@@ -193,6 +194,7 @@ def fake_rlhf_run(root, task, method, seed, evals, policy="gpt2", noise=0.0, fin
     return path
 
 
+@pytest.mark.slow  # draws the RLHF figures: seconds
 def test_rlhf_runs_get_the_score_table_metric_table_and_robust_statistics(tmp_path):
     root = str(tmp_path / "sweep")
     for seed, (ppo, sppo) in enumerate(((0.80, 0.90), (0.90, 0.95), (0.85, 0.92)), start=1):

@@ -65,6 +65,7 @@ def search(tmp_path, *more):
             "--study-dir", str(tmp_path / "study"), *more]  # fmt: skip
 
 
+@pytest.mark.slow  # a 10-trial study with its report, importances and figure: seconds
 def test_pruning_happens_and_the_fresh_seeds_are_not_the_searchs(tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(tune, "seed_score", fake(calls))
@@ -92,6 +93,7 @@ def test_pruning_happens_and_the_fresh_seeds_are_not_the_searchs(tmp_path, monke
     assert "re-check: done" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # a study, its report and figure first: seconds
 def test_a_study_of_another_setting_is_refused(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(tune, "seed_score", fake([]))
     assert tune.main(search(tmp_path, "--n-trials", "1", "--seeds", "1", "--recheck-top", "0")) == 0
