@@ -41,7 +41,6 @@ import datetime
 import functools
 import glob
 import hashlib
-import importlib
 import importlib.metadata
 import json
 import os
@@ -54,7 +53,7 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -92,7 +91,7 @@ class Run:
     metric: str  # "tb": tensorboard charts/SPS under run_dir; "sb3": the driver's stamps; "ceiling": its JSON
     venv: str = None  # None: this interpreter
     cwd_is_run_dir: bool = False  # CleanRL writes runs/ under its working directory
-    extra: dict = field(default_factory=dict)
+    threads: int = None  # None: --threads (the env ceiling runs at its own counts)
 
 
 @dataclass
@@ -194,14 +193,12 @@ class Ceiling:
             cfg.update(cleanrl_root=p["cleanrl_root"], script=ctx.cleanrl_script("ppo_atari.py"))
             argv = [p["cleanrl_python"], p["ceiling_driver"], cfg]
             label = "CleanRL ppo_atari.make_env + SyncVectorEnv"
-            return [Run(ctx.setting, label, False, argv, "ceiling", venv="cleanrl", extra={"threads": ctx.threads})]
+            return [Run(ctx.setting, label, False, argv, "ceiling", venv="cleanrl", threads=ctx.threads)]
         runs = []
         for backend in backends("sppo_atari"):
             how = f"make_vector_env [{backend}]" if backend else "make_env + SyncVectorEnv (SAME_STEP)"
             argv = [sys.executable, p["ceiling_driver"], dict(cfg, root=ROOT, backend=backend or "gymnasium")]
-            runs.append(
-                Run(ctx.setting, "ours: sppo_atari " + how, True, argv, "ceiling", extra={"threads": ctx.threads})
-            )
+            runs.append(Run(ctx.setting, "ours: sppo_atari " + how, True, argv, "ceiling", threads=ctx.threads))
         return runs
 
 
@@ -401,6 +398,9 @@ with open(cfg["out"], "w") as f:
 # ------------------------------------------------------------------------------------------------
 # The plan: which runs, in which order
 # ------------------------------------------------------------------------------------------------
+_HELP = {}  # script -> its --help text, help_text()'s cache
+
+
 def help_text(script):
     """The script's --help (cached): the benchmark passes a flag only where the script has it."""
     if script not in _HELP:
@@ -410,9 +410,6 @@ def help_text(script):
             raise BenchError(f"{script}.py --help failed: {(p.stderr or p.stdout).strip().splitlines()[-1:]}")
         _HELP[script] = p.stdout
     return _HELP[script]
-
-
-_HELP = {}
 
 
 def backends(script):
@@ -488,10 +485,8 @@ def build_venv(cache, name):
 
 
 def venv_version(cache, name, package):
-    code = f"import importlib.metadata as m; print(m.version({package!r}))"
-    p = subprocess.run(
-        [venv_python(cache, name), "-c", code], capture_output=True, text=True, env=run_env(1, False, name)
-    )
+    cmd = [venv_python(cache, name), "-c", f"import importlib.metadata as m; print(m.version({package!r}))"]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=run_env(1, False, name))
     return p.stdout.strip() or "?"
 
 
@@ -611,11 +606,9 @@ def measure(run, run_dir, log, args):
         argv[-1] = json.dumps({**argv[-1], "out": out})
     if run.metric == "tb" and not run.cwd_is_run_dir:
         argv += ["--run-dir", os.path.join(run_dir, "runs")]
-    threads = run.extra.get("threads", args.threads)
+    env = run_env(run.threads or args.threads, args.cuda, run.venv)
     with open(log, "w") as f:
-        p = subprocess.run(
-            argv, cwd=run_dir, stdout=f, stderr=subprocess.STDOUT, env=run_env(threads, args.cuda, run.venv)
-        )
+        p = subprocess.run(argv, cwd=run_dir, stdout=f, stderr=subprocess.STDOUT, env=env)
     if p.returncode != 0:
         raise BenchError(f"exit code {p.returncode}; see {log}")
     if run.metric == "tb":
@@ -687,7 +680,7 @@ def git(*a):
     return p.stdout.rstrip("\n") if p.returncode == 0 else ""
 
 
-def machine_meta(args, cleanrl_how, versions, load_start=float("nan")):
+def machine_meta(args, cleanrl_how, sb3_version, load_start):
     cpu = ""
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
         cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
@@ -701,9 +694,9 @@ def machine_meta(args, cleanrl_how, versions, load_start=float("nan")):
         f"1-min load average {load_start:.2f} at the start, {load} at the end",
         "threads": f"{args.threads} per process (OMP_NUM_THREADS, MKL_NUM_THREADS, torch threads, our --env-threads); "
         f"device: {'CUDA' if args.cuda else 'CPU'}",
-        "ours": f"commit {ours}; Python {platform.python_version()}, {versions['ours']}",
+        "ours": f"commit {ours}; Python {platform.python_version()}, {our_versions()}",
         "CleanRL": f"{CLEANRL_REPO} at {cleanrl_how}; venv: {' '.join(VENVS['cleanrl'])}",
-        "SB3": f"stable-baselines3 {versions.get('sb3', SB3_VERSION)}; venv: {' '.join(VENVS['sb3'])}",
+        "SB3": f"stable-baselines3 {sb3_version}; venv: {' '.join(VENVS['sb3'])}",
         "SPS": "steps between a run's first and last logged update / wall time between them (start-up and the first "
         "update excluded): tensorboard event times of charts/SPS for ours and CleanRL; for SB3 a KVWriter on "
         "its logger stamping each dump (no callback), from the first dump after a training phase",
@@ -724,7 +717,7 @@ def run_benchmark(args):
     runs = plan(args, paths)
     if args.dry_run:
         for r, run in runs:
-            threads = run.extra.get("threads", args.threads)
+            threads = run.threads or args.threads
             env = f"OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}"
             env += "" if args.cuda else " CUDA_VISIBLE_DEVICES="
             print(f"[round {r + 1}] {run.setting} | {run.impl} | {env} {shown(run.argv)}")
@@ -735,9 +728,7 @@ def run_benchmark(args):
     write_helpers(paths)
     for name in sorted(needs):
         build_venv(cache, name)
-    versions = {"ours": our_versions()}
-    if "sb3" in needs:
-        versions["sb3"] = venv_version(cache, "sb3", "stable-baselines3")
+    sb3_version = venv_version(cache, "sb3", "stable-baselines3") if "sb3" in needs else SB3_VERSION
 
     # logs and run dirs of this invocation only: its own folder, so that two invocations never share one
     os.makedirs(os.path.join(cache, "runs"), exist_ok=True)
@@ -762,15 +753,15 @@ def run_benchmark(args):
             continue
         if run.metric == "ceiling":  # one value per env count, each its own table
             for n, v in value.items():
-                results[run.setting][(n, run.extra["threads"])][run.impl][r] = v
+                results[run.setting][(n, run.threads)][run.impl][r] = v
             per_count = ", ".join(f"{n} envs {v:,.0f}" for n, v in value.items())
-            shown_value = f"{per_count} env steps/s at {run.extra['threads']} thr"
+            shown_value = f"{per_count} env steps/s at {run.threads} thr"
         else:
             results[run.setting][None][run.impl][r] = value
             shown_value = f"{value:,.0f} SPS"
         print(f"{head}: {shown_value} ({time.time() - start:.0f} s)", flush=True)
 
-    text = report(args, results, rows, machine_meta(args, cleanrl_how, versions, load_start))
+    text = report(args, results, rows, machine_meta(args, cleanrl_how, sb3_version, load_start))
     print("\n" + text)
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -803,27 +794,24 @@ class Profiler:
 
     def __init__(self):
         self.totals = defaultdict(float)
-        self.setup_totals = defaultdict(float)
         self.depth = 0
         self.window_start = None
         self.patches = []
 
     def timed(self, fn, category, on_return=None):
-        prof = self
-
         @functools.wraps(fn)
         def wrapper(*a, **k):
-            if prof.depth:
+            if self.depth:
                 return fn(*a, **k)
             cat = category() if callable(category) else category
-            prof.depth += 1
+            self.depth += 1
             start = time.perf_counter()
             try:
                 return fn(*a, **k)
             finally:
-                prof.depth -= 1
-                totals = prof.totals if prof.window_start is not None else prof.setup_totals
-                totals[cat] += time.perf_counter() - start
+                self.depth -= 1
+                if self.window_start is not None:  # before the first reset: setup, which profile() times as a whole
+                    self.totals[cat] += time.perf_counter() - start
                 if on_return is not None:
                     on_return()
 
@@ -911,8 +899,6 @@ def instrument(prof, module):
 def profile(script, argv, threads, cuda=False):
     """Run `script`'s main() in-process with every timer in place. Returns a dict: seconds per category inside the
     window (first env reset -> main's return), the window, setup, main's whole wall time, updates."""
-    if script not in PROFILE_SCRIPTS:
-        raise BenchError(f"--profile {script!r}: choose from {', '.join(PROFILE_SCRIPTS)}")
     import torch
 
     sys.path.insert(0, ROOT)
@@ -926,9 +912,8 @@ def profile(script, argv, threads, cuda=False):
     with tempfile.TemporaryDirectory() as tmp:
         device = [] if "--cuda" in flags or "--no-cuda" in flags else ["--cuda" if cuda else "--no-cuda"]
         shown_argv = [*base, *argv, *device]
-        full = [*shown_argv, "--run-dir", tmp]
         try:
-            parsed = module.parse_args(full)
+            parsed = module.parse_args([*shown_argv, "--run-dir", tmp])
         except SystemExit as e:
             raise BenchError(f"--profile-args rejected by {script}.py (exit {e.code}): see its message above") from None
         args = parsed[0]
@@ -970,10 +955,9 @@ def profile_table(res):
         "",
         "| where | s per update | % of wall |",
         "|---|---|---|",
+        *(f"| {c} | {v / n:.4f} | {100 * v / w:.1f} |" for c, v in res["categories"].items()),
+        f"| total | {w / n:.4f} | 100.0 |",
     ]
-    for c, v in res["categories"].items():
-        lines.append(f"| {c} | {v / n:.4f} | {100 * v / w:.1f} |")
-    lines.append(f"| total | {w / n:.4f} | 100.0 |")
     return "\n".join(lines)
 
 
