@@ -104,13 +104,6 @@ CSV = {
 }
 
 
-def find_runs(root):
-    """Folders holding tensorboard event files."""
-    return sorted(
-        {os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "events.out.tfevents.*"), recursive=True)}
-    )
-
-
 def open_run(path):
     """-> (params, series) of one run folder: its logged arguments as strings, and series(tag) -> (steps, values)
     arrays (empty where the tag was never written). Raises ValueError(reason) for what is not a readable run."""
@@ -201,16 +194,17 @@ def one_per_seed(runs):
     for r in sorted(runs, key=lambda r: r["written"]):
         key = (r["env"], r["method"], r["noise"], r["seed"])
         if key in newest:
-            dropped.append(newest[key])
+            dropped.append((newest[key], key))
         newest[key] = r
-    return list(newest.values()), [(d, newest[(d["env"], d["method"], d["noise"], d["seed"])]) for d in dropped]
+    return list(newest.values()), [(d, newest[key]) for d, key in dropped]
 
 
 def read_sweep(sweep, out):
     """-> (runs, unreadable [(path, reason)], duplicates [(dropped, kept)]): every run below `sweep` but not in `out`,
     one per (env, method, noise, seed), each other one named in a warning."""
     runs, unreadable = [], []
-    for path in find_runs(sweep):
+    events = glob.glob(os.path.join(sweep, "**", "events.out.tfevents.*"), recursive=True)
+    for path in sorted({os.path.dirname(p) for p in events}):  # the folders holding event files
         if os.path.abspath(path).startswith(os.path.abspath(out)):
             continue
         try:
@@ -244,10 +238,7 @@ def score_matrices(cells, noise, methods, reference):
 
     Tasks: the environments where every method has runs; runs: the smallest seed count among them (the lowest
     seeds). Atari scores are human-normalised; others are divided by |the reference method's mean| on the env."""
-    tasks = sorted(
-        {e for (n, e, m) in cells if n == noise}
-        & set.intersection(*({e for (n, e, m) in cells if n == noise and m == method} for method in methods))
-    )
+    tasks = sorted(set.intersection(*({e for n, e, m in cells if n == noise and m == method} for method in methods)))
     if not tasks:
         return {}, [], 0, ""
     runs = min(len(cells[(noise, e, m)]) for e in tasks for m in methods)
@@ -355,12 +346,11 @@ def rlhf_section(cells, noise, env, methods, baseline, reps, rows):
     (lower is better for a perplexity: P(method < baseline) there), with 95 % stratified-bootstrap intervals.
     -> markdown lines."""
     runs = {m: cells[(noise, env, m)] for m in methods if (noise, env, m) in cells}
-    task = next(iter(runs.values()))[0]["rlhf"]["task"]
-    tags = [
-        (t, d) for t, d in RLHF_METRICS[task][1] if any(t in r["rlhf"]["metrics"] for rs in runs.values() for r in rs)
-    ]
+    every = [r for rs in runs.values() for r in rs]  # every method's runs
+    task = every[0]["rlhf"]["task"]
+    tags = [(t, d) for t, d in RLHF_METRICS[task][1] if any(t in r["rlhf"]["metrics"] for r in every)]
     setting = ", ".join(
-        f"{k} `{'`/`'.join(sorted({str(r['rlhf']['setting'][k]) for rs in runs.values() for r in rs}))}`"
+        f"{k} `{'`/`'.join(sorted({str(r['rlhf']['setting'][k]) for r in every}))}`"
         for k in ("policy", "dataset", "reward_model")
     )
     lines = [
@@ -375,7 +365,7 @@ def rlhf_section(cells, noise, env, methods, baseline, reps, rows):
     ]
     start = []
     for t, _ in tags:
-        v = [x for x in logged([r for rs in runs.values() for r in rs], t, "initial") if np.isfinite(x)]
+        v = [x for x in logged(every, t, "initial") if np.isfinite(x)]
         start.append(f"{np.mean(v):.3f}" if v else "–")
     lines.append("| update 0 | " + " | ".join(start) + " |")
     for m, rs in runs.items():
@@ -393,7 +383,7 @@ def rlhf_section(cells, noise, env, methods, baseline, reps, rows):
                                             initial=initial, seeds=seeds))  # fmt: skip
         lines.append(f"| {m} | " + " | ".join(cols) + " |")
     directed = [(t, d) for t, d in tags if d != 0]
-    if baseline in runs and len(runs) > 1 and directed:
+    if len(runs) > 1 and directed:  # the baseline is one of them (reference() picks it from `methods`)
         lines += ["", *rlhf_improvement(runs, baseline, directed, reps)]
     return lines + [""]
 
@@ -462,17 +452,15 @@ def robust_section(cells, noise, methods, baseline, reps, out, family, rows):
         "|---|---|---|---|---|",
     ]
     size = {"tasks": len(tasks), "runs": runs, "scores": how}
+    poi = f"P(> {baseline})"  # robust.csv's name of the probability of improvement (none for the baseline itself)
     for i, m in enumerate(methods):
         cols = {k: stats.interval(func, matrices[m], reps=reps, seed=i) for k, func in ROBUST.items()}
-        if m != baseline and baseline in matrices:
-            cols[f"P(> {baseline})"] = stats.interval(
+        if m != baseline:
+            cols[poi] = stats.interval(
                 stats.probability_of_improvement, matrices[m], matrices[baseline], reps=reps, seed=i
             )
-        poi = cols.get(f"P(> {baseline})")
-        lines.append(
-            f"| {m} | {ci(*cols['IQM'])} | {ci(*cols['mean'])} | {ci(*cols['optimality gap'])} | "
-            f"{ci(*poi) if poi else '–'} |"
-        )
+        shown = [ci(*v) for v in cols.values()] + (["–"] if m == baseline else [])
+        lines.append(f"| {m} | {' | '.join(shown)} |")
         rows += [
             dict(noise=noise, method=m, statistic=k, point=p, lo=lo, hi=hi, **size) for k, (p, lo, hi) in cols.items()
         ]
@@ -617,13 +605,6 @@ def left_out_section(duplicates, unreadable):
     return lines
 
 
-def write_csv(path, fieldnames, rows):
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fieldnames)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", help="a sweep directory (or any folder holding runs)")
@@ -675,7 +656,10 @@ def main(argv=None):
         f.write("\n".join(lines))
     for name, fields in CSV.items():
         if rows[name] or name != "metrics.csv":
-            write_csv(os.path.join(out, name), fields, rows[name])
+            with open(os.path.join(out, name), "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields)
+                writer.writeheader()
+                writer.writerows(rows[name])
     print("\n".join(lines))
     written = ", metrics.csv" if rows["metrics.csv"] else ""
     print(f"written to {out}/ (report.md, scores.csv, robust.csv{written}{', PNGs' if not args.no_plots else ''})")
