@@ -13,12 +13,14 @@ killed while writing leaves no result (run.sh then runs it again).
 """
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import subprocess
 import sys
 import time
+from importlib.metadata import version
 
 import numpy as np
 
@@ -32,25 +34,19 @@ CURVE_POINTS = 200
 def thin(steps, values, points=CURVE_POINTS):
     """At most `points` evenly spaced entries of a series, the first and the last always among them."""
     n = len(values)
-    if n <= points:
-        idx = np.arange(n)
-    else:
-        idx = np.unique(np.linspace(0, n - 1, points).round().astype(int))
+    idx = np.arange(n) if n <= points else np.unique(np.linspace(0, n - 1, points).round().astype(int))
     return [int(s) for s in np.asarray(steps)[idx]], [round(float(v), 3) for v in np.asarray(values)[idx]]
 
 
 def code_version():
     """The commit of the code that ran (this file's checkout), and whether its tracked files had changes."""
+
+    def git(*a, check=False):
+        return subprocess.run(["git", "-C", ROOT, *a], capture_output=True, text=True, check=check).stdout.strip()
+
     try:
-        commit = subprocess.run(
-            ["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = bool(
-            subprocess.run(
-                ["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
-            ).stdout.strip()
-        )
-        return {"commit": commit, "dirty": dirty}
+        commit = git("rev-parse", "HEAD", check=True)
+        return {"commit": commit, "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
     except (OSError, subprocess.CalledProcessError):
         return {"commit": None, "dirty": None}
 
@@ -58,12 +54,8 @@ def code_version():
 def versions():
     out = {"python": platform.python_version()}
     for name in ("torch", "gymnasium", "numpy", "mujoco", "box2d", "ale_py"):
-        try:
-            from importlib.metadata import version
-
+        with contextlib.suppress(Exception):  # not installed
             out[name] = version(name.replace("_", "-"))
-        except Exception:
-            pass
     return out
 
 
@@ -73,15 +65,13 @@ def result(run_dir):
     steps, returns = series("charts/episodic_return")
     if len(returns) == 0:
         raise ValueError("no finished training episode")
-    running = report.last10_curve(returns)
     eval_steps, eval_returns = series("eval/episodic_return")
     sign_steps, sign = series("charts/adv_sign_change_rate")
-    noise = report.noise_level(params)
-    curve_steps, curve = thin(steps, running)
+    curve_steps, curve = thin(steps, report.last10_curve(returns))
     return {
         "method": params.get("exp_name", "?"),
         "env": params.get("env_id", "?"),
-        "noise": noise,
+        "noise": report.noise_level(params),
         "seed": int(params["seed"]) if str(params.get("seed", "")).lstrip("-").isdigit() else params.get("seed"),
         "last_step": int(max(steps[-1], eval_steps[-1] if len(eval_steps) else 0)),
         "episodes": len(returns),
@@ -111,12 +101,6 @@ def write_json(path, data):
     os.replace(tmp, path)
 
 
-def write(run_dir, out):
-    data = result(run_dir)
-    write_json(out, data)
-    return data
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
@@ -125,7 +109,8 @@ def main(argv=None):
     parser.add_argument("out", help="the result file to write (JSON)")
     args = parser.parse_args(argv)
     try:
-        data = write(args.run_dir, args.out)
+        data = result(args.run_dir)
+        write_json(args.out, data)
     except ValueError as e:
         print(f"results.py: error: {args.run_dir}: {e}", file=sys.stderr)
         return 1
