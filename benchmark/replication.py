@@ -50,6 +50,7 @@ METRICS = [
 # the paper, but the authors' logged score is a deterministic evaluation, the secondary metric (docs/replication.md)
 PAPER_COLUMN = "paper (30 seeds; which score it is: see the page)"
 REPS = 10_000
+COLORS = {"DA2C": "C0", "DSA2C": "C1", "DA2C_scaled": "C2"}  # each arm's, in curves.png
 
 
 def student_t_sf(t, df):
@@ -115,11 +116,9 @@ def decide(comparison):
     _, lo, hi = comparison["diff"]
     p = comparison["welch"][2]
     if lo > 0 and p < 0.05:
-        size = (
-            "the paper's difference of 73 lies in the interval"
-            if lo <= PAPER_DIFF <= hi
-            else ("an effect of another size: the paper's 73 lies outside the interval")
-        )
+        size = "the paper's difference of 73 lies in the interval"
+        if not lo <= PAPER_DIFF <= hi:
+            size = "an effect of another size: the paper's 73 lies outside the interval"
         return "replicated", f"the interval lies above 0 and Welch's p < 0.05; {size}"
     if hi < PAPER_DIFF:  # the decision rule's rows are read in order: this comes before "inconclusive"
         why = "it does not lie above 0" if lo <= 0 else "it lies above 0 but Welch's p is not below 0.05"
@@ -167,9 +166,6 @@ def load(folder, arms=ARMS, check=check):
 
 def scores(arm_results, metric):
     return np.array([r[metric] for _, r in sorted(arm_results.items()) if r[metric] is not None], dtype=np.float64)
-
-
-COLORS = {"DA2C": "C0", "DSA2C": "C1", "DA2C_scaled": "C2"}
 
 
 def plot_finals(ax, arms, colors, paper=True):

@@ -47,6 +47,13 @@ SCRIPTS = {
         16000,
     ),
 }
+# each script's loss as its defaults and the paper have it (alpha 0.5, Z = -1): only beta differs between the arms
+LOSS_FLAGS = {
+    "sppo_atari": dict(clip_coef=0.1, ent_coef=0.01, vf_coef=0.5),
+    "sa2c_atari": dict(ent_coef=0.01, vf_coef=0.25),
+    "sppo_continuous_discrete": dict(clip_coef=0.2, ent_coef=0.0, vf_coef=0.5),
+    "sa2c_continuous_discrete": dict(ent_coef=0.0, vf_coef=0.5),
+}
 
 
 def make_batch(script, module, n):
@@ -71,15 +78,6 @@ def make_batch(script, module, n):
     else:
         optimizer = module.RMSpropTF(agent.parameters(), lr=7e-4, rho=0.99, eps=1e-5)
     return agent, optimizer, (obs, actions, logprobs, torch.randn(n), torch.randn(n), values)
-
-
-# each script's loss as its defaults and the paper have it (alpha 0.5, Z = -1): only beta differs between the arms
-LOSS_FLAGS = {
-    "sppo_atari": dict(clip_coef=0.1, ent_coef=0.01, vf_coef=0.5),
-    "sa2c_atari": dict(ent_coef=0.01, vf_coef=0.25),
-    "sppo_continuous_discrete": dict(clip_coef=0.2, ent_coef=0.0, vf_coef=0.5),
-    "sa2c_continuous_discrete": dict(ent_coef=0.0, vf_coef=0.5),
-}
 
 
 def minibatch_loss(script, module, agent, batch, mb, beta):
@@ -151,11 +149,9 @@ def end_to_end_sps(script, beta, repeats, timesteps):
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", choices=list(SCRIPTS), default="sppo_atari")
-    parser.add_argument(
-        "--beta", type=float, default=None, help="the beta > 0 arm (default: the paper's for the script)"
-    )
+    parser.add_argument("--beta", type=float, help="the beta > 0 arm (default: the paper's for the script)")
     parser.add_argument("--repeats", type=int, default=4)
-    parser.add_argument("--timesteps", type=int, default=None, help="steps per end-to-end run (default: per script)")
+    parser.add_argument("--timesteps", type=int, help="steps per end-to-end run (default: per script)")
     args = parser.parse_args()
     beta = args.beta if args.beta is not None else SCRIPTS[args.script][0]
     timesteps = args.timesteps or SCRIPTS[args.script][3]
