@@ -11,6 +11,7 @@ import time
 
 import fork_server
 import pytest
+import script_runs
 from conftest import ROOT
 
 pytestmark = pytest.mark.slow  # end-to-end: runs a script (seconds each); the quick loop is -m "not slow"
@@ -363,29 +364,28 @@ def scalars(run_dir):
 def test_slurm_array_finishes_through_grace_signals_and_requeues_exactly(tmp_path):
     """An array that asks for a grace signal and requeues, for runs longer than a slice: each slice checkpoints on
     the signal and requeues itself until the run is done, and the tensorboard view equals an uninterrupted run's.
-    The grace signal is delivered by the test (see wait_for_sweep), 12 updates into each slice."""
+    The grace signal is delivered by the test (see wait_for_sweep), 10 updates into each slice: a run of 30 updates
+    is three slices, so a resumed slice is itself stopped and requeued."""
     start_slurm()
     sweep = str(tmp_path / "sweep")
     flags = ["--env-backend", "gymnasium", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2",
-             "--update-epochs", "1", "--total-timesteps", "3200", "--env-threads", "1"]  # fmt: skip
+             "--update-epochs", "1", "--total-timesteps", "1920", "--env-threads", "1"]  # fmt: skip
     argv = ["--script", "sppo_atari", "--envs", "Breakout", "--seeds", "1 2", "--methods", "PPO=1:0", "--sweep-dir",
             sweep, "--slurm", "--time", "00:10:00", "--grace", "60", "--max-requeues", "20", "--", *flags]  # fmt: skip
     p = sh(*argv, check=0)
     assert "submitted array job" in p.stdout
     assert "#SBATCH --signal=B:TERM@60" in open(os.path.join(sweep, "sbatch.sh")).read()
-    wait_for_sweep(sweep, 600, signal_after_updates=12)
+    wait_for_sweep(sweep, 600, signal_after_updates=10)
     summary = sh("--summary", sweep).stdout
     assert "2 done (2 resumed)" in summary, summary  # both were stopped and resumed at least once
     requeues = sum(int(open(f).read()) for f in glob.glob(os.path.join(sweep, "requeues", "*")))
-    assert requeues >= 6 and f"; {requeues} requeues" in summary  # 50 updates a run, a signal every 12
+    assert requeues >= 4 and f"; {requeues} requeues" in summary  # 30 updates a run, a signal 10 into each slice
     log = open(os.path.join(sweep, "logs", "PPO__Breakout__n0__s1.log")).read()
-    assert "SIGTERM: stopping at the end of this update" in log and "requeue 3 of 20" in log
-    plain = tmp_path / "plain"
-    subprocess.run(
-        [sys.executable, os.path.join(ROOT, "sppo_atari.py"), "--exp-name", "PPO", "--env-id", "Breakout", "--seed",
-         "1", "--bsc", "0", "--alpha", "1", "--beta", "0", *flags, "--run-dir", str(plain), "--run-name", "x"],
-        check=True, capture_output=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=600,
-    )  # fmt: skip
+    assert "SIGTERM: stopping at the end of this update" in log and "requeue 2 of 20" in log
+    plain = tmp_path / "plain"  # one uninterrupted run (through the fork server: the Slurm tasks were plain)
+    script_runs.run(os.path.join(ROOT, "sppo_atari.py"), "--exp-name", "PPO", "--env-id", "Breakout", "--seed", "1",
+                    "--bsc", "0", "--alpha", "1", "--beta", "0", *flags, "--run-dir", str(plain), "--run-name", "x",
+                    timeout=600)  # fmt: skip
     assert scalars(os.path.join(sweep, "jobs", "PPO__Breakout__n0__s1")) == scalars(str(plain / "x"))
 
 
