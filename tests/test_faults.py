@@ -264,10 +264,13 @@ def test_two_resumes_of_one_run_at_once_one_is_refused(tmp_path):
     script = "sppo_continuous_discrete"
     cli(script, *TINY[script], "--run-dir", str(tmp_path), "--run-name", "r", "--stop-after-updates", "1")
     run = str(tmp_path / "r")
-    # every checkpoint of the first takes 6 s: it holds the run for longer than the second needs to start
+    # the first's checkpoints wait for the test's word (a file, 60 s at most): it holds the run until the second has
+    # been refused, however long the second takes to start
+    gate = tmp_path / "second_refused"
     slow = (
-        "import time, symrl_utils.run as r; real = r.save_checkpoint\n"
-        "def slow(*a):\n    time.sleep(6.0); real(*a)\nr.save_checkpoint = slow\n"
+        "import os, time, symrl_utils.run as r; real = r.save_checkpoint; until = time.time() + 60\n"
+        f"def slow(*a):\n    while not os.path.exists({str(gate)!r}) and time.time() < until: time.sleep(0.05)\n"
+        "    real(*a)\nr.save_checkpoint = slow\n"
     )
     first = subprocess.Popen(
         [
@@ -294,6 +297,7 @@ def test_two_resumes_of_one_run_at_once_one_is_refused(tmp_path):
         time.sleep(0.05)
     second = cli(script, "--resume", run)
     one_line(second, 2, "--resume", f"in use by pid {first.pid}")
+    gate.touch()
     out, err = first.communicate(timeout=120)
     assert first.returncode == 0, err
     assert steps(run) == [32 * i for i in range(1, UPDATES + 1)]  # the tensorboard view is whole
