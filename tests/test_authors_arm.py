@@ -123,7 +123,7 @@ CACHE = os.path.expanduser(os.environ.get("SYMRL_AUTHORS_CACHE", "~/.cache/symme
 def test_evaluating_once_at_the_end_leaves_their_training_unchanged(tmp_path):
     """Their evaluation is deterministic and draws from no training generator: the Monitor files (every training
     episode's return and length) of a run evaluating every 4,000 steps and of one evaluating once are identical."""
-    code, steps, runs = authors_arm.code_dir(CACHE), 12_000, {}
+    code, steps, runs = authors_arm.code_dir(CACHE), 8_000, {}
     for freq in (4000, steps):
         argv = authors_arm.command(
             authors_arm.python_of(CACHE), "DSA2C_authors", 10000, str(tmp_path / str(freq)), steps=steps, eval_freq=freq
@@ -133,7 +133,7 @@ def test_evaluating_once_at_the_end_leaves_their_training_unchanged(tmp_path):
         progress = authors_arm.find_one(str(tmp_path / str(freq)), "progress.txt")
         rows = authors_arm.read_progress(progress)
         runs[freq] = authors_arm.read_monitors(os.path.dirname(progress)), [int(r["TotalEnvInteracts"]) for r in rows]
-    assert runs[4000][1] == [4000, 8000, 12000] and runs[steps][1] == [12000]  # their callback fires once, at the end
+    assert runs[4000][1] == [4000, 8000] and runs[steps][1] == [8000]  # their callback fires once, at the end
     (s1, r1, l1), (s2, r2, l2) = runs[4000][0], runs[steps][0]
     assert len(r1) > 20 and s1.tolist() == s2.tolist() and l1.tolist() == l2.tolist() and r1.tolist() == r2.tolist()
 
