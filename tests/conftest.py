@@ -1,3 +1,4 @@
+import gc
 import os
 import sys
 
@@ -32,3 +33,10 @@ def pytest_collection_modifyitems(items):
     # lint first (tests/test_lint.py): seconds, and a failure there is worth seeing before the end-to-end runs
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     items.sort(key=lambda item: (item.path.name != "test_lint.py", rank.get(item.originalname, len(rank))))
+
+
+def pytest_collection_finish(session):
+    # What collection imported (torch, transformers, gymnasium, ...) lives to the end of the session: frozen out of
+    # the cyclic collector's sight, so that each collection walks only what the tests made. pytest alone runs five at
+    # the session's end (to surface unraisable exceptions), and they took 3 s a worker over that heap.
+    gc.freeze()

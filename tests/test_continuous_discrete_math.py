@@ -199,13 +199,15 @@ def agents(module, bins, dtype):
 @pytest.mark.parametrize("bins", [11, None], ids=["discrete", "gaussian"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_act_draws_what_torch_distributions_draw(module, bins, dtype):
+    # torch.default_generator is the CPU generator that torch.manual_seed seeds; seeding it alone skips the lazy
+    # seeding of every accelerator torch.manual_seed also queues, with a stack trace each time (half this test's time)
     for agent, x, seed in agents(module, bins, dtype):
         with torch.no_grad():
-            torch.manual_seed(seed)
+            torch.default_generator.manual_seed(seed)
             dist = reference_dist(agent, x)
             expected = dist.sample()
             expected_logprob, expected_rng = dist.log_prob(expected).sum(-1), torch.get_rng_state()
-            torch.manual_seed(seed)
+            torch.default_generator.manual_seed(seed)
             action, logprob = agent.act(x)
             greedy, _ = agent.act(x, deterministic=True)
         assert torch.equal(action, expected) and torch.equal(logprob, expected_logprob)

@@ -43,8 +43,15 @@ SIBLINGS = {
 
 
 def definitions(name):
+    """The script's top-level functions and classes, and its source's lines."""
     source = open(os.path.join(ROOT, f"{name}.py")).read()
-    return {n.name: n for n in ast.parse(source).body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}, source
+    nodes = {n.name: n for n in ast.parse(source).body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    return nodes, source.splitlines(keepends=True)
+
+
+def text(lines, node):
+    """A top-level definition's lines, as written (ast.get_source_segment splits the whole file again each call)."""
+    return "".join(lines[node.lineno - 1 : node.end_lineno])
 
 
 def without_docstring(node):
@@ -65,7 +72,7 @@ def test_siblings_share_their_common_code_verbatim(pair):
             if allowed[name].startswith("docstring only"):
                 assert without_docstring(a[name]) == without_docstring(b[name]), name
             continue
-        assert ast.get_source_segment(a_source, a[name]) == ast.get_source_segment(b_source, b[name]), (
+        assert text(a_source, a[name]) == text(b_source, b[name]), (
             f"{name} differs between {pair[0]}.py and {pair[1]}.py: make them one text, or say here why not"
         )
     assert set(allowed) <= set(common), set(allowed) - set(common)  # no stale entry
