@@ -83,23 +83,35 @@ def run_script(*argv, **kw):
     return subprocess.run([sys.executable, SCRIPT, *argv], capture_output=True, text=True, cwd=ROOT, **kw)
 
 
-def test_a_bad_authors_dir_is_one_line_with_exit_2(tmp_path):
+def in_process(capsys, *argv):
+    """authors_arm.main(argv) in this process (no process per case: each would only add its imports), as
+    run_script's (returncode, stdout, stderr)."""
+    try:
+        code = authors_arm.main(list(argv))
+    except SystemExit as e:  # argparse's refusals
+        code = e.code
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(argv, code, out, err)
+
+
+def test_a_bad_authors_dir_is_one_line_with_exit_2(tmp_path, capsys):
     for bad, says in ((tmp_path / "missing", "is not a directory"), (tmp_path, "is not a git repository")):
-        out = run_script("--authors-dir", str(bad), "--cache-dir", str(tmp_path / "cache"), "--build-only")
+        out = in_process(capsys, "--authors-dir", str(bad), "--cache-dir", str(tmp_path / "cache"), "--build-only")
         assert out.returncode == 2, out.stderr
         assert out.stderr.count("\n") == 1 and says in out.stderr, out.stderr
-    out = run_script("--cache-dir", str(tmp_path / "cache"), "--build-only")
+    out = in_process(capsys, "--cache-dir", str(tmp_path / "cache"), "--build-only")
     assert out.returncode == 2 and "pass --authors-dir" in out.stderr and out.stderr.count("\n") == 1
-    out = run_script("--seeds", "9-3", "--dry-run")
+    out = in_process(capsys, "--seeds", "9-3", "--dry-run")
     assert out.returncode == 2 and "empty range" in out.stderr
 
 
-def test_a_sweep_whose_jobs_all_have_results_runs_and_builds_nothing(tmp_path):
+def test_a_sweep_whose_jobs_all_have_results_runs_and_builds_nothing(tmp_path, capsys):
     results = tmp_path / "results"
     results.mkdir()
     for name, _, _ in authors_arm.jobs((10000, 10001)):
         (results / f"{name}.json").write_text(json.dumps({"method": name}))
-    out = run_script("--seeds", "10000-10001", "--results", str(results), "--cache-dir", str(tmp_path / "cache"))
+    argv = ("--seeds", "10000-10001", "--results", str(results), "--cache-dir", str(tmp_path / "cache"))
+    out = in_process(capsys, *argv)
     assert out.returncode == 0, out.stderr
     assert "4 of 4 jobs have a result" in out.stdout and not (tmp_path / "cache").exists()
 
