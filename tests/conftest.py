@@ -16,16 +16,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-# The longest tests (25-115 s each with `-n 2` on 2 idle cores, 2026-12-23), started first so that `-n 2` does not end
-# on one of them with the other worker idle. A renamed test only loses its place in the queue.
+# The longest tests (35-115 s each with `-n 1` beside the authors' sweep, 2026-12-23), started first so that `-n 2`
+# does not end on one of them with the other worker idle. A renamed test only loses its place in the queue.
 LONG_FIRST = (
     "test_slurm_array_finishes_through_grace_signals_and_requeues_exactly",
     "test_evaluating_once_at_the_end_leaves_their_training_unchanged",  # where the authors' venv is built
-    "test_two_process_accelerate_launch",
-    "test_the_offline_policy_conversion_keeps_the_logits",
     "test_rlhf_cpu_preset_on_tiny_models_through_run_sh_into_a_report",
+    "test_the_offline_policy_conversion_keeps_the_logits",
     "test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice",
-    "test_two_resumes_of_one_run_at_once_one_is_refused",
+    "test_two_process_accelerate_launch",
+    "test_two_tuners_share_one_study",
+    "test_a_sweep_job_killed_before_its_first_checkpoint_counts_once",
 )
 
 
