@@ -48,7 +48,7 @@ if [ "$conf" != "$(cat /etc/slurm/slurm.conf 2>/dev/null)" ]; then
   printf '%s\n' "$conf" >/etc/slurm/slurm.conf
   if pgrep -x slurmctld >/dev/null; then  # started with another configuration: restart both daemons on this one
     scontrol shutdown >/dev/null 2>&1
-    for _ in $(seq 1 30); do pgrep -x 'slurmctld|slurmd' >/dev/null || break; sleep 1; done
+    for _ in $(seq 1 30); do pgrep -x slurmctld >/dev/null || pgrep -x slurmd >/dev/null || break; sleep 1; done
   fi
 fi
 if sinfo -h -o %T 2>/dev/null | grep -q idle; then exit 0; fi

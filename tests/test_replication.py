@@ -123,7 +123,7 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     short["last_step"] = 100_000
     (tmp_path / "short.json").write_text(json.dumps(short))
     (tmp_path / "broken.json").write_text("{")
-    assert replication.main([str(tmp_path), "--reps", "500"]) == 0
+    assert replication.main([str(tmp_path), "--reps", "500", "--no-plots"]) == 0  # the figure: the committed reports
     md = (tmp_path / "report.md").read_text()
     assert "DA2C 30 / 30, DSA2C 30 / 30" in md and "Interim" not in md
     assert "**replicated**: the interval lies above 0" in md
@@ -134,7 +134,7 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     assert "`wrong.json`: optimizer is 'rmsprop', not 'torch-rmsprop'" in md
     assert "`short.json`: unfinished (step 100000)" in md
     assert "`broken.json`: unreadable" in md
-    assert (tmp_path / "curves.png").stat().st_size > 0
+    assert not (tmp_path / "curves.png").exists()
     rows = (tmp_path / "summary.csv").read_text().splitlines()
     assert rows[0] == "metric,arm,n,mean,se,seeds" and len(rows) == 5  # 2 metrics x 2 arms
 
@@ -183,8 +183,12 @@ def test_the_committed_reports_are_what_the_committed_results_give(tmp_path, mon
         os.path.join("authors", "summary.csv"),
     ):
         os.remove(folder / name)
+    for figure in ("curves.png", os.path.join("authors", "curves.png")):
+        os.remove(folder / figure)
     assert replication.main(["docs/results/replication"]) == 0  # with its figure: report.md links it
     assert replication_authors.main(["docs/results/replication"]) == 0
+    for figure in ("curves.png", os.path.join("authors", "curves.png")):
+        assert (folder / figure).stat().st_size > 0, figure  # drawn again
     for name in (
         "report.md",
         "summary.csv",
