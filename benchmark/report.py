@@ -448,7 +448,7 @@ def robust_section(cells, noise, methods, baseline, reps, out, family, rows):
         f"Robust statistics over {len(tasks)} environments × {runs} runs, scores {how}; 95 % percentile "
         f"intervals from {reps} stratified bootstrap replicates (Agarwal et al., 2021):",
         "",
-        f"| method | IQM | mean | optimality gap | P(method > {baseline}) |",
+        f"| method | {' | '.join(ROBUST)} | P(method > {baseline}) |",  # the columns of `cols` below, in order
         "|---|---|---|---|---|",
     ]
     size = {"tasks": len(tasks), "runs": runs, "scores": how}

@@ -39,6 +39,6 @@ def pytest_collection_modifyitems(items):
 def pytest_collection_finish(session):
     # What collection imported (torch, transformers, gymnasium, ...) lives to the end of the session: frozen out of
     # the cyclic collector's sight, so that each collection walks only what the tests made. pytest alone runs five at
-    # the session's end (to surface unraisable exceptions): after the whole fast tier in one process, each took 0.41 s
-    # of CPU time over that heap, 0.16 s with it frozen.
+    # the session's end (to surface unraisable exceptions): after the whole fast tier in one process (beside the authors'
+    # sweep), each took 0.41 s of CPU time over that heap, 0.16 s with it frozen.
     gc.freeze()

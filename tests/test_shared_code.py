@@ -63,7 +63,7 @@ def without_docstring(node):
 
 @pytest.mark.parametrize("pair", SIBLINGS, ids=lambda p: " = ".join(p))
 def test_siblings_share_their_common_code_verbatim(pair):
-    (a, a_source), (b, b_source) = definitions(pair[0]), definitions(pair[1])
+    (a, a_lines), (b, b_lines) = definitions(pair[0]), definitions(pair[1])
     allowed = SIBLINGS[pair]
     common = sorted(set(a) & set(b))
     assert len(common) >= 5, common  # the parse found the scripts' definitions
@@ -72,7 +72,7 @@ def test_siblings_share_their_common_code_verbatim(pair):
             if allowed[name].startswith("docstring only"):
                 assert without_docstring(a[name]) == without_docstring(b[name]), name
             continue
-        assert text(a_source, a[name]) == text(b_source, b[name]), (
+        assert text(a_lines, a[name]) == text(b_lines, b[name]), (
             f"{name} differs between {pair[0]}.py and {pair[1]}.py: make them one text, or say here why not"
         )
     assert set(allowed) <= set(common), set(allowed) - set(common)  # no stale entry
