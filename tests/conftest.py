@@ -2,6 +2,8 @@ import gc
 import os
 import sys
 
+import pytest
+
 # One thread per process, in every test and every script a test starts (they inherit the environment): `-n 2` runs
 # two workers on two cores, and OpenMP's default of one thread per core would put four spinning threads there.
 # Oversubscribed, a small matmul waits on the other threads' spin: tiny-network tests ran 30x slower (9 s for
@@ -30,10 +32,28 @@ LONG_FIRST = (
 )
 
 
+# The files whose quick tests import a large library that the other quick tests do not: transformers (with a model:
+# peft and scipy too) and scipy.stats. Their quick tests are one xdist group (`--dist loadgroup`, pytest.ini), run
+# by one worker, so that only one worker pays those imports (split over both, each did: the fast tier took 28-34 s of
+# user CPU time, 24-25 s grouped, on 2 idle cores on 2026-12-23; docs/tests.md). Their slow tests are spread as any
+# other.
+ONE_WORKER = (
+    "test_rlhf_value_model.py",
+    "test_rlhf_rm_order.py",
+    "test_rlhf_tldr_math.py",
+    "test_rlhf_run.py",
+    "test_replication.py",
+    "test_stats.py",
+)
+
+
 def pytest_collection_modifyitems(items):
     # lint first (tests/test_lint.py): seconds, and a failure there is worth seeing before the end-to-end runs
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     items.sort(key=lambda item: (item.path.name != "test_lint.py", rank.get(item.originalname, len(rank))))
+    for item in items:
+        if item.path.name in ONE_WORKER and not item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.xdist_group("large-imports"))
 
 
 def pytest_collection_finish(session):
