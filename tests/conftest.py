@@ -47,13 +47,31 @@ ONE_WORKER = (
 )
 
 
+# The files whose slow tests share state that each process builds once, so that a worker running any of them pays for
+# it: the RLHF files' module fixtures (the tiny models, the SFT policy and reward model cached under them, a two-update
+# run), the Atari and continuous files' trained checkpoints, and test_docs.py's blocks (`run_block` first runs every
+# earlier block its process has not run). The slow tests of each file are one group: split over both workers, each
+# built the state (the docs blocks, 190 s of the two workers' time, ran up to twice).
+SHARED_STATE = (
+    "test_docs.py",
+    "test_rlhf_imdb_run.py",
+    "test_rlhf_tldr_run.py",
+    "test_sppo_atari_run.py",
+    "test_sa2c_atari_run.py",
+    "test_continuous_discrete_run.py",
+)
+
+
 def pytest_collection_modifyitems(items):
     # lint first (tests/test_lint.py): seconds, and a failure there is worth seeing before the end-to-end runs
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     items.sort(key=lambda item: (item.path.name != "test_lint.py", rank.get(item.originalname, len(rank))))
     for item in items:
-        if item.path.name in ONE_WORKER and not item.get_closest_marker("slow"):
+        slow = item.get_closest_marker("slow") is not None
+        if item.path.name in ONE_WORKER and not slow:
             item.add_marker(pytest.mark.xdist_group("large-imports"))
+        elif item.path.name in SHARED_STATE and slow:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
 
 
 def pytest_collection_finish(session):
