@@ -18,8 +18,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-# The longest tests (35-115 s each with `-n 1` beside the authors' sweep, 2026-12-23), started first so that `-n 2`
-# does not end on one of them with the other worker idle. A renamed test only loses its place in the queue.
+# The longest tests (35-115 s each with `-n 1` beside the authors' sweep, 2026-12-23), first in the order below. Under
+# `--dist loadgroup` (pytest.ini) xdist hands out the groups first, largest first (ONE_WORKER and SHARED_STATE below),
+# then the tests in no group in this order: the six of these in no group start before the short ones, so that `-n 2`
+# does not end on one of them with the other worker idle. The other two (the GGUF conversion and the two-process
+# launch) are in test_rlhf_imdb_run.py's group, which they open. A renamed test only loses its place in the queue.
 LONG_FIRST = (
     "test_slurm_array_finishes_through_grace_signals_and_requeues_exactly",
     "test_evaluating_once_at_the_end_leaves_their_training_unchanged",  # where the authors' venv is built
@@ -63,7 +66,8 @@ SHARED_STATE = (
 
 
 def pytest_collection_modifyitems(items):
-    # lint first (tests/test_lint.py): seconds, and a failure there is worth seeing before the end-to-end runs
+    # lint first (tests/test_lint.py): seconds, and a failure there is worth seeing before the end-to-end runs (in one
+    # process, as the fast tier runs; under `-n 2` it is the first of the tests in no group)
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     items.sort(key=lambda item: (item.path.name != "test_lint.py", rank.get(item.originalname, len(rank))))
     for item in items:
