@@ -345,7 +345,8 @@ def slug(values: dict) -> str:
 
 
 def run_command(args: Args, values: dict, env_id, seed: int, run_name: str) -> list:
-    argv = [sys.executable, os.path.join(ROOT, f"{args.script}.py")]
+    # the runs' interpreter: $PYTHON, as benchmark/run.sh reads it (e.g. another venv's python), else this one
+    argv = [os.environ.get("PYTHON") or sys.executable, os.path.join(ROOT, f"{args.script}.py")]
     argv += ["--env-id", env_id] if env_id else []
     argv += ["--seed", str(seed)]
     for name, value in values.items():

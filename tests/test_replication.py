@@ -11,6 +11,7 @@ import subprocess
 import sys
 import warnings
 
+import fork_server
 import numpy as np
 import pytest
 import torch
@@ -220,12 +221,12 @@ def test_the_preset_is_the_preregistered_job_list():
 @pytest.mark.slow
 def test_run_sh_results_are_written_then_skipped_on_a_new_machine(tmp_path):
     """A tiny sweep with --results writes one result per job; a second sweep folder (a new machine: no runs, no
-    checkpoints) with the same results folder runs nothing."""
-    env = dict(os.environ, PYTHON=sys.executable)
+    checkpoints) with the same results folder runs nothing. Its jobs and result writers run through the fork server."""
     res = tmp_path / "results"
     argv = ["--script", "sa2c_continuous_discrete", "--envs", "LunarLanderContinuous", "--seeds", "1 2",
             "--methods", "DA2C=1:0", "--noise", "0.05", "--results", str(res), "--workers", "2",
             "--", "--total-timesteps", "1600", "--eval-every", "0", "--eval-episodes", "1"]  # fmt: skip
+    env = fork_server.run_sh_environment(argv, dict(os.environ, PYTHON=sys.executable))
     first = subprocess.run(["bash", RUN, "--sweep-dir", str(tmp_path / "a"), *argv], capture_output=True,
                            text=True, env=env, cwd=ROOT, timeout=600)  # fmt: skip
     assert first.returncode == 0, first.stdout + first.stderr

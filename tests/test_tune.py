@@ -3,7 +3,8 @@
 The fast tests run the tuner in-process with the runs replaced by a known function of the values and the seed
 (`seed_score`), so what is tested is the search's bookkeeping: pruning, the fresh seeds' disjointness, the report and
 its verdict, and every refusal before a trial. The slow ones run real tiny runs of sa2c_continuous_discrete.py in
-real processes: a search killed with SIGKILL and resumed, and two tune.py processes sharing one study.
+real processes: a search killed with SIGKILL and resumed (plain processes), and two tune.py processes sharing one
+study (their runs through the fork server, tests/fork_server.py).
 """
 
 import math
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import time
 
+import fork_server
 import pytest
 from conftest import ROOT
 
@@ -145,11 +147,15 @@ def trials(study_dir):
     return [(number, state, params.get(tid)) for tid, number, state in rows]
 
 
-def tuner(study_dir, *more, **kw):
+def tuner(study_dir, *more, forked=False, **kw):
+    """A tune.py process. `forked`: its runs go through the fork server (PYTHON=tests/fork_python, read as run.sh
+    reads it); otherwise each is a plain process, which a SIGKILL of the tuner must take with it (die_with_parent:
+    a forked run is the server's child, and would outlive its worker)."""
     argv = [sys.executable, os.path.join(ROOT, "benchmark", "tune.py"), "--script", "sa2c_continuous_discrete",
             "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.1:10", "--study-dir", study_dir,
             "--recheck-top", "0", "--heartbeat", "1", *more, "--", *TINY]  # fmt: skip
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    env = fork_server.environment(dict(os.environ, PYTHON=fork_server.PYTHON)) if forked else None
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, **kw)
 
 
 @pytest.mark.slow
@@ -180,9 +186,9 @@ def test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice(tmp_pa
 @pytest.mark.timeout(600)
 def test_two_tuners_share_one_study(tmp_path):
     study = str(tmp_path / "study")
-    first = tuner(study, "--n-trials", "4", "--seeds", "1")
+    first = tuner(study, "--n-trials", "4", "--seeds", "1", forked=True)
     time.sleep(3)  # the first creates the study; the second joins it
-    second = tuner(study, "--n-trials", "4", "--seeds", "1")
+    second = tuner(study, "--n-trials", "4", "--seeds", "1", forked=True)
     outs = [first.communicate(timeout=500)[0], second.communicate(timeout=500)[0]]
     assert first.returncode == 0 and second.returncode == 0, outs
     final = trials(study)
