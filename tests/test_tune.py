@@ -154,7 +154,8 @@ def tuner(study_dir, *more, forked=False, **kw):
     argv = [sys.executable, os.path.join(ROOT, "benchmark", "tune.py"), "--script", "sa2c_continuous_discrete",
             "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.1:10", "--study-dir", study_dir,
             "--recheck-top", "0", "--heartbeat", "1", *more, "--", *TINY]  # fmt: skip
-    env = fork_server.environment(dict(os.environ, PYTHON=fork_server.PYTHON)) if forked else None
+    env = dict(os.environ, PYTHON=fork_server.PYTHON if forked else sys.executable)  # never a PYTHON of the caller's
+    env = fork_server.environment(env) if forked else env
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, **kw)
 
 
