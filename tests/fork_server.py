@@ -7,7 +7,9 @@ command (`python tests/fork_server.py SOCKET MODULE ...` is the server; `tests/f
 process). The child is a real process: its own pid, the caller's stdin/stdout/stderr (passed over the socket),
 working directory, environment and argv, and the exit code comes back to the client, which exits with it (or dies
 of the same signal). SIGTERM and SIGINT sent to the client are forwarded to the child, so a test that stops a run
-with a signal works through it too; SIGKILL cannot be forwarded, so a test that kills a run starts a plain process.
+with a signal works through it too. SIGKILL cannot be forwarded: the server kills a child whose client has gone, but a
+moment after the client's death, not with it, so a test that kills a run and at once starts the next (which takes
+the first one's lock) starts plain processes.
 
 What a child shares with its siblings is what the server imported before the fork: those modules' import-time
 state (e.g. huggingface_hub's offline flag, read from the environment the server started with: the suite's,
@@ -19,6 +21,7 @@ import functools
 import json
 import os
 import runpy
+import select
 import signal
 import socket
 import struct
@@ -28,8 +31,8 @@ import tempfile
 import traceback
 
 CLIENT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fork_client.py")
-# `python` for benchmark/run.sh: PYTHON=PYTHON in an environment() runs its jobs through the server (not under Slurm:
-# a job that Slurm kills must take its process with it, and this one is the server's child)
+# `python` for benchmark/run.sh: PYTHON=PYTHON in an environment() runs its jobs through the server, local ones and a
+# Slurm array's (a task that Slurm kills takes its script with it: see wait_or_kill)
 PYTHON = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fork_python")
 # What the server imports once, before it forks a process per command.
 PRELOAD = [
@@ -84,6 +87,26 @@ def run_script(request: dict, fds: list):
         os._exit(code)
 
 
+def wait_or_kill(conn: socket.socket, pid: int):
+    """In the reporter: return when the child has exited, or SIGKILL it when its client has gone first (the client
+    sends nothing after its request, so its end of the socket reads empty only once it is closed, at its death): a
+    client killed with SIGKILL takes its script with it, as a plain process would be, a moment later."""
+    pidfd = os.pidfd_open(pid)
+    while True:
+        ready, _, _ = select.select([conn, pidfd], [], [])
+        if pidfd in ready:
+            break
+        try:
+            gone = not conn.recv(1)
+        except OSError:
+            gone = True
+        if gone:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            break
+    os.close(pidfd)
+
+
 def serve(path: str, preload: list):
     """Import `preload`, then per connection fork a reporter, which forks the command's process, sends the client
     its pid, waits for it and sends its exit code and CPU seconds. The server itself never waits: it can start
@@ -116,6 +139,7 @@ def serve(path: str, preload: list):
                 os.close(fd)
             with contextlib.suppress(OSError):  # a client that is gone (killed) is not told
                 conn.sendall(struct.pack("i", pid))
+            wait_or_kill(conn, pid)
             _, status, usage = os.wait4(pid, 0)
             with contextlib.suppress(OSError):
                 conn.sendall(struct.pack("id", os.waitstatus_to_exitcode(status), usage.ru_utime + usage.ru_stime))
@@ -164,10 +188,10 @@ def environment(env: dict | None = None) -> dict:
 
 
 def run_sh_environment(argv, env: dict) -> dict:
-    """`env` for `bash benchmark/run.sh argv`, with PYTHON=PYTHON so that its local jobs run through the server. A dry
-    run, a summary or help starts no job (and no server is started for them); a Slurm array's jobs must stay
-    Slurm's own processes: those get `env` as it is."""
-    if any(flag in argv for flag in ("--slurm", "--dry-run", "--summary", "--help", "-h")):
+    """`env` for `bash benchmark/run.sh argv`, with PYTHON=PYTHON so that its jobs (local, or a Slurm array's tasks)
+    run through the server. A dry run, a summary or help starts no job (and no server is started for them): those
+    get `env` as it is."""
+    if any(flag in argv for flag in ("--dry-run", "--summary", "--help", "-h")):
         return env
     return environment(dict(env, PYTHON=PYTHON))
 

@@ -669,7 +669,7 @@ def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path, ca
         "--eval-episodes",
         "1",
     ]
-    env = dict(os.environ, PYTHON=sys.executable)
+    env = fork_server.run_sh_environment(argv, dict(os.environ, PYTHON=sys.executable))  # its job through the server
     proc = subprocess.Popen(
         argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
     )
@@ -681,8 +681,8 @@ def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path, ca
     os.killpg(proc.pid, signal.SIGKILL)  # no checkpoint yet: --checkpoint-every 0
     proc.wait()
     run = os.path.join(sweep, "jobs", "DPPO__InvertedDoublePendulum__n0__s1")
-    # the killed job is dead once the OS drops its lock (a large process takes a moment to exit; CI once saw the
-    # rerun find the job still "running elsewhere")
+    # the killed job is dead once the OS drops its lock (the server kills it when its client dies, and a large
+    # process takes a moment to exit; CI once saw the rerun find the job still "running elsewhere")
     fd = os.open(os.path.join(run, ".job.lock"), os.O_RDWR)
     while True:
         try:
@@ -693,10 +693,7 @@ def test_a_sweep_job_killed_before_its_first_checkpoint_counts_once(tmp_path, ca
             time.sleep(0.1)
     os.close(fd)
     assert not os.path.exists(os.path.join(run, "checkpoint.pt")) and glob.glob(os.path.join(run, "events.*"))
-    # the rerun's job through the fork server (nothing is killed now)
-    p = subprocess.run(
-        argv, cwd=ROOT, env=fork_server.run_sh_environment(argv, env), capture_output=True, text=True, timeout=600
-    )
+    p = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert "1 done (0 resumed)" in p.stdout, p.stdout + p.stderr
     assert glob.glob(os.path.join(sweep, "jobs", "*")) == [run]  # the rerun reused the job's directory
     assert steps(run) == [64 * i for i in range(1, 201)]  # each update once

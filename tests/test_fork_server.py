@@ -1,11 +1,12 @@
 """The fork server that the end-to-end tests start scripts through (tests/fork_server.py) behaves as a plain
 `python` would for them: argv, cwd, environment, stdin/stdout/stderr, the exit code, death by a signal, and
-SIGTERM forwarded to the child, which is a process of its own."""
+SIGTERM forwarded to the child, which is a process of its own and dies when its client is killed."""
 
 import os
 import signal
 import subprocess
 import sys
+import time
 
 import fork_server
 import pytest
@@ -80,3 +81,26 @@ def test_a_plain_python_reaches_the_real_interpreter_through_fork_python():
     env = fork_server.environment()
     p = subprocess.run([fork_server.PYTHON, "-c", "import sys; print(sys.executable)"], env=env, **CAPTURE)
     assert p.returncode == 0 and p.stdout.strip() == sys.executable
+
+
+def test_a_child_whose_client_is_killed_is_killed_too():
+    """SIGKILL cannot be forwarded: the server kills the child once its client has gone, as a plain process would be."""
+    env = fork_server.environment()
+    program = "import os, time\nprint(os.getpid(), flush=True)\ntime.sleep(120)"
+    proc = subprocess.Popen([*fork_server.command(), "-c", program], env=env, stdout=subprocess.PIPE, text=True)
+    child = int(proc.stdout.readline())
+    proc.kill()
+    proc.wait(timeout=30)
+    deadline = time.time() + 30
+    while alive(child):
+        assert time.time() < deadline, "the child outlived its killed client"
+        time.sleep(0.05)
+
+
+def alive(pid):
+    """Whether `pid` runs (a zombie, dead and not yet reaped by its reporter, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

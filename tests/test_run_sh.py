@@ -382,7 +382,7 @@ def test_slurm_array_finishes_through_grace_signals_and_requeues_exactly(tmp_pat
     assert requeues >= 4 and f"; {requeues} requeues" in summary  # 30 updates a run, a signal 10 into each slice
     log = open(os.path.join(sweep, "logs", "PPO__Breakout__n0__s1.log")).read()
     assert "SIGTERM: stopping at the end of this update" in log and "requeue 2 of 20" in log
-    plain = tmp_path / "plain"  # one uninterrupted run (through the fork server: the Slurm tasks were plain)
+    plain = tmp_path / "plain"  # one uninterrupted run
     script_runs.run(os.path.join(ROOT, "sppo_atari.py"), "--exp-name", "PPO", "--env-id", "Breakout", "--seed", "1",
                     "--bsc", "0", "--alpha", "1", "--beta", "0", *flags, "--run-dir", str(plain), "--run-name", "x",
                     timeout=600)  # fmt: skip

@@ -3,8 +3,8 @@
 The fast tests run the tuner in-process with the runs replaced by a known function of the values and the seed
 (`seed_score`), so what is tested is the search's bookkeeping: pruning, the fresh seeds' disjointness, the report and
 its verdict, and every refusal before a trial. The slow ones run real tiny runs of sa2c_continuous_discrete.py in
-real processes: a search killed with SIGKILL and resumed (plain processes), and two tune.py processes sharing one
-study (their runs through the fork server, tests/fork_server.py).
+real processes: a search killed with SIGKILL and resumed, and two tune.py processes sharing one study (their runs
+through the fork server, tests/fork_server.py).
 """
 
 import math
@@ -147,15 +147,13 @@ def trials(study_dir):
     return [(number, state, params.get(tid)) for tid, number, state in rows]
 
 
-def tuner(study_dir, *more, forked=False, **kw):
-    """A tune.py process. `forked`: its runs go through the fork server (PYTHON=tests/fork_python, read as run.sh
-    reads it); otherwise each is a plain process, which a SIGKILL of the tuner must take with it (die_with_parent:
-    a forked run is the server's child, and would outlive its worker)."""
+def tuner(study_dir, *more, **kw):
+    """A tune.py process, whose runs go through the fork server (PYTHON=tests/fork_python, read as run.sh reads it;
+    never a PYTHON of the caller's). A run whose client is killed is killed by the server too."""
     argv = [sys.executable, os.path.join(ROOT, "benchmark", "tune.py"), "--script", "sa2c_continuous_discrete",
             "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.1:10", "--study-dir", study_dir,
             "--recheck-top", "0", "--heartbeat", "1", *more, "--", *TINY]  # fmt: skip
-    env = dict(os.environ, PYTHON=fork_server.PYTHON if forked else sys.executable)  # never a PYTHON of the caller's
-    env = fork_server.environment(env) if forked else env
+    env = fork_server.environment(dict(os.environ, PYTHON=fork_server.PYTHON))
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, **kw)
 
 
@@ -187,9 +185,9 @@ def test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice(tmp_pa
 @pytest.mark.timeout(600)
 def test_two_tuners_share_one_study(tmp_path):
     study = str(tmp_path / "study")
-    first = tuner(study, "--n-trials", "4", "--seeds", "1", forked=True)
+    first = tuner(study, "--n-trials", "4", "--seeds", "1")
     time.sleep(3)  # the first creates the study; the second joins it
-    second = tuner(study, "--n-trials", "4", "--seeds", "1", forked=True)
+    second = tuner(study, "--n-trials", "4", "--seeds", "1")
     outs = [first.communicate(timeout=500)[0], second.communicate(timeout=500)[0]]
     assert first.returncode == 0 and second.returncode == 0, outs
     final = trials(study)
