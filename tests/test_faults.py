@@ -579,9 +579,9 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
             real(state, path)
         r.save_checkpoint = slow
         m.main(*m.parse_args(sys.argv[1:]))""")
-    proc = subprocess.Popen(
+    proc = subprocess.Popen(  # through the fork server: it forwards each signal to the run
         [
-            sys.executable,
+            *fork_server.command(),
             "-c",
             program,
             *TINY[script],
@@ -597,7 +597,7 @@ def test_a_second_signal_during_the_checkpoint_write_breaks_nothing(script, tmp_
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        env=fork_server.environment(dict(os.environ, OMP_NUM_THREADS="1")),
     )
     for line in proc.stdout:
         if line.startswith("update 2/"):

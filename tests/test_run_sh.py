@@ -163,7 +163,7 @@ def test_a_killed_job_resumes_from_its_checkpoint(tmp_path):
     proc = subprocess.Popen(
         ["bash", RUN, *args],
         cwd=ROOT,
-        env=dict(os.environ, PYTHON=sys.executable),
+        env=fork_server.run_sh_environment(args, dict(os.environ, PYTHON=sys.executable)),  # the job forked
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

@@ -7,6 +7,7 @@ real processes: a search killed with SIGKILL and resumed, and two tune.py proces
 through the fork server, tests/fork_server.py).
 """
 
+import glob
 import math
 import os
 import signal
@@ -157,16 +158,24 @@ def tuner(study_dir, *more, **kw):
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, **kw)
 
 
+def second_trial_running(study):
+    """A trial is complete (both its seeds' runs logged), and a third run's log has an update line: the second
+    trial's first run is under way, and the trial stays running until its second seed's run ends too."""
+    if not os.path.exists(os.path.join(study, "study.db")) or "COMPLETE" not in [t[1] for t in trials(study)]:
+        return False
+    logs = glob.glob(os.path.join(study, "logs", "*.log"))
+    return len(logs) > 2 and "\nupdate " in open(max(logs, key=os.path.getmtime)).read()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice(tmp_path):
     study = str(tmp_path / "study")
     p = tuner(study, "--n-trials", "2", "--seeds", "2", start_new_session=True)
     deadline = time.time() + 300
-    while time.time() < deadline and not any(s == "COMPLETE" for _, s, _ in (trials(study) if os.path.exists(
-            os.path.join(study, "study.db")) else [])):  # fmt: skip
-        time.sleep(0.5)
-    time.sleep(2)  # into the second trial's runs
+    while not second_trial_running(study):  # its first run has logged an update: kill the search mid-trial
+        assert time.time() < deadline and p.poll() is None, trials(study) if os.path.exists(study) else "no study"
+        time.sleep(0.05)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
     killed = [t for t in trials(study) if t[1] == "RUNNING"]
