@@ -7,9 +7,9 @@ command (`python tests/fork_server.py SOCKET MODULE ...` is the server; `tests/f
 process). The child is a real process: its own pid, the caller's stdin/stdout/stderr (passed over the socket),
 working directory, environment and argv, and the exit code comes back to the client, which exits with it (or dies
 of the same signal). SIGTERM and SIGINT sent to the client are forwarded to the child, so a test that stops a run
-with a signal works through it too. SIGKILL cannot be forwarded: the server kills a child whose client has gone, but a
-moment after the client's death, not with it, so a test that kills a run and at once starts the next (which takes
-the first one's lock) starts plain processes.
+with a signal works through it too. SIGKILL cannot be forwarded: the server kills a child whose client has gone, a
+moment (milliseconds) after the client's death, not with it. So a test that kills a run and at once starts another
+on its run directory waits for the first one's lock to drop, as it must for a large plain process too.
 
 What a child shares with its siblings is what the server imported before the fork: those modules' import-time
 state (e.g. huggingface_hub's offline flag, read from the environment the server started with: the suite's,

@@ -180,6 +180,8 @@ def test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice(tmp_pa
     p.wait()
     killed = [t for t in trials(study) if t[1] == "RUNNING"]
     assert len(killed) == 1, trials(study)
+    # the retry reuses the killed run's directory: the server killed that run milliseconds after its client, and a
+    # new tuner takes seconds to import before its first run
     out = tuner(study, "--n-trials", "2", "--seeds", "2").communicate(timeout=400)[0]
     assert f"trial {killed[0][0]} lost its worker" in out, out
     final = trials(study)
