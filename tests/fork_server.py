@@ -91,7 +91,10 @@ def wait_or_kill(conn: socket.socket, pid: int):
     """In the reporter: return when the child has exited, or SIGKILL it when its client has gone first (the client
     sends nothing after its request, so its end of the socket reads empty only once it is closed, at its death): a
     client killed with SIGKILL takes its script with it, as a plain process would be, a moment later."""
-    pidfd = os.pidfd_open(pid)
+    try:
+        pidfd = os.pidfd_open(pid)
+    except OSError:  # no pidfd (Linux before 5.3): the caller only waits, and a killed client's child runs on
+        return
     while True:
         ready, _, _ = select.select([conn, pidfd], [], [])
         if pidfd in ready:
