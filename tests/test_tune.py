@@ -3,8 +3,8 @@
 The fast tests run the tuner in-process with the runs replaced by a known function of the values and the seed
 (`seed_score`), so what is tested is the search's bookkeeping: pruning, the fresh seeds' disjointness, the report and
 its verdict, and every refusal before a trial. The slow ones run real tiny runs of sa2c_continuous_discrete.py in
-real processes: a search killed with SIGKILL and resumed, and two tune.py processes sharing one study (their runs
-through the fork server, tests/fork_server.py).
+real processes, their runs through the fork server (tests/fork_server.py): a search killed with SIGKILL and
+resumed, and two tune.py processes sharing one study.
 """
 
 import glob
