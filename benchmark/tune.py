@@ -626,7 +626,9 @@ def verdict(rows) -> str:
 def reproduce(args, params, t) -> str:
     values = {p.name: t.params[p.name] for p in params}
     argv = run_command(args, values, args.env_ids[0] if args.env_ids else None, 1, "best")[1:-4]
-    return shlex.join(["python", os.path.relpath(argv[0], os.getcwd()), *argv[1:]])
+    # the script as a user types it from the repository root, wherever tune.py was started (a path relative to
+    # tune.py's cwd, e.g. ../../sppo_continuous_discrete.py, means nothing to a reader of the report)
+    return shlex.join(["python", os.path.relpath(argv[0], ROOT), *argv[1:]])
 
 
 def write_report(args, params, study, fresh: dict) -> str:

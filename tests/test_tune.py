@@ -8,13 +8,16 @@ resumed, and two tune.py processes sharing one study.
 """
 
 import glob
+import json
 import math
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
 import time
+import types
 
 import fork_server
 import pytest
@@ -105,6 +108,18 @@ def test_a_study_of_another_setting_is_refused(tmp_path, monkeypatch, capsys):
     assert "holds a study of another setting (space differ)" in refused(capsys, *other)
 
 
+def test_the_reproduce_command_names_the_script_from_the_repository_root(tmp_path, monkeypatch):
+    # tune.py started elsewhere (here a temporary folder): the report's command is still the one a user types at the
+    # repository root, not a path relative to where tune.py ran
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PYTHON", "/some/other/venv/bin/python")  # the runs' interpreter is not the reader's
+    args = tune.Args(script="sppo_continuous_discrete", env_ids=["Hopper-v4"], study_dir=str(tmp_path / "s"),
+                     fixed=["--alpha", "0.5"])  # fmt: skip
+    best = types.SimpleNamespace(params={"beta": 1.5})  # what reproduce() reads of a trial
+    command = tune.reproduce(args, [tune.Param("beta", "log", 0.1, 20)], best)
+    assert command == "python sppo_continuous_discrete.py --env-id Hopper-v4 --seed 1 --beta 1.5 --alpha 0.5"
+
+
 def row(trial, fresh_mean, p):
     return {"trial": trial, "fresh": (fresh_mean, 0, 0), "p_vs_next": p}
 
@@ -148,13 +163,14 @@ def trials(study_dir):
     return [(number, state, params.get(tid)) for tid, number, state in rows]
 
 
-def tuner(study_dir, *more, **kw):
+def tuner(study_dir, *more, python=fork_server.PYTHON, **kw):
     """A tune.py process, whose runs go through the fork server (PYTHON=tests/fork_python, read as run.sh reads it;
-    never a PYTHON of the caller's). A run whose client is killed is killed by the server too."""
+    never a PYTHON of the caller's; `python` another such front). A run whose client is killed is killed by the
+    server too."""
     argv = [sys.executable, os.path.join(ROOT, "benchmark", "tune.py"), "--script", "sa2c_continuous_discrete",
             "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.1:10", "--study-dir", study_dir,
             "--recheck-top", "0", "--heartbeat", "1", *more, "--", *TINY]  # fmt: skip
-    env = fork_server.environment(dict(os.environ, PYTHON=fork_server.PYTHON))
+    env = fork_server.environment(dict(os.environ, PYTHON=python))
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, **kw)
 
 
@@ -192,17 +208,51 @@ def test_a_search_killed_with_sigkill_resumes_with_no_trial_counted_twice(tmp_pa
     assert killed[0][2] in {t[2] for t in complete}  # the killed trial's values were retried
 
 
+def workers(study_dir) -> set:
+    """The `host:pid` of every worker that has claimed a trial of the study (set as it asks, under its claim lock)."""
+    try:
+        with sqlite3.connect(os.path.join(study_dir, "study.db")) as db:
+            rows = db.execute("select value_json from trial_user_attributes where key = 'worker'").fetchall()
+    except sqlite3.OperationalError:  # no tables yet, or a writer holds the file this moment
+        return set()
+    return {json.loads(v) for (v,) in rows}
+
+
+def wait_for(what, state, procs, timeout=300):
+    """Poll until `state()` holds; a tuner that exits first, or the timeout, fails the test with what it waited for."""
+    deadline = time.time() + timeout
+    while not state():
+        assert time.time() < deadline and all(p.poll() is None for p in procs), f"never: {what}"
+        time.sleep(0.05)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_two_tuners_share_one_study(tmp_path):
-    study = str(tmp_path / "study")
-    first = tuner(study, "--n-trials", "4", "--seeds", "1")
-    time.sleep(3)  # the first creates the study; the second joins it
-    second = tuner(study, "--n-trials", "4", "--seeds", "1")
-    outs = [first.communicate(timeout=500)[0], second.communicate(timeout=500)[0]]
+    # Every run waits at a gate until the second tuner has claimed a trial, so the first cannot finish the search
+    # before the second joins. Started a fixed few seconds apart, a first tuner on a fresh 2-core machine took all 4
+    # trials while the second was still importing (`assert 1 == 2`, 2 runs of 2).
+    study, gate = str(tmp_path / "study"), tmp_path / "open"
+    front = tmp_path / "gated_python"
+    front.write_text(f'#!/usr/bin/env bash\nuntil [ -e {gate} ]; do sleep 0.05; done\nexec {fork_server.PYTHON} "$@"\n')
+    front.chmod(0o755)
+    first = tuner(study, "--n-trials", "4", "--seeds", "1", python=str(front))
+    procs = [first]
+    try:
+        host = socket.gethostname()
+        # the first holds trial 0, its run at the gate: the study exists, and the second joins it
+        wait_for("the first tuner claims a trial", lambda: f"{host}:{first.pid}" in workers(study), procs)
+        second = tuner(study, "--n-trials", "4", "--seeds", "1", python=str(front))
+        procs.append(second)
+        wait_for("the second tuner claims a trial", lambda: f"{host}:{second.pid}" in workers(study), procs)
+        gate.touch()
+        outs = [p.communicate(timeout=500)[0] for p in procs]
+    finally:
+        for p in procs:  # a failed wait: no tuner is left waiting at the gate
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert first.returncode == 0 and second.returncode == 0, outs
     final = trials(study)
     assert [t[1] for t in final].count("COMPLETE") == 4, final
-    db = sqlite3.connect(os.path.join(study, "study.db"))
-    workers = {v for (v,) in db.execute("select value_json from trial_user_attributes where key = 'worker'")}
-    assert len(workers) == 2  # both took trials
+    assert workers(study) == {f"{host}:{first.pid}", f"{host}:{second.pid}"}  # both took trials
