@@ -43,7 +43,7 @@ def final_policy_mean(checkpoint: dict) -> float:
     env = sa2c.make_env(args.env_id)()
     agent = sa2c.Agent(env.observation_space.shape[0], env.action_space.shape[0], args.bins)
     agent.load_state_dict(checkpoint["model"])
-    normalizer = Normalizer(env.observation_space.shape, 1, args)
+    normalizer = Normalizer(1, env.observation_space.shape[0], 1, args)
     normalizer.load_state_dict(checkpoint["normalizer"])
     seen, logits = [], agent.logits
 
@@ -55,7 +55,7 @@ def final_policy_mean(checkpoint: dict) -> float:
     agent.logits = recorded
     torch.manual_seed(0)
     policy = sa2c.Policy(agent, normalizer, env.action_space, args.bins, "cpu")
-    sa2c.evaluate(policy, args.env_id, EPISODES, 7_000_000, sample=True)
+    sa2c.evaluate(policy, args.env_id, EPISODES, [7_000_000], sample=True)
     env.close()
     return torch.cat(seen).mean().item()
 

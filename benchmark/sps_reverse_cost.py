@@ -69,21 +69,25 @@ def make_batch(script, module, n):
         logprobs = dist.log_prob(actions)
     else:
         agent = module.Agent(11, 3, 11)
-        obs = torch.randn(n, 11)
+        obs = torch.randn(1, n, 11)  # (seeds, batch, obs): one seed
         with torch.no_grad():
             actions, logprobs = agent.act(obs)
             values = agent.get_value(obs)
+        return agent, module_optimizer(script, module, agent), (obs, actions, logprobs, *torch.randn(2, 1, n), values)
+    return agent, module_optimizer(script, module, agent), (obs, actions, logprobs, *torch.randn(2, n), values)
+
+
+def module_optimizer(script, module, agent):
     if script.startswith("sppo"):
-        optimizer = torch.optim.Adam(agent.parameters(), lr=2.5e-4, eps=1e-5)
-    else:
-        optimizer = module.RMSpropTF(agent.parameters(), lr=7e-4, rho=0.99, eps=1e-5)
-    return agent, optimizer, (obs, actions, logprobs, torch.randn(n), torch.randn(n), values)
+        return torch.optim.Adam(agent.parameters(), lr=2.5e-4, eps=1e-5)
+    return module.RMSpropTF(agent.parameters(), lr=7e-4, rho=0.99, eps=1e-5)
 
 
 def minibatch_loss(script, module, agent, batch, mb, beta):
     """The script's own loss function on one minibatch: the Atari losses take the logits, the continuous ones the
     joint log-probability and entropy of the factorised head."""
-    obs, actions, logprobs, advantages, returns, values = (t[mb] for t in batch)
+    seed_axis = not script.endswith("atari")  # the continuous scripts' tensors are (seeds, batch, ...)
+    obs, actions, logprobs, advantages, returns, values = (t[:, mb] if seed_axis else t[mb] for t in batch)
     if script.endswith("atari"):
         logits, newvalue = agent.get_logits_and_value(obs)
         head = (logits, actions)
@@ -98,7 +102,7 @@ def minibatch_loss(script, module, agent, batch, mb, beta):
 
 def time_update(script, module, agent, optimizer, batch, beta, epochs, size, updates=None):
     """Seconds for the update phase: PPO's epochs over shuffled minibatches, or A2C's `updates` single steps."""
-    n = len(batch[0])
+    n = batch[3].shape[-1]  # the advantages: (n,), or (seeds, n)
     start = time.perf_counter()
     for _ in range(epochs):
         perm = torch.randperm(n)
@@ -110,7 +114,7 @@ def time_update(script, module, agent, optimizer, batch, beta, epochs, size, upd
         for mb in chunks:
             loss = minibatch_loss(script, module, agent, batch, mb, beta)
             optimizer.zero_grad()
-            loss.backward()
+            loss.sum().backward()  # (the continuous scripts: one loss a seed)
             torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
             optimizer.step()
     return time.perf_counter() - start

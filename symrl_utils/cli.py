@@ -15,6 +15,7 @@ import re
 import sys
 from dataclasses import fields
 
+import numpy as np
 import tyro
 
 
@@ -135,6 +136,13 @@ def check_flags(script: str, args):
 
 RANGE_TESTS = {">": operator.gt, ">=": operator.ge, "<": operator.lt, "<=": operator.le}
 RANGE_TESTS |= {"(": operator.gt, "[": operator.ge, ")": operator.lt, "]": operator.le}  # an interval's two ends
+
+
+def spread(values, fmt: str = ".1f") -> str:
+    """A progress line's number for one seed (`12.3`), or for several their median and range (`12.3 [4.5, 20.1]`)."""
+    if len(values) == 1:
+        return format(values[0], fmt)
+    return f"{format(float(np.median(values)), fmt)} [{format(min(values), fmt)}, {format(max(values), fmt)}]"
 
 
 def check_ranges(script: str, args, **rules: str):

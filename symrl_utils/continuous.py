@@ -72,18 +72,21 @@ mujoco.set_mju_user_warning(mujoco_warning)
 
 
 class RunningMeanStd:
-    """Running mean and variance over batches (Chan et al.'s parallel update), as in SB3's VecNormalize."""
+    """Running mean and variance over batches (Chan et al.'s parallel update), as in SB3's VecNormalize. The batch
+    is axis `axis` of what `update` gets; a statistics `shape` with as many axes as it (a seed axis first, the batch
+    axis kept as 1) keeps one statistic per seed."""
 
-    def __init__(self, shape=()):
+    def __init__(self, shape=(), axis=0):
         self.mean, self.var, self.count = np.zeros(shape, np.float64), np.ones(shape, np.float64), 1e-4
+        self.axis = axis
 
     def update(self, x):
         # x.mean(0) and x.var(0) as numpy computes them (the same bits), sharing the sum: numpy's own mean and var
         # cost more than the arithmetic on a few envs' observations. New arrays, never in place: a snapshot shares them.
-        n = x.shape[0]
-        batch_mean = x.sum(axis=0) / n
+        n, keep = x.shape[self.axis], self.mean.ndim == x.ndim
+        batch_mean = x.sum(axis=self.axis, keepdims=keep) / n
         centred = x - batch_mean
-        batch_var = (centred * centred).sum(axis=0) / n
+        batch_var = (centred * centred).sum(axis=self.axis, keepdims=keep) / n
         delta, total = batch_mean - self.mean, self.count + n
         m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
         self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
@@ -92,11 +95,14 @@ class RunningMeanStd:
 class Normalizer:
     """VecNormalize's semantics: obs <- clip((obs - mean) / sqrt(var + 1e-8)); reward <- clip(r / sqrt(var_R + 1e-8))
     with var_R the running variance of the discounted return R <- gamma R + r (reset at episode ends). Statistics
-    are updated only from the training envs' clean rewards and observations; evaluation uses them frozen."""
+    are updated only from the training envs' clean rewards and observations; evaluation uses them frozen.
 
-    def __init__(self, obs_shape, num_envs, args):
-        self.obs_rms, self.ret_rms = RunningMeanStd(obs_shape), RunningMeanStd()
-        self.returns = np.zeros(num_envs)
+    One set of statistics per seed: observations are (seeds, envs, obs_dim), rewards and dones (seeds, envs)."""
+
+    def __init__(self, num_seeds, obs_dim, num_envs, args):
+        self.obs_rms = RunningMeanStd((num_seeds, 1, obs_dim), axis=-2)
+        self.ret_rms = RunningMeanStd((num_seeds, 1), axis=-1)
+        self.returns = np.zeros((num_seeds, num_envs))
         self.gamma, self.norm_obs, self.norm_reward = args.gamma, args.norm_obs, args.norm_reward
         self.clip_obs, self.clip_reward = args.clip_obs, args.clip_reward
 

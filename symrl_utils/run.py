@@ -27,6 +27,7 @@ import sys
 import threading
 import time
 from dataclasses import asdict
+from types import SimpleNamespace
 from typing import NoReturn
 
 import numpy as np
@@ -374,11 +375,37 @@ def run_path(run_dir: str, run_name: str, task: str, exp_name: str, seed: int) -
     return os.path.join(run_dir, base)
 
 
+def seed_slice(state, k: int):
+    """Seed k's part of a learning state stacked over a batch of seeds (`--num-seeds`), in a single run's format (a
+    batch of one): every tensor and array keeps its seed axis with one entry, every list (one entry a seed) keeps
+    entry k; scalars, tuples (python's RNG state) and the optimizer's param_groups are shared."""
+    if isinstance(state, dict):
+        return {key: v if key == "param_groups" else seed_slice(v, k) for key, v in state.items()}
+    if isinstance(state, list):
+        return [state[k]]
+    if torch.is_tensor(state) and state.dim():
+        return state[k : k + 1].clone()
+    if isinstance(state, np.ndarray) and state.ndim:
+        return state[k : k + 1].copy()
+    return state
+
+
+def seed_name(name: str, seed) -> str:
+    """`--run-name` for one seed (or a batch's seed range `1-15`): its `{seed}` filled in."""
+    return name.replace("{seed}", str(seed))
+
+
 class RunDir:
     """One training process's run directory: its writer lock (taken here, held until `close`), its `checkpoint.pt`
     and the updates saved to it. A fresh run refuses a directory that already holds one. The checkpoints' own
     bookkeeping (the script, its checkpoint version, the Args, the W&B run's id, the video recorder's episode) is
-    added here to the learning state the script hands to `save`."""
+    added here to the learning state the script hands to `save`.
+
+    A batch of seeds (`--num-seeds` > 1) is one run: this directory (`{seed}` or the default name's seed reads
+    `1-15`) holds its lock and its checkpoint, every seed at once. Each seed also has a run directory of its own,
+    named as its single run's (`seed_paths`), which the script logs into; it is locked as well, so no single run
+    can write there meanwhile, and the finished batch leaves each seed's own final checkpoint in it: a finished
+    seed's directory is then a finished single run's."""
 
     def __init__(self, script: str, version: int, args: dict, path: str, resuming_from: int | None = None):
         self.script, self.version, self.args, self.path = script, version, args, path
@@ -389,22 +416,52 @@ class RunDir:
         self.saved = [] if resuming_from is None else [resuming_from]  # the updates on disk, the last one last
         self.first = 1 if resuming_from is None else resuming_from + 1  # this process's first update
         self.wandb_id, self.recorder = None, None  # set by the script once tracking and the recorder are started
+        self.seeds = list(range(args.get("seed", 0), args.get("seed", 0) + args.get("num_seeds", 1)))
+        self.seed_paths, self.seed_locks = [path], []
 
     @classmethod
     def open(cls, script: str, version: int, args, checkpoint: dict | None, task: str):
         """The run directory of `args`, locked before any work: a new one (`run_path`, named after `task`), or the
-        one holding the checkpoint a run resumes."""
+        one holding the checkpoint a run resumes; a batch's seeds' directories too."""
+        seeds = range(args.seed, args.seed + getattr(args, "num_seeds", 1))
+        label = str(args.seed) if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
         if checkpoint is None:
-            return cls(
-                script, version, asdict(args), run_path(args.run_dir, args.run_name, task, args.exp_name, args.seed)
+            path = run_path(args.run_dir, seed_name(args.run_name, label), task, args.exp_name, label)
+            run = cls(script, version, asdict(args), path)
+        else:
+            run = cls(
+                script,
+                version,
+                asdict(args),
+                os.path.dirname(os.path.abspath(checkpoint["path"])),
+                checkpoint["iteration"],
             )
-        path = os.path.dirname(os.path.abspath(checkpoint["path"]))
-        return cls(script, version, asdict(args), path, checkpoint["iteration"])
+        if len(seeds) > 1:
+            if checkpoint is None:
+                names = [seed_name(args.run_name, s) if args.run_name else "" for s in seeds]
+                paths = [run_path(args.run_dir, name, task, args.exp_name, s) for s, name in zip(seeds, names)]
+            else:
+                paths = [os.path.join(os.path.dirname(run.path), name) for name in checkpoint["seed_dirs"]]
+            flag = "--resume" if checkpoint is not None else "--run-name"
+            run.seed_paths, run.seed_locks = paths, [lock_run_dir(script, p, flag) for p in paths]
+            if checkpoint is None:
+                for p in paths:
+                    start_fresh(script, p)
+        return run
+
+    def seed_args(self, k: int):
+        """The Args of seed k as its single run has them: its seed, one seed (the logged `hyperparameters`)."""
+        args = {**self.args, "seed": self.seeds[k], "num_seeds": 1}
+        if len(self.seeds) > 1:
+            args["run_name"] = os.path.basename(self.seed_paths[k]) if self.args["run_name"] else ""
+        return SimpleNamespace(**args)
 
     def state(self, learning_state: dict) -> dict:
         """A checkpoint: the run's bookkeeping and the script's learning state (`iteration`, `global_step`, ...)."""
         video_episode = self.recorder.episode if self.recorder is not None else 0
         head = {"script": self.script, "version": self.version, "args": self.args, "wandb_id": self.wandb_id}
+        if len(self.seeds) > 1:
+            head["seed_dirs"] = [os.path.basename(p) for p in self.seed_paths]
         return {**head, "video_episode": video_episode, **learning_state}
 
     def save(self, learning_state: dict):
@@ -422,6 +479,11 @@ class RunDir:
         pause = bool(pause_after) and iteration - self.first + 1 >= pause_after and not done
         if done or stop or pause or (every and iteration % every == 0):
             self.save(state)
+        if done and len(self.seeds) > 1:  # each seed's directory: its single run's final checkpoint
+            for k, path in enumerate(self.seed_paths):
+                head = {"script": self.script, "version": self.version, "args": vars(self.seed_args(k))}
+                seed_state = {**head, "wandb_id": None, "video_episode": 0, **seed_slice(state, k)}
+                save_checkpoint(seed_state, os.path.join(path, "checkpoint.pt"))
         if stop:
             self.interrupted(iteration)
         if pause:
@@ -433,11 +495,34 @@ class RunDir:
         (named by the weight or optimizer state it came from, if one is not finite) or gradient norm stops the run
         through `diverged`, `where` (`in epoch 2`) added to the message. Otherwise `loss`'s gradients, clipped to
         `max_grad_norm`, are ready for `optimizer.step()`."""
+        if loss.dim():  # one loss a seed (a seed-stacked module): each seed's own gradient-norm clip
+            return self.checked_backward_seeds(loss, module, optimizer, max_grad_norm, before, global_step, where)
         what = None if torch.isfinite(loss) else first_non_finite(module, optimizer) or f"loss ({loss.item()})"
         if what is None:
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
             what = None if torch.isfinite(grad_norm) else f"gradient norm ({grad_norm.item()})"
+        if what is not None:
+            self.diverged(f"{what} {where}".rstrip(), before, global_step)
+
+    def checked_backward_seeds(self, loss, module, optimizer, max_grad_norm, before, global_step, where):
+        """`checked_backward` for a batch of seeds: `loss` holds one loss a seed, whose gradients (the sum's: each
+        seed's weights have only its own) are clipped seed by seed; a non-finite number names its seed."""
+        from symrl_utils.seeds import clip_grad_norm, non_finite_seed
+
+        def of_seed(k):  # a single run (a batch of one) keeps its messages
+            return f" of seed {self.seeds[k]}" if len(self.seeds) > 1 else ""
+
+        what, finite = None, torch.isfinite(loss)
+        if not bool(finite.all()):
+            k = int((~finite).nonzero()[0])
+            what = non_finite_seed(module, optimizer, self.seeds) or f"loss ({loss[k].item()}){of_seed(k)}"
+        else:
+            loss.sum().backward()
+            grad_norm = clip_grad_norm(module.parameters(), max_grad_norm)
+            if not bool(torch.isfinite(grad_norm).all()):
+                k = int((~torch.isfinite(grad_norm)).nonzero()[0])
+                what = f"gradient norm ({grad_norm[k].item()}){of_seed(k)}"
         if what is not None:
             self.diverged(f"{what} {where}".rstrip(), before, global_step)
 
@@ -477,18 +562,21 @@ class RunDir:
         writer is closed inside (its last flush can fail too), then `resources` (envs, the video recorder), the W&B
         run and the lock, however the loop ends."""
         quiet_writer_thread()
+        writers = writer if isinstance(writer, list) else [writer]  # a batch of seeds: one writer a seed
         try:
             with StopRequest() as stop:
                 yield stop
-                writer.close()
+                for w in writers:
+                    w.close()
         except (WriteError, OSError) as e:
             write_failed(self.script, self.path, e)
         finally:
             for resource in resources:
                 if resource is not None:
                     resource.close()
-            with contextlib.suppress(OSError):
-                writer.close()
+            for w in writers:
+                with contextlib.suppress(OSError):
+                    w.close()
             if track:
                 import wandb
 
@@ -496,4 +584,5 @@ class RunDir:
             self.close()
 
     def close(self):
-        os.close(self.lock)
+        for fd in [self.lock, *self.seed_locks]:
+            os.close(fd)

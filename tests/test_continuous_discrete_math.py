@@ -50,9 +50,10 @@ def test_joint_log_prob_and_entropy_of_the_factorised_categorical(module):
     torch.manual_seed(0)
     d, k, n = 3, 4, 5
     agent = module.Agent(obs_dim=6, action_dim=d, bins=k)
-    x = torch.randn(n, 6)
-    action = torch.randint(0, k, (n, d))
+    x = torch.randn(1, n, 6)  # (seeds, batch, obs): one seed
+    action = torch.randint(0, k, (1, n, d))
     logprob, entropy, value = agent.evaluate(x, action)
+    logprob, entropy, action = logprob[0], entropy[0], action[0]
     probs = torch.softmax(agent.actor(x).view(n, d, k), -1)
     # direct computation: the joint distribution over all k^d actions
     for row in range(n):
@@ -62,9 +63,9 @@ def test_joint_log_prob_and_entropy_of_the_factorised_categorical(module):
         assert abs(sum(joint.values()) - 1) < 1e-12
         assert logprob[row].item() == pytest.approx(np.log(joint[tuple(action[row].tolist())]), abs=1e-12)
         assert entropy[row].item() == pytest.approx(-sum(p * np.log(p) for p in joint.values()), abs=1e-10)
-    assert value.shape == (n,)
+    assert value.shape == (1, n)
     greedy, _ = agent.act(x, deterministic=True)
-    assert torch.equal(greedy, probs.argmax(-1))
+    assert torch.equal(greedy[0], probs.argmax(-1))
 
 
 def joint_inputs(n=300, d=2, k=5, seed=0, spread=0.4):
@@ -145,31 +146,31 @@ def test_ra2c_closed_form_on_the_joint_probability(z):
 @pytest.mark.parametrize("module", [sppo, sa2c])
 def test_normalizer_matches_vecnormalize_semantics(module):
     args = SimpleNamespace(gamma=0.9, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0)
-    norm = module.Normalizer((2,), 2, args)
+    norm = module.Normalizer(1, 2, 2, args)  # one seed, 2 envs, 2-dimensional observations
     rng = np.random.default_rng(0)
-    obs_seen, returns_seen, ret = [], [], np.zeros(2)
+    obs_seen, returns_seen, ret = [], [], np.zeros((1, 2))
     for t in range(50):
-        obs = rng.normal(3.0, 2.0, size=(2, 2))
+        obs = rng.normal(3.0, 2.0, size=(1, 2, 2))
         out = norm.obs(obs, update=True)
-        obs_seen.append(obs)
+        obs_seen.append(obs[0])
         allobs = np.concatenate(obs_seen)
         # the running statistics equal the batch statistics of everything seen (up to the 1e-4 prior count)
-        np.testing.assert_allclose(norm.obs_rms.mean, allobs.mean(0), rtol=1e-3)
+        np.testing.assert_allclose(norm.obs_rms.mean[0, 0], allobs.mean(0), rtol=1e-3)
         np.testing.assert_allclose(out, np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + 1e-8), -10, 10))
-        reward, dones = rng.normal(size=2), np.array([t % 7 == 6, t % 11 == 10])
+        reward, dones = rng.normal(size=(1, 2)), np.array([[t % 7 == 6, t % 11 == 10]])
         ret = ret * 0.9 + reward
         returns_seen.append(ret.copy())
         scaled = norm.reward(reward, dones)
         ret[dones] = 0.0
-        np.testing.assert_allclose(norm.ret_rms.var, np.concatenate(returns_seen).var(), rtol=1e-3)
+        np.testing.assert_allclose(norm.ret_rms.var[0, 0], np.concatenate(returns_seen).var(), rtol=1e-3)
         np.testing.assert_allclose(scaled, reward / np.sqrt(norm.ret_rms.var + 1e-8))  # scaled, not centred
     np.testing.assert_array_equal(norm.returns, ret)
     frozen = norm.state_dict()
-    norm.obs(rng.normal(size=(2, 2)))  # update=False: statistics frozen
+    norm.obs(rng.normal(size=(1, 2, 2)))  # update=False: statistics frozen
     assert norm.obs_rms.count == frozen["obs_rms"]["count"]
-    clone = module.Normalizer((2,), 2, args)
+    clone = module.Normalizer(1, 2, 2, args)
     clone.load_state_dict(frozen)
-    x = rng.normal(size=(1, 2))
+    x = rng.normal(size=(1, 1, 2))
     np.testing.assert_array_equal(clone.obs(x), norm.obs(x))
 
 
@@ -192,7 +193,7 @@ def agents(module, bins, dtype):
         for seed in range(30):
             with torch.no_grad():
                 agent.actor[4].weight.mul_(1.1)
-            yield agent, 3 * torch.randn(n, obs_dim, dtype=dtype), seed
+            yield agent, 3 * torch.randn(1, n, obs_dim, dtype=dtype), seed  # (seeds, batch, obs): one seed
 
 
 @pytest.mark.parametrize("module", [sppo, sa2c])
@@ -224,7 +225,7 @@ def test_evaluate_gives_torch_distributions_values_and_gradients(module, bins):
         with torch.no_grad():
             action = reference_dist(agent, x).sample()
         weights = torch.Generator().manual_seed(seed)
-        w1, w2, w3 = (torch.randn(len(x), generator=weights) for _ in range(3))
+        w1, w2, w3 = (torch.randn(x.shape[1], generator=weights) for _ in range(3))
         results = []
         for reference in (True, False):
             agent.zero_grad()
@@ -278,7 +279,7 @@ def test_running_statistics_use_numpys_mean_and_var():  # the scripts' Normalize
 def test_cloned_state_is_a_deep_copy(module):
     agent = module.Agent(4, 2, 11)
     optimizer = torch.optim.Adam(agent.parameters(), foreach=True)
-    agent.critic(torch.randn(3, 4)).sum().backward()
+    agent.critic(torch.randn(1, 3, 4)).sum().backward()
     optimizer.step()
     state = {"model": agent.state_dict(), "optimizer": optimizer.state_dict(), "ev": np.zeros(3), "n": [1, {"a": 2.0}]}
     copied = module.cloned(state)

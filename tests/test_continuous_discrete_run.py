@@ -96,10 +96,10 @@ def test_end_to_end_both_scripts_mujoco_and_box2d_both_action_modes(script, env_
         envs.observation_space.shape[0], envs.action_space.shape[0], 11 if actions == "discrete" else None
     )
     agent.load_state_dict(saved["model"])
-    normalizer = module.Normalizer(envs.observation_space.shape, 1, args)
+    normalizer = module.Normalizer(1, envs.observation_space.shape[0], 1, args)
     normalizer.load_state_dict(saved["normalizer"])
     policy = module.Policy(agent, normalizer, envs.action_space, agent.bins, "cpu")
-    returns = module.evaluate(policy, args.env_id, 2, 1_000_000 + 1000 * saved["args"]["seed"])
+    (returns,) = module.evaluate(policy, args.env_id, 2, [1_000_000 + 1000 * saved["args"]["seed"]])
     assert np.mean(returns) == pytest.approx(final_eval[1], rel=1e-6)
     # and so does --eval-only on the model file (which cannot be resumed: it has no optimizer)
     p = run(script, "--resume", model_path, "--eval-only", "--eval-episodes", "2")

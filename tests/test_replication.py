@@ -218,6 +218,30 @@ def test_the_preset_is_the_preregistered_job_list():
     assert all(line.startswith("DA2C_scaled__") and "--alpha 5.5 --beta 0" in line for line in lines[60:90])
 
 
+def test_the_ppo_preset_is_the_preregistered_job_list():
+    """docs/replication_ppo.md's three arms on noisy Swimmer, seeds 1-30 seed by seed, every SB3 PPO default written
+    out: the job list the page registers, flag for flag."""
+    p = subprocess.run(
+        ["bash", RUN, "--preset", "replication_ppo_swimmer", "--dry-run"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert lines[-1] == "90 jobs -> sweeps/replication_ppo_swimmer"
+    common = (
+        "--total-timesteps 2000000 --actions discrete --bins 11 --learning-rate 0.0003 --no-anneal-lr --num-envs 1 "
+        "--num-steps 2048 --num-minibatches 32 --update-epochs 10 --gamma 0.99 --gae-lambda 0.95 --norm-adv "
+        "--clip-coef 0.2 --no-clip-vloss --ent-coef 0.0 --vf-coef 0.5 --max-grad-norm 0.5 --norm-obs --norm-reward "
+        "--clip-obs 10.0 --clip-reward 10.0 --z -1.0 --eval-every 200000 --eval-episodes 10"
+    )
+    arms = [("DPPO", "1", "0"), ("DSPPO", "0.5", "50"), ("DPPO_scaled", "50.5", "0")]
+    assert lines[:-1] == [
+        f"{arm}__Swimmer__n0.05__s{seed}: python sppo_continuous_discrete.py --exp-name {arm} --env-id Swimmer "
+        f"--seed {seed} --reward-noise-std 0.05 --alpha {alpha} --beta {beta} {common}"
+        for seed in range(1, 31)
+        for arm, alpha, beta in arms
+    ]
+
+
 @pytest.mark.slow
 def test_run_sh_results_are_written_then_skipped_on_a_new_machine(tmp_path):
     """A tiny sweep with --results writes one result per job; a second sweep folder (a new machine: no runs, no
@@ -267,7 +291,7 @@ def test_final_policy_mean_of_an_untrained_agent_is_one_over_the_number_of_joint
     args = sa2c.Args(env_id="LunarLanderContinuous-v3")
     torch.manual_seed(0)
     agent = sa2c.Agent(8, 2, args.bins)  # the last layer's std 0.01: all but uniform over 11 x 11 joint actions
-    checkpoint = {"args": vars(args), "model": agent.state_dict(), "normalizer": Normalizer((8,), 1, args).state_dict()}
+    checkpoint = {"args": vars(args), "model": agent.state_dict(), "normalizer": Normalizer(1, 8, 1, args).state_dict()}
     assert replication_pi.final_policy_mean(checkpoint) == pytest.approx(1 / 121, rel=0.02)
 
 
