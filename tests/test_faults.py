@@ -501,6 +501,38 @@ def test_weights_that_become_non_finite_stop_the_run_with_a_finite_checkpoint(sc
     assert ckpt["iteration"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values()), line
 
 
+def test_a_seed_of_a_batch_whose_weights_become_non_finite_is_named(tmp_path):
+    # seed 2 of a batch of seeds 1-3 (--num-seeds) steps to an infinite weight: the line names it, and the batch's
+    # one checkpoint is every seed's state before that update
+    p = driver(
+        "sppo_continuous_discrete",
+        """
+        import torch
+        real, calls = m.torch.optim.Adam.step, []
+        def step(self, *a, **k):
+            out = real(self, *a, **k)
+            calls.append(1)
+            if len(calls) == 2:  # in update 2
+                with torch.no_grad():
+                    self.param_groups[0]["params"][0][1, 0, 0] = float("inf")  # seed axis first: seed 2
+            return out
+        m.torch.optim.Adam.step = step
+        """,
+        *TINY["sppo_continuous_discrete"],
+        "--run-dir",
+        str(tmp_path),
+        "--run-name",
+        "r{seed}",
+        "--checkpoint-every",
+        "1",
+        "--num-seeds",
+        "3",
+    )
+    line = one_line(p, 3, "non-finite weight", "of seed 2", "at update 2")
+    ckpt = load_checkpoint(str(tmp_path / "r1-3" / "checkpoint.pt"))
+    assert ckpt["iteration"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values()), line
+
+
 # ---- 4. checkpoints prove their integrity --------------------------------------------------------------------------
 def write_checkpoint(module, path, **change):
     args = dataclasses.asdict(module.Args())

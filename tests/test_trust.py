@@ -120,15 +120,15 @@ def test_a_checkpoint_that_pickles_numpy_names_the_revision_that_wrote_it(tmp_pa
 
 @pytest.fixture(scope="module")
 def real_run(tmp_path_factory):
-    """A real run of sa2c_continuous_discrete.py, two updates: its checkpoint (normaliser, RNGs, optimiser) and its
-    --save-model file."""
+    """A real run of sa2c_continuous_discrete.py, two updates of a batch of two seeds (`--num-seeds`): the batch's
+    checkpoint (every seed's normaliser, RNG streams, optimiser), and each seed's own --save-model file."""
     import sa2c_continuous_discrete
 
-    run = tmp_path_factory.mktemp("real") / "run"
+    parent = tmp_path_factory.mktemp("real")
     flags = "--num-envs 2 --num-steps 8 --total-timesteps 32 --log-every 2 --eval-episodes 1 --eval-every 0"
-    flags += " --checkpoint-every 1 --save-model"
-    call(sa2c_continuous_discrete, *flags.split(), "--run-dir", str(run.parent), "--run-name", run.name)
-    return run
+    flags += " --checkpoint-every 1 --save-model --num-seeds 2"
+    call(sa2c_continuous_discrete, *flags.split(), "--run-dir", str(parent), "--run-name", "run{seed}")
+    return parent / "run1-2"
 
 
 def mutations(data: bytes, n: int, seed=0):
@@ -162,6 +162,7 @@ def mutations(data: bytes, n: int, seed=0):
 @pytest.mark.timeout(300)
 def test_damaged_checkpoints_are_refused_in_one_line_or_load_never_a_traceback(real_run, tmp_path, capsys):
     path, kinds = str(tmp_path / "c.pt"), {}
+    assert load_checkpoint(str(real_run / "checkpoint.pt"))["seed_dirs"] == ["run1", "run2"]  # the batch's format
     for kind, data in mutations((real_run / "checkpoint.pt").read_bytes(), 300):
         with open(path, "wb") as f:
             f.write(data)
@@ -182,7 +183,7 @@ def test_damaged_checkpoints_are_refused_in_one_line_or_load_never_a_traceback(r
 @pytest.mark.slow
 def test_the_saved_model_loads_with_torchs_default_reader(real_run):
     """--save-model's portable file: `torch.load(path)`, weights_only=True by default, reads it as it is."""
-    saved = torch.load(real_run / "model.pt")
+    saved = torch.load(real_run.parent / "run2" / "model.pt")  # seed 2's, a single run's file
     assert saved["kind"] == "model" and saved["script"] == "sa2c_continuous_discrete"
     assert saved["model"] and all(isinstance(v, torch.Tensor) for v in saved["model"].values())
     assert from_data(saved["normalizer"])["obs_rms"]["mean"].dtype == np.float64  # numpy, stored as a tensor
