@@ -214,7 +214,11 @@ def read_sweep(sweep, out):
     # a run folder with no event file at all (a job that died before logging) is a failure to report too
     seen = [os.path.abspath(p) for p in [r["path"] for r in runs] + [p for p, _ in unreadable]]
     for job in sorted(glob.glob(os.path.join(sweep, "jobs", "*"))):
-        if os.path.isdir(job) and not any(p.startswith(os.path.abspath(job)) for p in seen):
+        # a seed batch's own directory (symrl_utils/run.py's BATCH_FILE): its seeds log in their own directories
+        if os.path.exists(os.path.join(job, "seed_batch.tsv")):
+            continue
+        job = os.path.abspath(job)
+        if os.path.isdir(job) and not any(p == job or p.startswith(job + os.sep) for p in seen):
             unreadable.append((job, "no event file (the job did not start logging)"))
     # a seed counts once, however many runs of it a folder holds (a copied run, a rerun under another name)
     runs, duplicates = one_per_seed(runs)

@@ -89,6 +89,91 @@ run_job() {
   return 0
 }
 
+# ---- one process: line $2 of $1/batches.tsv (job numbers; see benchmark/seed_batches.py) ---------------------
+# One job runs as run_job runs it. Several (one cell's consecutive seeds, --seed-batch) run as one process of
+# --num-seeds, less every seed that is finished (a DONE file or a result file: never rerun) and every seed that
+# holds a checkpoint of its own (a single run of it was interrupted: it resumes alone). What is left runs in
+# consecutive stretches, each one process.
+run_batch() {
+  local sweep="$1" index="$2" line i name seed
+  line="$(sed -n "${index}p" "$sweep/batches.tsv")"
+  [ -n "$line" ] || die "no batch $index in $sweep/batches.tsv"
+  read -r -a members <<<"$line"
+  if [ "${#members[@]}" -eq 1 ]; then run_job "$sweep" "${members[0]}"; return 0; fi
+  local stretch=() last=""
+  for i in "${members[@]}"; do
+    job_fields "$sweep" "$i"; name="${fields[0]}"; seed="$(seed_of "${fields[@]:2}")"
+    if { [ -n "${SYMRL_RESULTS:-}" ] && [ -f "$SYMRL_RESULTS/$name.json" ]; } || [ -f "$sweep/jobs/$name/DONE" ] \
+      || [ -f "$sweep/jobs/$name/checkpoint.pt" ]; then
+      run_job "$sweep" "$i"  # skipped (its result exported if missing), or its own run resumed
+      continue
+    fi
+    if [ -n "$last" ] && [ "$seed" -ne $((last + 1)) ]; then run_stretch "$sweep" "${stretch[@]}"; stretch=(); fi
+    stretch+=("$i"); last="$seed"
+  done
+  [ "${#stretch[@]}" -eq 0 ] || run_stretch "$sweep" "${stretch[@]}"
+}
+
+job_fields() { IFS=$'\t' read -r -a fields <<<"$(sed -n "${2}p" "$1/jobs.tsv")"; }
+seed_of() { local prev=""; for f in "$@"; do [ "$prev" = --seed ] && seed="$f"; prev="$f"; done; echo "$seed"; }
+
+run_stretch() {
+  local sweep="$1"; shift
+  [ $# -gt 1 ] || { run_job "$sweep" "$1"; return 0; }
+  local i names=() seeds=() name seed script
+  for i in "$@"; do
+    job_fields "$sweep" "$i"; names+=("${fields[0]}"); seeds+=("$(seed_of "${fields[@]:2}")")
+  done
+  job_fields "$sweep" "$1"; script="${fields[1]}"
+  local flags=("${fields[@]:2}") cell="${names[0]%s"${seeds[0]}"}"
+  # the seeds' run directories are named as their single runs' (the job names); the batch's own (its lock, its
+  # checkpoint of every seed) is the cell's name with the seed range, as the script names it from {seed}
+  local batch="${cell}s${seeds[0]}-${seeds[-1]}" n=$#
+  local dir="$sweep/jobs/$batch" log="$sweep/logs/$batch.log"
+  mkdir -p "$dir" "$sweep/logs" "$sweep/status"
+  if command -v flock >/dev/null; then  # every seed's job lock: no other task runs one of these seeds meanwhile
+    for name in "${names[@]}"; do
+      mkdir -p "$sweep/jobs/$name"
+      exec {jobfd}>"$sweep/jobs/$name/.job.lock"
+      flock -w "${SYMRL_JOB_LOCK_WAIT:-5}" "$jobfd" || { echo "run.sh: job $name is running elsewhere; leaving batch $batch to that task" >&2; return 0; }
+    done
+  fi
+  for name in "${names[@]}"; do  # each seed's log is the batch's (run.sh --summary reads a job's progress there)
+    [ -e "$sweep/logs/$name.log" ] || ln -s "$batch.log" "$sweep/logs/$name.log"
+    echo running >"$sweep/status/$name"
+  done
+  local resume=() ckpt=""
+  [ -f "$dir/checkpoint.pt" ] && ckpt="$dir/checkpoint.pt" && resume=(--resume "$ckpt")
+  echo "# $(date -u +%FT%TZ) $(hostname) batch $batch (jobs $*: ${names[*]})${SLURM_JOB_ID:+ (Slurm job $SLURM_JOB_ID)}: $script ${flags[*]} --num-seeds $n ${resume[*]}" >>"$log"
+  OMP_NUM_THREADS="${OMP_NUM_THREADS_JOB:-1}" "$PYTHON" "$ROOT/$script.py" "${flags[@]}" --num-seeds "$n" \
+    --run-dir "$sweep/jobs" --run-name "${cell}s{seed}" "${resume[@]}" >>"$log" 2>&1 &
+  local child=$! rc=0 signalled=0
+  trap 'signalled=1; kill -TERM "$child" 2>/dev/null' TERM INT
+  wait "$child" || rc=$?
+  while kill -0 "$child" 2>/dev/null; do rc=0; wait "$child" || rc=$?; done
+  trap - TERM INT
+  [ "$signalled" -eq 1 ] && [ "$rc" -eq 143 ] && rc=130
+  local first="$sweep/status/${names[0]}"
+  if [ "$rc" -eq 0 ] && tail -n 3 "$log" | grep -q "^stopped after"; then
+    echo "stopped (resumable)" >"$first"
+  elif [ "$rc" -eq 0 ]; then
+    echo "done${ckpt:+ (resumed)}" >"$first"
+  elif [ "$rc" -eq 130 ]; then
+    requeue_or_stop "$sweep" "${names[0]}" "$first" "$log"
+  else
+    echo "failed (exit $rc)" >"$first"
+  fi
+  for name in "${names[@]}"; do  # every seed ends as the batch did
+    [ "$name" = "${names[0]}" ] || cp "$first" "$sweep/status/$name"
+    [ ! -f "$sweep/requeues/${names[0]}" ] || [ "$name" = "${names[0]}" ] || cp "$sweep/requeues/${names[0]}" "$sweep/requeues/$name"
+    if [[ "$(cat "$first")" == done* ]]; then
+      touch "$sweep/jobs/$name/DONE"
+      [ -z "${SYMRL_RESULTS:-}" ] || export_result "$sweep/jobs/$name" "$SYMRL_RESULTS/$name.json" "$log"
+    fi
+  done
+  return 0
+}
+
 # requeue_or_stop SWEEP NAME STATUS LOG: a job stopped by a signal (a time limit's grace signal, a preemption) goes
 # back into the queue under Slurm while it has requeues left (--max-requeues); otherwise it stays stopped, resumable.
 requeue_or_stop() {
@@ -180,6 +265,10 @@ usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [option
                        reward model's --rm-label-noise (sppo_rlhf_tldr) (default: 0)
   --sweep-dir DIR      where the sweep lives (default: sweeps/PRESET or sweeps/SCRIPT)
   --workers N          local jobs at a time (default: the number of cores)
+  --seed-batch N       run each cell's consecutive seeds (the same script, env, noise and flags) as processes of
+                       up to N seeds (--num-seeds: each seed bit for bit its single run, in its own run directory,
+                       with its own result file; continuous scripts only, others run one a process). A finished
+                       seed is never rerun. --workers and --slurm then count processes (default: 1, one a seed)
   --dry-run            print the job list (and the preset's prepare steps) and exit
   --slurm              submit the jobs as one Slurm array instead of running them here
   --max-parallel N     with --slurm: at most N array tasks at once (default: no limit)
@@ -202,13 +291,15 @@ usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [option
                        every job's state (done, running, requeued, stopped at update u of U, failed with its last
                        line, pending), its requeue count, and the totals; --failed: only the jobs that need a person.
                        Reads the sweep, never writes; exit 0 only when every job is done
-  --run-job DIR I      (internal) run job I of the sweep in DIR: what the local pool and Slurm tasks call
+  --run-job DIR I      (internal) run job I of the sweep in DIR
+  --run-batch DIR B    (internal) run process B of the sweep in DIR (batches.tsv): what the pool and Slurm tasks call
   -h, --help           this list
 EOF
 }
 
 # ---- internal entry points (used by the local pool and by Slurm array tasks) ---------------------------
 if [ "${1:-}" = "--run-job" ]; then run_job "$2" "$3"; exit 0; fi
+if [ "${1:-}" = "--run-batch" ]; then run_batch "$2" "$3"; exit 0; fi
 if [ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ]; then usage; exit 0; fi
 if [ "${1:-}" = "--summary" ]; then
   [ -f "${2:-}/jobs.tsv" ] || die "no sweep at ${2:-}"
@@ -251,7 +342,7 @@ prepare() {
 }
 
 PRESET="" SCRIPT="" ENVS="" SEEDS="1" METHODS="" NOISE="0" SWEEP="" WORKERS="$(nproc 2>/dev/null || echo 2)"
-DRY=0 SLURM=0 MAXPAR=0 PARTITION="" TIME="" CPUS=1 PASS=() RESULTS="" GPUS="" MEM="" GRACE="" REQUEUES=0 SBATCH_ARGS=()
+DRY=0 SLURM=0 MAXPAR=0 SEED_BATCH=1 PARTITION="" TIME="" CPUS=1 PASS=() RESULTS="" GPUS="" MEM="" GRACE="" REQUEUES=0 SBATCH_ARGS=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --preset) need "$@"; PRESET="$2"; shift 2 ;;
@@ -263,6 +354,7 @@ while [ $# -gt 0 ]; do
     --sweep-dir) need "$@"; SWEEP="$2"; shift 2 ;;
     --results) need "$@"; RESULTS="$2"; shift 2 ;;
     --workers) need "$@"; WORKERS="$2"; shift 2 ;;
+    --seed-batch) need "$@"; SEED_BATCH="$2"; shift 2 ;;
     --dry-run) DRY=1; shift ;;
     --slurm) SLURM=1; shift ;;
     --max-parallel) need "$@"; MAXPAR="$2"; shift 2 ;;
@@ -280,6 +372,7 @@ while [ $# -gt 0 ]; do
   esac
 done
 [[ "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer (got $WORKERS)"
+[[ "$SEED_BATCH" =~ ^[1-9][0-9]*$ ]] || die "--seed-batch must be a positive integer (got $SEED_BATCH)"
 [[ "$MAXPAR" =~ ^[0-9]+$ ]] || die "--max-parallel must be a non-negative integer (got $MAXPAR)"
 [[ "$CPUS" =~ ^[1-9][0-9]*$ ]] || die "--cpus must be a positive integer (got $CPUS)"
 [ -z "$GPUS" ] || [[ "$GPUS" =~ ^[0-9]+$ ]] || die "--gpus must be a non-negative integer (got $GPUS)"
@@ -346,6 +439,20 @@ if [ "$DRY" -eq 1 ]; then
     IFS=$'\t' read -r -a f <<<"$line"
     echo "${f[0]}: python ${f[1]}.py ${f[*]:2}"
   done
+  if [ "$SEED_BATCH" -gt 1 ]; then  # the processes: each batch's jobs, listed
+    plan="$(mktemp)"; printf '%s\n' "${JOBS[@]}" >"$plan.jobs"
+    "$PYTHON" "$HERE/seed_batches.py" "$plan.jobs" "$SEED_BATCH" "$ROOT" >"$plan" || die "could not plan the seed batches"
+    b=0
+    while read -r -a members; do
+      b=$((b + 1)); names=()
+      for i in "${members[@]}"; do names+=("$(sed -n "${i}p" "$plan.jobs" | cut -f1)"); done
+      if [ "${#members[@]}" -eq 1 ]; then echo "process $b: ${names[0]}"; else
+        echo "process $b: ${#members[@]} seeds, --num-seeds ${#members[@]}: ${names[0]} .. ${names[-1]}"; fi
+    done <"$plan"
+    echo "${#JOBS[@]} jobs in $b processes (--seed-batch $SEED_BATCH) -> $SWEEP"
+    rm -f "$plan" "$plan.jobs"
+    exit 0
+  fi
   echo "${#JOBS[@]} jobs -> $SWEEP"
   exit 0
 fi
@@ -363,6 +470,10 @@ if [ -f "$SWEEP/jobs.tsv" ] && ! cmp -s "$SWEEP/jobs.tsv" "$SWEEP/jobs.tsv.new";
 fi
 mv "$SWEEP/jobs.tsv.new" "$SWEEP/jobs.tsv"
 N=${#JOBS[@]}
+# the processes: one a job, or one a seed batch (--seed-batch) of the seeds not yet finished
+"$PYTHON" "$HERE/seed_batches.py" "$SWEEP/jobs.tsv" "$SEED_BATCH" "$ROOT" "${SYMRL_RESULTS:-}" >"$SWEEP/batches.tsv" \
+  || die "could not plan the seed batches"
+NB=$(wc -l <"$SWEEP/batches.tsv")
 rm -f "$SWEEP"/status/* "$SWEEP"/requeues/*  # this invocation's statuses and requeue counts only
 
 if [ "$SLURM" -eq 1 ]; then
@@ -372,7 +483,7 @@ if [ "$SLURM" -eq 1 ]; then
     echo "run.sh: note: run this once on a compute node before the array starts (or let each job build its cache):" \
       "python ${f[0]}.py ${f[*]:1} --prepare-only" >&2
   done
-  array="1-$N"; [ "$MAXPAR" -gt 0 ] && array+="%$MAXPAR"
+  array="1-$NB"; [ "$MAXPAR" -gt 0 ] && array+="%$MAXPAR"
   GPUS="${GPUS:-${PRESET_GPUS:-0}}"  # a GPU preset (the RLHF ones) asks for its GPU unless told otherwise
   {
     echo "#!/usr/bin/env bash"
@@ -389,10 +500,10 @@ if [ "$SLURM" -eq 1 ]; then
     for a in "${SBATCH_ARGS[@]}"; do echo "#SBATCH $a"; done
     echo "export PYTHON=\"$(command -v "$PYTHON")\" OMP_NUM_THREADS_JOB=$CPUS SYMRL_MAX_REQUEUES=$REQUEUES"
     [ -n "${SYMRL_RESULTS:-}" ] && echo "export SYMRL_RESULTS=\"$SYMRL_RESULTS\""
-    echo "exec bash \"$HERE/run.sh\" --run-job \"$SWEEP\" \"\$SLURM_ARRAY_TASK_ID\""
+    echo "exec bash \"$HERE/run.sh\" --run-batch \"$SWEEP\" \"\$SLURM_ARRAY_TASK_ID\""
   } >"$SWEEP/sbatch.sh"
   id="$(sbatch --parsable "$SWEEP/sbatch.sh")" || die "sbatch failed"
-  echo "submitted array job $id ($N tasks) from $SWEEP/sbatch.sh; progress: benchmark/run.sh --summary $SWEEP"
+  echo "submitted array job $id ($NB tasks for $N jobs) from $SWEEP/sbatch.sh; progress: benchmark/run.sh --summary $SWEEP"
   exit 0
 fi
 
@@ -409,6 +520,7 @@ for line in "${PREPARES[@]}"; do  # the shared caches, once, with every core (no
     exit 1
   fi
 done
-echo "$N jobs, $WORKERS at a time -> $SWEEP (logs in $SWEEP/logs)"
-seq 1 "$N" | xargs -P "$WORKERS" -I{} bash "$HERE/run.sh" --run-job "$SWEEP" {}
+procs=""; [ "$NB" -ne "$N" ] && procs=" in $NB processes (--seed-batch $SEED_BATCH)"
+echo "$N jobs$procs, $WORKERS at a time -> $SWEEP (logs in $SWEEP/logs)"
+seq 1 "$NB" | xargs -P "$WORKERS" -I{} bash "$HERE/run.sh" --run-batch "$SWEEP" {}
 summary "$SWEEP"

@@ -375,6 +375,9 @@ def run_path(run_dir: str, run_name: str, task: str, exp_name: str, seed: int) -
     return os.path.join(run_dir, base)
 
 
+BATCH_FILE = "seed_batch.tsv"  # in a batch's own directory: each seed and the name of its run directory
+
+
 def seed_slice(state, k: int):
     """Seed k's part of a learning state stacked over a batch of seeds (`--num-seeds`), in a single run's format (a
     batch of one): every tensor and array keeps its seed axis with one entry, every list (one entry a seed) keeps
@@ -447,6 +450,9 @@ class RunDir:
             if checkpoint is None:
                 for p in paths:
                     start_fresh(script, p)
+                # what a reader (and benchmark/report.py) finds in the batch's directory: where its seeds' runs are
+                with open(os.path.join(run.path, BATCH_FILE), "w") as f:
+                    f.write("".join(f"{s}\t{os.path.basename(p)}\n" for s, p in zip(seeds, paths)))
         return run
 
     def seed_args(self, k: int):

@@ -425,3 +425,109 @@ def test_the_documented_cluster_commands_submit(tmp_path):
         rest[cut:cut] = ["--sweep-dir", str(tmp_path / f"s{i}")]
         p = subprocess.run(["bash", RUN, *rest], capture_output=True, text=True, env=env, cwd=ROOT)
         assert p.returncode == 0 and "submitted array job 4242" in p.stdout, (argv, p.stderr)
+
+
+# ---- --seed-batch: one cell's seeds as processes of --num-seeds ------------------------------------------------------
+SEED_BATCH_TINY = ["--", "--num-envs", "2", "--num-steps", "8", "--total-timesteps", "64", "--eval-episodes", "1"]
+
+
+def seed_batch_sweep(sweep, seeds, *more, methods="A2C=1:0 SA2C=1:0.5"):
+    return ["--script", "sa2c_continuous_discrete", "--envs", "InvertedDoublePendulum", "--seeds", seeds,
+            "--methods", methods, "--sweep-dir", sweep, *more, *SEED_BATCH_TINY]  # fmt: skip
+
+
+def test_seed_batch_plans_each_cells_consecutive_seeds_round_robin(tmp_path):
+    p = sh(*seed_batch_sweep(str(tmp_path / "s"), "1 2 3 4 5 7", "--seed-batch", "2", "--dry-run"), check=0)
+    processes = [line for line in p.stdout.splitlines() if line.startswith("process ")]
+    cell = "__InvertedDoublePendulum__n0__s"
+    assert processes == [
+        f"process 1: 2 seeds, --num-seeds 2: A2C{cell}1 .. A2C{cell}2",
+        f"process 2: 2 seeds, --num-seeds 2: SA2C{cell}1 .. SA2C{cell}2",
+        f"process 3: 2 seeds, --num-seeds 2: A2C{cell}3 .. A2C{cell}4",
+        f"process 4: 2 seeds, --num-seeds 2: SA2C{cell}3 .. SA2C{cell}4",
+        f"process 5: A2C{cell}5",  # seed 6 is not in the sweep: 5 and 7 are not consecutive
+        f"process 6: SA2C{cell}5",
+        f"process 7: A2C{cell}7",
+        f"process 8: SA2C{cell}7",
+    ], p.stdout
+    assert p.stdout.strip().splitlines()[-1].startswith("12 jobs in 8 processes (--seed-batch 2)")
+    # a script without --num-seeds runs one seed a process
+    atari = sh("--script", "sppo_atari", "--envs", "Pong", "--seeds", "1 2", "--seed-batch", "2", "--dry-run", check=0)
+    assert "process 1: PPO" not in atari.stdout and "process 2: a1_b0__Pong__n0__s2" in atari.stdout
+    assert "--seed-batch must be a positive integer (got 0)" in sh("--seed-batch", "0", "--preset", "x", check=2).stderr
+
+
+def test_seed_batch_sweep_never_reruns_a_finished_seed_and_writes_every_seeds_result(tmp_path):
+    sweep, results = str(tmp_path / "sweep"), str(tmp_path / "results")
+    # seed 2 of A2C finished first, alone
+    sh(*seed_batch_sweep(sweep, "2", "--results", results, methods="A2C=1:0"), check=0)
+    first = os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s2")
+    events = glob.glob(os.path.join(first, "events.out.tfevents.*"))
+    assert len(events) == 1 and os.path.exists(os.path.join(results, "A2C__InvertedDoublePendulum__n0__s2.json"))
+    p = sh(*seed_batch_sweep(sweep, "1 2 3 4", "--seed-batch", "3", "--workers", "2", "--results", results), check=0)
+    assert "8 jobs in 5 processes (--seed-batch 3)" in p.stdout  # A2C 1, 2 (skipped), 3-4; SA2C 1-3, 4
+    assert "8 jobs: 7 done (0 resumed), 1 skipped (already complete), 0 failed" in p.stdout, p.stdout
+    assert glob.glob(os.path.join(first, "events.out.tfevents.*")) == events  # never rerun
+    jobs = sorted(os.path.basename(d) for d in glob.glob(os.path.join(sweep, "jobs", "*")))
+    # A2C: seed 1 alone (2 was done), 3-4 a batch; SA2C: 1-3 a batch, 4 alone
+    assert "A2C__InvertedDoublePendulum__n0__s3-4" in jobs and "SA2C__InvertedDoublePendulum__n0__s1-3" in jobs, jobs
+    assert "A2C__InvertedDoublePendulum__n0__s1-2" not in jobs
+    for method in ("A2C", "SA2C"):
+        for seed in (1, 2, 3, 4):
+            name = f"{method}__InvertedDoublePendulum__n0__s{seed}"
+            assert os.path.exists(os.path.join(results, f"{name}.json")), name
+            assert os.path.exists(os.path.join(sweep, "jobs", name, "DONE")), name
+            assert glob.glob(os.path.join(sweep, "jobs", name, "events.out.tfevents.*")), name
+    # the report reads the batch's seeds as runs of their own, and not the batch's directories
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "report.py"), sweep, "--no-plots"],
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    report = open(os.path.join(sweep, "report", "report.md")).read()
+    assert "no event file" not in report + out.stderr and "(4) |" in report, report
+    # run again: everything is skipped, nothing is rerun
+    again = sh(*seed_batch_sweep(sweep, "1 2 3 4", "--seed-batch", "3", "--results", results), check=0)
+    assert "8 jobs: 0 done (0 resumed), 8 skipped (already complete), 0 failed" in again.stdout, again.stdout
+
+
+def test_seed_batch_slurm_array_has_one_task_a_batch(tmp_path):
+    env = fake_sbatch(tmp_path)
+    sweep = str(tmp_path / "sweep")
+    argv = seed_batch_sweep(sweep, " ".join(map(str, range(1, 31))), "--seed-batch", "15", "--slurm")
+    p = subprocess.run(["bash", RUN, *argv], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert p.returncode == 0 and "submitted array job 4242 (4 tasks for 60 jobs)" in p.stdout, p.stdout + p.stderr
+    script = open(os.path.join(sweep, "sbatch.sh")).read()
+    assert "#SBATCH --array=1-4" in script and "--run-batch" in script
+    assert open(os.path.join(sweep, "batches.tsv")).read().splitlines()[0] == " ".join(
+        str(2 * s - 1) for s in range(1, 16)
+    )  # A2C's seeds 1-15: jobs 1, 3, ..., 29 (the --script list alternates the methods seed by seed)
+
+
+def test_a_stopped_seed_batch_resumes_every_seed_from_its_one_checkpoint(tmp_path):
+    sweep = str(tmp_path / "sweep")
+    args = seed_batch_sweep(sweep, "1 2 3", "--seed-batch", "3", methods="A2C=1:0")[: -len(SEED_BATCH_TINY)]
+    args += ["--", "--num-envs", "2", "--num-steps", "8", "--total-timesteps", "4800", "--eval-episodes", "1",
+             "--checkpoint-every", "1", "--eval-every", "0"]  # fmt: skip
+    proc = subprocess.Popen(["bash", RUN, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True,
+                            env=fork_server.run_sh_environment(args, dict(os.environ, PYTHON=sys.executable)))  # fmt: skip
+    batch = os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s1-3")
+    deadline = time.time() + 120
+    while not os.path.exists(os.path.join(batch, "checkpoint.pt")):
+        assert time.time() < deadline and proc.poll() is None, "no checkpoint appeared"
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGTERM)  # preemption of the whole sweep
+    proc.communicate(timeout=120)
+    fd = os.open(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s3", ".job.lock"), os.O_RDWR)
+    while True:  # the batch finishes its update, saves every seed and exits, dropping its seeds' locks
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            assert time.time() < deadline
+            time.sleep(0.2)
+    os.close(fd)
+    summary = sh("--summary", sweep, check=1).stdout
+    assert summary.count("stopped at update") == 3, summary  # each seed's state, from the batch's log
+    p = sh(*args, check=0)
+    assert "3 jobs: 3 done (3 resumed)" in p.stdout, p.stdout
+    log = open(os.path.join(sweep, "logs", "A2C__InvertedDoublePendulum__n0__s1-3.log")).read()
+    assert "interrupted; saved the state" in log and "resuming" in log and "update 300/300" in log
