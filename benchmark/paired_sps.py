@@ -772,6 +772,143 @@ def run_benchmark(args):
 
 
 # ------------------------------------------------------------------------------------------------
+# --seed-batches: 30 seeds as seed batches (--num-seeds) against the same 30 seeds as single runs
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class SeedBatchWorkload:
+    title: str
+    script: str
+    flags: str  # every run's, seeds and budget aside
+    steps: int  # the budget of each seed
+
+
+SEED_BATCH_WORKLOADS = {
+    "swimmer-dsppo-seeds": SeedBatchWorkload(
+        "DSPPO on Swimmer-v4 (issue 45's cell, short), SB3's PPO geometry: 1 env x 2048 steps, 32 minibatches of 64 x "
+        "10 epochs, N(0, 0.05^2) reward noise",
+        "sppo_continuous_discrete",
+        "--env-id Swimmer --reward-noise-std 0.05 --alpha 0.5 --beta 50 --num-envs 1 --num-steps 2048 "
+        "--num-minibatches 32 --update-epochs 10 --eval-every 0 --eval-episodes 1",
+        6144,  # 3 updates: 2 measured intervals a run
+    ),
+    "lunar-dsa2c-seeds": SeedBatchWorkload(
+        "DSA2C on LunarLanderContinuous-v3 (the A2C replication's cell, short): 4 envs x 8 steps, TF-style RMSprop, "
+        "N(0, 0.05^2) reward noise, logged every 10 updates",
+        "sa2c_continuous_discrete",
+        "--env-id LunarLanderContinuous --reward-noise-std 0.05 --num-envs 4 --num-steps 8 --log-every 10 "
+        "--eval-every 0 --eval-episodes 1",
+        12800,  # 400 updates, 40 logged
+    ),
+}
+
+
+def seed_batch_conditions(seeds):
+    """-> [(label, lanes)]: a lane is a core and the runs it does one after another, each (first seed, seed count).
+    The two 2-core conditions run a lane a core at once; the 1-core ones one lane, the other core idle."""
+    half = seeds // 2
+    return [
+        (f"2 cores: 2 processes of {half} seeds", [(0, [(1, half)]), (1, [(half + 1, seeds - half)])]),
+        (
+            f"2 cores: {seeds} single runs, 2 at a time",
+            [(0, [(s, 1) for s in range(1, half + 1)]), (1, [(s, 1) for s in range(half + 1, seeds + 1)])],
+        ),
+        (f"1 core: 1 process of {seeds} seeds", [(0, [(1, seeds)])]),
+        (f"1 core: {seeds} single runs, one after another", [(0, [(s, 1) for s in range(1, seeds + 1)])]),
+    ]
+
+
+def run_lane(w, core, runs, work):
+    """One core's runs, one after another (pinned with taskset where it exists). -> (seed-steps measured, seconds
+    measured, seed-steps in all, wall seconds, the largest peak RSS in KiB): measured = between each run's first and
+    last logged update (start-up and the first update excluded), as every setting here is measured."""
+    measured_steps = measured_time = total = 0.0
+    start, peak = time.time(), 0
+    for first, n in runs:
+        run_dir = os.path.join(work, f"core{core}_s{first}x{n}")
+        argv = [sys.executable, os.path.join(ROOT, f"{w.script}.py"), *shlex.split(w.flags)]
+        argv += ["--total-timesteps", str(w.steps), "--seed", str(first), "--num-seeds", str(n)]
+        argv += ["--run-dir", run_dir, "--run-name", "s{seed}", "--checkpoint-every", "0"]
+        if shutil.which("taskset"):
+            argv = ["taskset", "-c", str(core), *argv]
+        with open(run_dir + ".log", "w") as log:
+            proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=run_env(1, False, None))
+            _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            raise BenchError(f"exit code {proc.returncode}; see {run_dir}.log")
+        peak = max(peak, usage.ru_maxrss)
+        points = tb_points(os.path.join(run_dir, f"s{first}"))  # every seed of a batch logs at the same moments
+        (s0, t0), (s1, t1) = points[0], points[-1]
+        measured_steps, measured_time = measured_steps + n * (s1 - s0), measured_time + (t1 - t0)
+        total += n * w.steps
+    return measured_steps, measured_time, total, time.time() - start, peak
+
+
+def run_condition(w, lanes, work):
+    """The lanes at once, a thread each. -> (aggregate seed-steps/s measured, the same with start-up, peak RSS)."""
+    import concurrent.futures
+
+    with concurrent.futures.ThreadPoolExecutor(len(lanes)) as pool:
+        done = list(pool.map(lambda lane: run_lane(w, lane[0], lane[1], work), lanes))
+    rate = sum(m / t for m, t, *_ in done)  # lanes run side by side: their rates add up
+    with_start = sum(total for _, _, total, _, _ in done) / max(wall for *_, wall, _ in done)
+    return rate, with_start, max(peak for *_, peak in done)
+
+
+def run_seed_batches(args):
+    """Each workload's conditions interleaved, A B C D A B C D ..., --rounds rounds; the table: each condition's
+    median aggregate seed-steps/s and, per round, batches / single runs on the same cores."""
+    os.makedirs(os.path.expanduser(args.cache_dir), exist_ok=True)
+    work = tempfile.mkdtemp(prefix="seed-batches-", dir=os.path.expanduser(args.cache_dir))
+    load_start = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    conditions = seed_batch_conditions(args.num_seeds)
+    out = ["## Seed batches: --num-seeds against the same seeds as single runs", ""]
+    for name in args.seed_batches:
+        w = SEED_BATCH_WORKLOADS[name]
+        results = defaultdict(list)
+        for r in range(args.rounds):
+            for label, lanes in conditions:
+                if args.dry_run:
+                    print(f"[round {r + 1}] {name} | {label} | {lanes}")
+                    continue
+                t = time.time()
+                folder = tempfile.mkdtemp(dir=work, prefix=f"{name}_r{r + 1}_")
+                results[label].append(run_condition(w, lanes, folder))
+                rate, with_start, peak = results[label][-1]
+                print(f"[round {r + 1}/{args.rounds}] {name} | {label}: {rate:,.0f} seed-steps/s ({with_start:,.0f} "
+                      f"with start-up), peak RSS {peak / 1024:,.0f} MiB ({time.time() - t:.0f} s)", flush=True)  # fmt: skip
+        if args.dry_run:
+            continue
+        out += [f"### {name}: {w.title}", "", f"{args.num_seeds} seeds x {w.steps:,} steps each, {args.rounds} rounds.",
+                "", "| condition | seed-steps/s, median (min–max) | with start-up | peak RSS of a process | "
+                "batches / single runs, same cores |", "|---|---|---|---|---|"]  # fmt: skip
+        for i, (label, _) in enumerate(conditions):
+            rates = [x[0] for x in results[label]]
+            ratio = ""
+            if i % 2 == 0:
+                ratio = fmt_ratio(ratio_stats(rates, [x[0] for x in results[conditions[i + 1][0]]]))
+            peak = max(x[2] for x in results[label]) / 1024
+            out.append(f"| {label} | {fmt_sps(rates)} | {fmt_sps([x[1] for x in results[label]])} | {peak:,.0f} MiB "
+                       f"| {ratio} |")  # fmt: skip
+        out.append("")
+    if args.dry_run:
+        return 0
+    load = f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "?"
+    out += [f"- commit {git('rev-parse', 'HEAD')}, {our_versions()}; {os.cpu_count()} CPUs, 1 thread a process"
+            f"{', pinned with taskset' if shutil.which('taskset') else ''}; 1-min load {load_start:.2f} at the start, "
+            f"{load} at the end", "- seed-steps/s: a lane's seed-steps between each run's first and last logged update "
+            "over the time between them (start-up and the first update excluded), summed over the lanes that run at "
+            "once; with start-up: all seed-steps over the condition's wall time"]  # fmt: skip
+    text = "\n".join(out)
+    print("\n" + text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+        print(f"\nwritten to {args.out}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
 # --profile: where one update's time goes, in-process, the script unmodified
 # ------------------------------------------------------------------------------------------------
 CATEGORIES = (
@@ -892,6 +1029,11 @@ def instrument(prof, module):
     prof.patch(symrl_utils.run, "save_checkpoint", "checkpoint (state copies, torch.save)")
     if hasattr(module, "first_non_finite"):
         prof.patch(module, "first_non_finite", "optimizer (zero_grad, grad clip, step)")
+    import symrl_utils.seeds  # a seed-stacked network's clip and weight check (the continuous scripts)
+
+    prof.patch(symrl_utils.seeds, "clip_grad_norm", "optimizer (zero_grad, grad clip, step)")
+    if hasattr(module, "non_finite_seed"):
+        prof.patch(module, "non_finite_seed", "optimizer (zero_grad, grad clip, step)")
     if callable(getattr(module, "evaluate", None)):
         prof.patch(module, "evaluate", "evaluation")
 
@@ -1028,7 +1170,20 @@ def parse_args(argv=None):
         default="",
         help='extra flags for the profiled script, one string (e.g. "--num-envs 2 --total-timesteps 512")',
     )
+    p.add_argument(
+        "--seed-batches",
+        metavar="NAMES",
+        help=f"instead: --num-seeds batches against single runs, comma-separated ({', '.join(SEED_BATCH_WORKLOADS)})",
+    )
+    p.add_argument("--num-seeds", type=int, default=30, help="with --seed-batches: seeds a condition (default: 30)")
     args = p.parse_args(argv)
+    if args.seed_batches is not None:
+        args.seed_batches = [s.strip() for s in args.seed_batches.split(",") if s.strip()]
+        for s in args.seed_batches:
+            if s not in SEED_BATCH_WORKLOADS:
+                raise BenchError(f"--seed-batches: unknown {s!r} (choose from {', '.join(SEED_BATCH_WORKLOADS)})")
+        if args.num_seeds < 2:
+            raise BenchError(f"--num-seeds must be >= 2 (got {args.num_seeds})")
     args.only = [s.strip() for s in args.only.split(",") if s.strip()]
     for s in args.only:
         if s not in SETTINGS:
@@ -1057,6 +1212,8 @@ def main(argv=None):
         if args.profile:
             print(profile_table(profile(args.profile, shlex.split(args.profile_args), args.threads, args.cuda)))
             return 0
+        if args.seed_batches:
+            return run_seed_batches(args)
         return run_benchmark(args)
     except BenchError as e:
         print(f"paired_sps.py: {e}", file=sys.stderr)
