@@ -115,6 +115,10 @@ class Args:
     """an Optuna storage URL instead of STUDY/study.db (e.g. postgresql://...), or journal:PATH for a journal file"""
     workers: int = 1
     """workers on this machine, each running one trial at a time, one thread per run"""
+    seed_batch: bool = True
+    """run a trial's seeds as one process (--num-seeds: each seed bit for bit its single run) where the script has
+    it; its seeds then finish together, so the pruner cannot save a seed's run and is not asked (--no-seed-batch:
+    seed by seed, pruned between seeds)"""
     slurm: bool = False
     """submit --workers array tasks that join the study (through a journal file unless --storage says otherwise)"""
     slurm_args: list[str] = field(default_factory=list)
@@ -231,11 +235,11 @@ def check(args: Args):
         raise TuneError("--env-ids: give at least one env id")
     known = script_fields(args.script)
     params = parse_space(args.space, known)
-    reserved = sorted({p.name for p in params} & {"seed", "env_id", "run_dir", "run_name", "resume"})
+    reserved = sorted({p.name for p in params} & {"seed", "env_id", "run_dir", "run_name", "resume", "num_seeds"})
     if reserved:
         raise TuneError(f"--space {reserved[0]}: the tuner sets --{reserved[0].replace('_', '-')} for every run")
     fixed_names = {t[2:].split("=")[0].replace("-", "_") for t in args.fixed if t.startswith("--")}
-    clashes = sorted(fixed_names & ({p.name for p in params} | {"seed", "env_id", "run_dir", "run_name"}))
+    clashes = sorted(fixed_names & ({p.name for p in params} | {"seed", "env_id", "run_dir", "run_name", "num_seeds"}))
     if clashes:
         raise TuneError(f"--{clashes[0].replace('_', '-')} after `--`: the tuner sets it for every run")
     if args.tag not in logged_tags(args.script):
@@ -252,6 +256,7 @@ def check(args: Args):
             raise TuneError(f"--{name} {value}: must be >= {lowest}")
     if args.pruner not in ("median", "none"):
         raise TuneError(f"--pruner {args.pruner!r}: median or none")
+    args.seed_batch = args.seed_batch and "num_seeds" in known  # the continuous scripts have --num-seeds
     if args.sampler not in ("tpe", "random"):
         raise TuneError(f"--sampler {args.sampler!r}: tpe or random")
     if not args.heartbeat > 0:
@@ -367,17 +372,41 @@ class Stopped(Exception):
     """The worker was asked to stop (SIGTERM, SIGINT, Slurm's grace signal): its run checkpointed and exited."""
 
 
+def run_name(values: dict, env_id, seed, args: Args) -> str:
+    """A run's folder name under STUDY/runs: the same values (a retried trial) find the same runs."""
+    return f"{slug(values)}__{env_id or args.script}__s{seed}"
+
+
 def one_run(args: Args, values: dict, env_id, seed: int, stop: threading.Event) -> float:
     """The score of one run (cached in its folder's tune_score.json): the mean of the tag's last N values."""
-    name = f"{slug(values)}__{env_id or args.script}__s{seed}"
+    name = run_name(values, env_id, seed, args)
     folder = os.path.join(args.study_dir, "runs", name)
-    done = os.path.join(folder, "tune_score.json")
-    if os.path.exists(done):
-        with open(done) as f:
-            return json.load(f)["score"]
-    argv = run_command(args, values, env_id, seed, name)
+    if not os.path.exists(os.path.join(folder, "tune_score.json")):
+        launch(args, run_command(args, values, env_id, seed, name), name, stop)
+    return scored(args, folder, name)
+
+
+def batch_runs(args: Args, values: dict, env_id, seeds: list, stop: threading.Event) -> list:
+    """The scores of several seeds' runs from one --num-seeds process, each seed's folder named as `one_run` names
+    it (so both ways find each other's runs). Seeds already scored are read; if the rest are not consecutive seeds,
+    they run one by one."""
+    runs = os.path.join(args.study_dir, "runs")
+    todo = [
+        s for s in seeds if not os.path.exists(os.path.join(runs, run_name(values, env_id, s, args), "tune_score.json"))
+    ]
+    if len(todo) > 1 and todo == list(range(todo[0], todo[0] + len(todo))):
+        name = run_name(values, env_id, f"{todo[0]}-{todo[-1]}", args)  # the batch's own folder (what the script names)
+        argv = run_command(args, values, env_id, todo[0], run_name(values, env_id, "{seed}", args))
+        launch(args, argv + ["--num-seeds", str(len(todo))], name, stop)
+    return [one_run(args, values, env_id, s, stop) for s in seeds]
+
+
+def launch(args: Args, argv: list, name: str, stop: threading.Event):
+    """Run the script (resuming STUDY/runs/NAME where it holds a checkpoint: a retried trial), logging to
+    STUDY/logs/NAME.log; a stop request (SIGTERM) checkpoints it and raises Stopped."""
+    folder = os.path.join(args.study_dir, "runs", name)
     if os.path.exists(os.path.join(folder, "checkpoint.pt")):  # a retried trial: the run resumes where it stopped
-        argv += ["--resume", folder]
+        argv = argv + ["--resume", folder]
     os.makedirs(os.path.join(args.study_dir, "logs"), exist_ok=True)
     log = os.path.join(args.study_dir, "logs", f"{name}.log")
     with open(log, "a") as f:
@@ -394,6 +423,17 @@ def one_run(args: Args, values: dict, env_id, seed: int, stop: threading.Event) 
         with open(log) as f:
             last = [line.strip() for line in f if line.strip() and not line.startswith("#")][-1:]
         raise RuntimeError(f"{name} exited {proc.returncode}: {last[0][:200] if last else 'no output'} (log: {log})")
+    with open(os.path.join(folder, "tune_command.json"), "w") as f:  # what ran it (a batch: in the batch's folder)
+        json.dump(argv, f)
+
+
+def scored(args: Args, folder: str, name: str) -> float:
+    """A finished run's score, computed once and cached in its folder's tune_score.json."""
+    done = os.path.join(folder, "tune_score.json")
+    if os.path.exists(done):
+        with open(done) as f:
+            return json.load(f)["score"]
+    log = os.path.join(args.study_dir, "logs", f"{name}.log")
     try:
         _, series = report.open_run(folder)
     except ValueError as e:
@@ -403,7 +443,7 @@ def one_run(args: Args, values: dict, env_id, seed: int, stop: threading.Event) 
         raise RuntimeError(f"{name} never logged {args.tag} (log: {log})")
     score = float(values_logged[-args.last_n :].mean())
     with open(done + ".tmp", "w") as f:
-        json.dump({"score": score, "points": len(values_logged), "command": argv}, f)
+        json.dump({"score": score, "points": len(values_logged)}, f)
     os.replace(done + ".tmp", done)
     return score
 
@@ -419,6 +459,13 @@ def seed_score(args, targets, values, seed, stop) -> float:
     """One seed's score over the envs: the mean of their (normalised) run scores."""
     envs = args.env_ids or [None]
     return float(np.mean([normalised(args, targets, e, one_run(args, values, e, seed, stop)) for e in envs]))
+
+
+def seed_scores(args, targets, values, seeds, stop) -> list:
+    """`seed_score` of every seed, each env's seeds as one batch (--seed-batch)."""
+    per_env = [batch_runs(args, values, e, seeds, stop) for e in args.env_ids or [None]]
+    return [float(np.mean([normalised(args, targets, e, r[i]) for e, r in zip(args.env_ids or [None], per_env)]))
+            for i in range(len(seeds))]  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------
@@ -526,12 +573,17 @@ def work(args: Args, params: list, targets: dict, stop: threading.Event) -> int:
         threading.Thread(target=beat, args=(study, trial._trial_id, args.heartbeat, done), daemon=True).start()
         scores, state = [], None
         try:
-            for step, seed in enumerate(range(1, args.seeds + 1)):
-                scores.append(seed_score(args, targets, values, seed, stop))
-                trial.report(float(np.mean(scores)), step)
-                if step + 1 < args.seeds and trial.should_prune():
-                    state = TrialState.PRUNED
-                    break
+            if args.seed_batch:  # every seed at once: reported step by step as before, nothing left to prune
+                for step, score in enumerate(seed_scores(args, targets, values, list(range(1, args.seeds + 1)), stop)):
+                    scores.append(score)
+                    trial.report(float(np.mean(scores)), step)
+            else:
+                for step, seed in enumerate(range(1, args.seeds + 1)):
+                    scores.append(seed_score(args, targets, values, seed, stop))
+                    trial.report(float(np.mean(scores)), step)
+                    if step + 1 < args.seeds and trial.should_prune():
+                        state = TrialState.PRUNED
+                        break
             done.set()
             trial.set_user_attr("seed_scores", scores)
             if state == TrialState.PRUNED:
@@ -587,7 +639,10 @@ def recheck(args, params, targets, study, stop) -> dict:
     out = {}
     for t in best_trials(study, args.recheck_top):
         values = {p.name: t.params[p.name] for p in params}
-        out[t.number] = [seed_score(args, targets, values, s, stop) for s in fresh]
+        if args.seed_batch:
+            out[t.number] = seed_scores(args, targets, values, fresh, stop)
+        else:
+            out[t.number] = [seed_score(args, targets, values, s, stop) for s in fresh]
         print(
             f"{time.strftime('%H:%M:%S')} re-check of trial {t.number}: fresh-seed mean "
             f"{np.mean(out[t.number]):.2f} ({len(fresh)} seeds) against {t.value:.2f} in the search",

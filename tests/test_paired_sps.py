@@ -186,3 +186,23 @@ def test_ab_sps_refuses_bad_input_in_one_line(tmp_path):
     ):
         p = subprocess.run([sys.executable, ab, *argv], capture_output=True, text=True)
         assert p.returncode == 2 and message in p.stderr.strip().splitlines()[-1], p.stderr
+
+
+def test_seed_batch_conditions_cover_the_same_seeds_on_the_same_cores(capsys):
+    conditions = paired_sps.seed_batch_conditions(30)
+    assert [label for label, _ in conditions] == [
+        "2 cores: 2 processes of 15 seeds",
+        "2 cores: 30 single runs, 2 at a time",
+        "1 core: 1 process of 30 seeds",
+        "1 core: 30 single runs, one after another",
+    ]
+    for label, lanes in conditions:  # every condition trains seeds 1..30 once, a lane a core
+        seeds = sorted(s for _, runs in lanes for first, n in runs for s in range(first, first + n))
+        assert seeds == list(range(1, 31)), label
+        assert len({core for core, _ in lanes}) == len(lanes) == (2 if label.startswith("2") else 1)
+    assert paired_sps.main(["--seed-batches", "swimmer-dsppo-seeds", "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3 * 4 and lines[0].startswith("[round 1] swimmer-dsppo-seeds | 2 cores: 2 processes")
+    assert lines[4].startswith("[round 2] swimmer-dsppo-seeds | 2 cores: 2 processes")  # interleaved A B C D A ...
+    assert paired_sps.main(["--seed-batches", "nope"]) == 2
+    assert "--seed-batches: unknown 'nope'" in capsys.readouterr().err

@@ -67,8 +67,9 @@ def fake(calls):
 
 
 def search(tmp_path, *more):
+    # --no-seed-batch: seed by seed, through the stand-in seed_score (and the pruner can stop a trial between seeds)
     return ["--script", "sa2c_continuous_discrete", "--env-ids", "InvertedPendulum-v4", "--space", "beta=log:0.01:100",
-            "--study-dir", str(tmp_path / "study"), *more]  # fmt: skip
+            "--study-dir", str(tmp_path / "study"), "--no-seed-batch", *more]  # fmt: skip
 
 
 @pytest.mark.slow  # a 10-trial study with its report, importances and figure: seconds
@@ -256,3 +257,31 @@ def test_two_tuners_share_one_study(tmp_path):
     final = trials(study)
     assert [t[1] for t in final].count("COMPLETE") == 4, final
     assert workers(study) == {f"{host}:{first.pid}", f"{host}:{second.pid}"}  # both took trials
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_trials_seeds_run_as_one_batch_and_score_as_seed_by_seed(tmp_path):
+    """--seed-batch (the default for a script with --num-seeds): a trial's seeds, and a re-check's fresh seeds, run
+    as one process each, and the study is the one seed-by-seed runs give, score for score."""
+    values = {}
+    for how in ("--seed-batch", "--no-seed-batch"):
+        study = str(tmp_path / how)
+        p = tuner(study, "--n-trials", "2", "--seeds", "2", "--pruner", "none", "--recheck-top", "1",
+                  "--recheck-seeds", "2", how)  # fmt: skip
+        out = p.communicate(timeout=500)[0]
+        assert p.returncode == 0, out
+        values[how] = [(t[1], t[2]) for t in trials(study)]
+        logs = " ".join(open(f).read() for f in glob.glob(os.path.join(study, "logs", "*.log")))
+        folders = [os.path.basename(d).rsplit("__", 1)[1] for d in glob.glob(os.path.join(study, "runs", "*"))]
+        batches = sorted(f for f in folders if "-" in f)  # s1-2: a batch's own folder
+        if how == "--seed-batch":
+            assert logs.count("--num-seeds 2") == 3, logs  # 2 trials, 1 re-check: a process each
+            assert batches == ["s1-2", "s1-2", "s1001-1002"], batches
+        else:
+            assert "--num-seeds" not in logs and not batches
+        scores = sorted(glob.glob(os.path.join(study, "runs", "*__s*", "tune_score.json")))
+        values[how + " scores"] = [(os.path.basename(os.path.dirname(f)), json.load(open(f))["score"]) for f in scores]
+        assert len(scores) == 6  # each seed's own run folder, named alike both ways
+    assert values["--seed-batch"] == values["--no-seed-batch"]
+    assert values["--seed-batch scores"] == values["--no-seed-batch scores"]
