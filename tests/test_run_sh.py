@@ -133,6 +133,21 @@ def test_tiny_sweep_failure_rerun_and_report(tmp_path):
     assert report.count("BROKEN__") == 2 and "no event file" in report  # the failed jobs are named
 
 
+def wait_unlocked(path, deadline):
+    """Wait until run.sh's job lock at `path` (held by the job's process too) is free: the process has exited."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                assert time.time() < deadline, f"{path} is still locked"
+                time.sleep(0.2)
+    finally:
+        os.close(fd)
+
+
 def test_a_killed_job_resumes_from_its_checkpoint(tmp_path):
     sweep = str(tmp_path / "sweep")
     args = [
@@ -176,15 +191,7 @@ def test_a_killed_job_resumes_from_its_checkpoint(tmp_path):
     os.killpg(proc.pid, signal.SIGTERM)  # preemption of the whole sweep
     proc.communicate(timeout=60)
     (job,) = glob.glob(os.path.join(sweep, "jobs", "*"))
-    fd = os.open(os.path.join(job, ".job.lock"), os.O_RDWR)  # run.sh's, held by the job too
-    while True:  # the job finishes its update, saves
-        try:  # and exits, dropping its lock
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            break
-        except BlockingIOError:
-            assert time.time() < deadline
-            time.sleep(0.2)
-    os.close(fd)
+    wait_unlocked(os.path.join(job, ".job.lock"), deadline)  # the job finishes its update, saves and exits
     assert not glob.glob(os.path.join(sweep, "jobs", "*", "DONE"))
     p = sh(*args, check=0)
     assert "1 done (1 resumed)" in p.stdout
@@ -516,15 +523,8 @@ def test_a_stopped_seed_batch_resumes_every_seed_from_its_one_checkpoint(tmp_pat
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGTERM)  # preemption of the whole sweep
     proc.communicate(timeout=120)
-    fd = os.open(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s3", ".job.lock"), os.O_RDWR)
-    while True:  # the batch finishes its update, saves every seed and exits, dropping its seeds' locks
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            break
-        except BlockingIOError:
-            assert time.time() < deadline
-            time.sleep(0.2)
-    os.close(fd)
+    # the batch finishes its update, saves every seed and exits, dropping its seeds' locks
+    wait_unlocked(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s3", ".job.lock"), deadline)
     summary = sh("--summary", sweep, check=1).stdout
     assert summary.count("stopped at update") == 3, summary  # each seed's state, from the batch's log
     p = sh(*args, check=0)
