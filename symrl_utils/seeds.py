@@ -43,9 +43,12 @@ class SeedLinear(nn.Module):
                 nn.init.uniform_(b, -1 / math.sqrt(n_in), 1 / math.sqrt(n_in), generator=g)
                 nn.init.orthogonal_(w, std, generator=g)
                 b.fill_(bias_const)
+        self.one_output = n_out == 1
 
     def forward(self, x):
-        if self.weight.shape[1] == 1:  # one output: baddbmm's kernel for it depends on the seed count (see above)
+        if self.one_output:  # one output: baddbmm's kernel for it depends on the seed count (see above)
+            if len(x) == 1:  # a single run: the loop's one call, without the loop's unbind and stack
+                return torch.addmm(self.bias[0], x[0], self.weight[0].t()).unsqueeze(0)
             return torch.stack([torch.addmm(b, xk, w.t()) for xk, w, b in zip(x, self.weight, self.bias)])
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
 
@@ -69,7 +72,12 @@ class Streams:
 
     def exponential_like(self, x):
         """Exp(1) draws shaped like x (S, ...), seed k's slice from seed k's generator."""
-        return torch.stack([torch.empty_like(xk).exponential_(generator=g) for xk, g in zip(x, self.torch)])
+        out = torch.empty(x.shape, dtype=x.dtype, device=x.device)  # contiguous: each seed's slice filled in order
+        if len(self.torch) == 1:  # a single run: its one slice is the whole tensor
+            return out.exponential_(generator=self.torch[0])
+        for slice_, g in zip(out, self.torch):  # in place, no stack
+            slice_.exponential_(generator=g)
+        return out
 
     def normal(self, mean, std):
         """N(mean, std) draws (S, ...), seed k's from seed k's generator (torch.normal's, slice by slice)."""
