@@ -151,7 +151,7 @@ def test_evaluating_once_at_the_end_leaves_their_training_unchanged(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------
-# benchmark/replication_authors.py: the report, on result files made here
+# benchmark/replication.py's report of the authors' arms, on result files made here
 # ------------------------------------------------------------------------------------------------
 def their_file(folder, arm, seed, final_eval, last10, **change):
     data = {
@@ -175,7 +175,7 @@ def their_file(folder, arm, seed, final_eval, last10, **change):
 def test_the_authors_report_answers_q1_and_q2_only_when_both_arms_are_complete(tmp_path):
     import shutil
 
-    import replication_authors
+    import replication
 
     ours = tmp_path / "replication"
     shutil.copytree(
@@ -188,14 +188,14 @@ def test_the_authors_report_answers_q1_and_q2_only_when_both_arms_are_complete(t
         their_file(str(ours / "authors"), "DSA2C_authors", seed, *rng.normal(300, 30, 2))
     their_file(str(ours / "authors"), "DA2C_authors", 7, 1.0, 1.0)  # not one of the paper's seeds
     their_file(str(ours / "authors"), "DSA2C_authors", 10011, 1.0, 1.0, robust_beta="1.0", beta="1.0")
-    assert replication_authors.main([str(ours), "--reps", "200", "--no-plots"]) == 0
+    assert replication.main([str(ours), "--reps", "200", "--no-plots"]) == 0
     report = (ours / "authors" / "report.md").read_text()
     assert "**Interim**" in report and "No answer yet" in report and "(now 10 and 10)" in report
     assert "seed 7 is not one of the paper's" in report and "beta is '1.0', not '5.0'" in report
     for seed in authors_arm.SEEDS[10:]:
         their_file(str(ours / "authors"), "DA2C_authors", seed, *rng.normal(160, 30, 2))
         their_file(str(ours / "authors"), "DSA2C_authors", seed, *rng.normal(300, 30, 2))
-    assert replication_authors.main([str(ours), "--reps", "200", "--no-plots"]) == 0
+    assert replication.main([str(ours), "--reps", "200", "--no-plots"]) == 0
     report = (ours / "authors" / "report.md").read_text()
     # their DSA2C ~300 against DA2C ~160: the gap shows (and is larger than 73); our DA2C (162) is theirs (~160)
     assert "**Answer (pre-registered, on their primary metric): their code shows the gap**" in report, report

@@ -233,7 +233,8 @@ def test_every_script_a_runnable_block_calls_has_a_tiny_budget():
     called = set()
     for _, _, body in RUNNABLE:
         called |= set(re.findall(r"\b(\w+)\.py\b", "\n".join(body)))
-    assert called - {"report"} <= set(TINY), called - set(TINY) - {"report"}
+    readers = {"report", "replication"}  # they read result files and train nothing: no budget to shrink
+    assert called - readers <= set(TINY), called - set(TINY) - readers
     assert set(TINY) == set(SCRIPTS + RLHF)
 
 

@@ -20,12 +20,15 @@ from conftest import ROOT
 from symrl_utils.continuous import Normalizer
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import authors_arm  # noqa: E402
 import replication  # noqa: E402
-import replication_authors  # noqa: E402
 import replication_pi  # noqa: E402
 import results  # noqa: E402
 
 RUN = os.path.join(ROOT, "benchmark", "run.sh")
+A2C = os.path.join(ROOT, "docs", "results", "replication")  # the cells' folders: spec and result files
+PPO = os.path.join(ROOT, "docs", "results", "replication_ppo")
+CELL = replication.read_cell(A2C)
 
 
 @pytest.mark.parametrize("df", [1.0, 2.5, 7.0, 29.3, 58.0, 400.0])
@@ -70,7 +73,7 @@ def test_compare_on_known_scores():
     ],
 )
 def test_decision_rule_branches(diff, p, outcome):
-    verdict, why = replication.decide({"diff": diff, "welch": (0.0, 50.0, p), "prob": (0.5, 0.4, 0.6)})
+    verdict, why = replication.decide({"diff": diff, "welch": (0.0, 50.0, p), "prob": (0.5, 0.4, 0.6)}, CELL.gain)
     assert verdict == outcome, why
     if outcome == "replicated":
         assert ("lies in the interval" in why) == (diff[1] <= 73 <= diff[2])
@@ -78,14 +81,14 @@ def test_decision_rule_branches(diff, p, outcome):
         assert ("does not lie above 0" in why) == (diff[1] <= 0) and ("lies above 0 but" in why) == (diff[1] > 0)
 
 
-def fake_result(arm, seed, last10, final_eval):
-    args = {**replication.COMMON, **replication.ARMS[arm], "seed": str(seed), "exp_name": arm}
+def fake_result(arm, seed, last10, final_eval, cell=CELL):
+    args = {**cell.arms.setting, **cell.arms.args[arm], "seed": str(seed), "exp_name": arm}
     return {
         "method": arm,
-        "env": "LunarLanderContinuous-v3",
+        "env": cell.arms.setting["env_id"],
         "noise": 0.05,
         "seed": seed,
-        "last_step": replication.STEPS,
+        "last_step": cell.finished_at,
         "episodes": 3000,
         "last10": last10,
         "final_eval": final_eval,
@@ -97,6 +100,7 @@ def fake_result(arm, seed, last10, final_eval):
 
 def write_results(folder, n_seeds, shift):
     os.makedirs(folder, exist_ok=True)
+    shutil.copy(os.path.join(A2C, "cell.toml"), folder)
     rng = np.random.default_rng(0)
     for seed in range(1, n_seeds + 1):
         for arm, mean in (("DA2C", 106.0), ("DSA2C", 106.0 + shift)):
@@ -140,10 +144,121 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     assert rows[0] == "metric,arm,n,mean,se,seeds" and len(rows) == 5  # 2 metrics x 2 arms
 
 
+def write_ppo_results(folder, seeds, shift, arms=("DPPO", "DSPPO", "DPPO_scaled")):
+    """Result files of the SPPO cell: DPPO ~ N(57, 20), DSPPO ~ N(57 + shift, 20), and DPPO_scaled the same scores as
+    DSPPO seed for seed (what the identity predicts: the same seeds start as one run)."""
+    shutil.copy(os.path.join(PPO, "cell.toml"), folder)
+    cell = replication.read_cell(str(folder))
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        dppo, dsppo = rng.normal(57, 20, 2), rng.normal(57 + shift, 20, 2)
+        for arm, (last10, final) in (("DPPO", dppo), ("DSPPO", dsppo), ("DPPO_scaled", dsppo)):
+            if arm in arms:
+                r = fake_result(arm, seed, float(last10), float(final), cell=cell)
+                (folder / f"{arm}__Swimmer__n0.05__s{seed}.json").write_text(json.dumps(r))
+    return cell
+
+
+def test_the_ppo_cell_is_the_pages_registration():
+    """docs/replication_ppo.md's cell as its spec restates it: the arms' alpha and beta as the preset passes them, the
+    paper's numbers, the final evaluation primary, the gain of +15, every arm complete before an answer."""
+    cell = replication.read_cell(PPO)
+    assert {a: (v["alpha"], v["beta"]) for a, v in cell.arms.args.items()} == {
+        "DPPO": ("1.0", "0.0"),
+        "DSPPO": ("0.5", "50.0"),
+        "DPPO_scaled": ("50.5", "0.0"),
+    }
+    assert cell.arms.paper == {"DPPO": (57.0, 3.6), "DSPPO": (72.0, 5.1)} and cell.gain == 15.0
+    assert [m for m, _ in cell.metrics] == ["final_eval", "last10"] and cell.pair == ("DSPPO", "DPPO")
+    assert cell.complete == ["DPPO", "DSPPO", "DPPO_scaled"] and cell.finished_at == 976 * 2048
+    assert cell.q2 == {"pair": ["DSPPO", "DPPO_scaled"], "paired": True} and cell.q3 == {"arms": ["DPPO", "DSPPO"]}
+    assert cell.secondary is None  # the page registers no rule on the secondary metric
+    # every flag the preset passes is a setting a result must carry (the preset's list is tested above)
+    p = subprocess.run(
+        ["bash", RUN, "--preset", "replication_ppo_swimmer", "--dry-run"], capture_output=True, text=True, cwd=ROOT
+    )
+    first = p.stdout.splitlines()[0]
+    for key, value in cell.arms.setting.items():
+        flag = "--" + key.replace("_", "-")
+        if value in ("True", "False"):
+            assert (flag if value == "True" else "--no-" + key.replace("_", "-")) + " " in first + " ", key
+        elif key != "env_id":  # logged as the id the short name resolves to
+            assert f"{flag} {value} " in first + " " or f"{flag} {value.removesuffix('.0')} " in first + " ", key
+
+
+def test_the_ppo_report_answers_q1_to_q3_once_every_arm_has_its_30_seeds(tmp_path):
+    write_ppo_results(tmp_path, range(1, 31), shift=40.0, arms=("DPPO", "DSPPO"))
+    write_ppo_results(tmp_path, range(1, 30), shift=40.0, arms=("DPPO_scaled",))  # one run short
+    assert replication.main([str(tmp_path), "--reps", "300", "--no-plots"]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "DPPO 30 / 30, DSPPO 30 / 30, DPPO_scaled 29 / 30" in md and "**Interim: no answer" in md
+    assert "None yet" in md and "No answer yet: Q2" in md and "| interim |" in md and "Answer" not in md
+    assert "## Primary: final deterministic evaluation" in md.split("## Secondary")[0]
+    write_ppo_results(tmp_path, [30], shift=40.0, arms=("DPPO_scaled",))
+    assert replication.main([str(tmp_path), "--reps", "300", "--no-plots"]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "Interim" not in md and "| DPPO | 30 | " in md and "| 57 ± 3.6 |" in md and "| 72 ± 5.1 |" in md
+    decision = md.split("## Decision (pre-registered rule, primary metric, DSPPO − DPPO)")[1].split("## Q2")[0]
+    assert decision.strip().startswith("**replicated**") and "the paper's 15" in decision
+    assert "Not pre-registered" not in md  # no rule on the secondary metric: the page registers none
+    q2 = md.split("## Q2")[1].split("## Q3")[0]
+    assert "0.00 [0.00, 0.00] (30 seeds) | 30 of 30 |" in q2  # paired: the same scores seed for seed
+    assert "**not distinguishable** (the interval holds 0)" in q2 and "smaller than the gain under test" in q2
+    q3 = md.split("## Q3")[1]
+    dppo, dsppo = (line for line in q3.splitlines() if "(primary)" in line)
+    assert dppo.startswith("| DPPO |") and dppo.endswith("| no detectable difference in level |")
+    assert dsppo.startswith("| DSPPO |") and dsppo.endswith("| the levels differ: ours is higher |")
+    assert "beside, answers nothing" in q3
+
+
+def test_q2_reads_distinguishable_when_the_control_differs(tmp_path):
+    write_ppo_results(tmp_path, range(1, 31), shift=0.0, arms=("DPPO", "DSPPO"))
+    for seed in range(1, 31):  # the control 60 points below DSPPO, seed for seed
+        r = json.loads((tmp_path / f"DSPPO__Swimmer__n0.05__s{seed}.json").read_text())
+        r.update(method="DPPO_scaled", final_eval=r["final_eval"] - 60, last10=r["last10"] - 60)
+        r["args"].update(alpha="50.5", beta="0.0")
+        (tmp_path / f"DPPO_scaled__Swimmer__n0.05__s{seed}.json").write_text(json.dumps(r))
+    assert replication.main([str(tmp_path), "--reps", "300", "--no-plots"]) == 0
+    q2 = (tmp_path / "report.md").read_text().split("## Q2")[1].split("## Q3")[0]
+    assert "60.00 [60.00, 60.00] (30 seeds) | 0 of 30 |" in q2
+    assert "**distinguishable**: DSPPO − DPPO_scaled = 60.0 [" in q2 and "DSPPO higher" in q2
+
+
+def test_a_cell_without_a_spec_or_with_an_unknown_arm_is_refused_in_one_line(tmp_path, capsys):
+    assert replication.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "has no cell.toml" in err
+    spec = (
+        open(os.path.join(PPO, "cell.toml"))
+        .read()
+        .replace('pair = ["DSPPO", "DPPO_scaled"]', 'pair = ["DSPPO", "PPO"]')
+    )
+    (tmp_path / "cell.toml").write_text(spec)
+    assert replication.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "names arms it does not define: PPO" in err
+    (tmp_path / "cell.toml").write_text("title = 'no arms'")
+    assert replication.main([str(tmp_path)]) == 2
+    assert "missing or malformed 'arms'" in capsys.readouterr().err
+
+
+def test_the_a2c_cells_authors_spec_is_authors_arm_s_setting():
+    """The A2C cell's [authors] table restates what benchmark/authors_arm.py runs: the same commit, env, budget,
+    noise, seeds and arms, so the report's check and the runs cannot drift apart."""
+    spec = CELL.authors
+    assert spec["commit"] == authors_arm.AUTHORS_COMMIT and spec["final_eval_step"] == authors_arm.STEPS
+    assert spec["setting"]["env"] == authors_arm.ENV_ID and spec["setting"]["n_timesteps"] == str(authors_arm.STEPS)
+    assert spec["setting"]["noisy_value"] == str(authors_arm.NOISE)
+    assert tuple(range(spec["seeds"][0], spec["seeds"][1] + 1)) == authors_arm.SEEDS
+    assert {
+        a: (float(v["args"]["alpha"]), float(v["args"]["beta"])) for a, v in spec["arms"].items()
+    } == authors_arm.ARMS
+
+
 @pytest.mark.slow  # draws the figure: seconds
 def test_figure_skips_an_arm_without_the_metric(tmp_path):
     # an arm whose runs all lack the final evaluation: the figure is still drawn, and no mean of an empty array
-    arms = {arm: {} for arm in replication.ARMS}
+    arms = {arm: {} for arm in CELL.arms.args}
     for seed in (1, 2):
         arms["DA2C"][seed] = fake_result("DA2C", seed, 100.0 + seed, 90.0)
         scaled = fake_result("DA2C_scaled", seed, 120.0, None)
@@ -151,7 +266,7 @@ def test_figure_skips_an_arm_without_the_metric(tmp_path):
         arms["DA2C_scaled"][seed] = scaled
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # numpy's "Mean of empty slice"
-        replication.plot_curves(arms, str(tmp_path / "curves.png"))
+        replication.plot_curves(CELL, arms, str(tmp_path / "curves.png"))
     assert (tmp_path / "curves.png").stat().st_size > 0
 
 
@@ -165,37 +280,34 @@ def untracked(tracked):
     return ignore
 
 
-@pytest.mark.slow  # draws both figures and bootstraps 10,000 times: seconds
-def test_the_committed_reports_are_what_the_committed_results_give(tmp_path, monkeypatch):
-    """docs/results/replication's report.md and summary.csv (ours, and the authors' arm's in authors/) are rebuilt from
-    the committed result files byte for byte: a report that drifted from its results, or a change to the report code
-    that moves a number, fails here."""
-    committed = os.path.join(ROOT, "docs", "results", "replication")
-    folder = tmp_path / "docs" / "results" / "replication"  # the reports name the folder as it was given
+@pytest.mark.slow  # draws the figures and bootstraps 10,000 times: seconds
+@pytest.mark.parametrize(
+    "cell, reports",
+    [
+        ("replication", ["", "authors"]),  # ours, and the authors' arms in authors/
+        ("replication_ppo", [""]),
+    ],
+)
+def test_the_committed_reports_are_what_the_committed_results_give(cell, reports, tmp_path, monkeypatch):
+    """Each cell's committed report.md and summary.csv (ours, and the authors' arms' where it has them) are rebuilt
+    from its committed spec and result files byte for byte: a report that drifted from its results, or a change to the
+    report code that moves a number, fails here."""
+    rel = os.path.join("docs", "results", cell)
+    committed = os.path.join(ROOT, rel)
+    folder = tmp_path / rel  # the reports name the folder as it was given
     # what git tracks: a sweep running in this checkout writes its result files here before they are committed
-    listed = subprocess.run(["git", "ls-files", "docs/results/replication"], cwd=ROOT, capture_output=True, text=True)
+    listed = subprocess.run(["git", "ls-files", rel], cwd=ROOT, capture_output=True, text=True)
     tracked = listed.stdout.split() if listed.returncode == 0 and listed.stdout else None
     shutil.copytree(committed, folder, ignore=None if tracked is None else untracked(tracked))
     monkeypatch.chdir(tmp_path)
-    for name in (
-        "report.md",
-        "summary.csv",
-        os.path.join("authors", "report.md"),
-        os.path.join("authors", "summary.csv"),
-    ):
+    names = [os.path.join(sub, name) for sub in reports for name in ("report.md", "summary.csv")]
+    figures = [os.path.join(sub, "curves.png") for sub in reports]
+    for name in names + figures:
         os.remove(folder / name)
-    for figure in ("curves.png", os.path.join("authors", "curves.png")):
-        os.remove(folder / figure)
-    assert replication.main(["docs/results/replication"]) == 0  # with its figure: report.md links it
-    assert replication_authors.main(["docs/results/replication"]) == 0
-    for figure in ("curves.png", os.path.join("authors", "curves.png")):
+    assert replication.main([rel]) == 0  # every report, with its figure: they link them
+    for figure in figures:
         assert (folder / figure).stat().st_size > 0, figure  # drawn again
-    for name in (
-        "report.md",
-        "summary.csv",
-        os.path.join("authors", "report.md"),
-        os.path.join("authors", "summary.csv"),
-    ):
+    for name in names:
         assert (folder / name).read_bytes() == open(os.path.join(committed, name), "rb").read(), name
 
 
