@@ -59,6 +59,8 @@ class Arms:
 
 @dataclass
 class Cell:
+    """A cell as its spec gives it (cell.toml's keys, `arms` gathered into an Arms), and the folder it sits in."""
+
     folder: str
     title: str
     page: str
@@ -132,6 +134,9 @@ def read_cell(folder) -> Cell:
     unknown = sorted(named - set(cell.arms.args))
     if unknown:
         raise SpecError(f"{path}: names arms it does not define: {', '.join(unknown)}")
+    unpublished = [a for a in (cell.q3 or {}).get("arms", []) if a not in cell.arms.paper]
+    if unpublished:
+        raise SpecError(f"{path}: [q3] compares arms with no paper numbers: {', '.join(unpublished)}")
     return cell
 
 

@@ -23,13 +23,14 @@ import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
-import replication  # noqa: E402  (the pre-registered arms and budget)
+import replication  # noqa: E402  (the cell's spec: the pre-registered arms and budget)
 
 import sa2c_continuous_discrete as sa2c  # noqa: E402
 from symrl_utils.continuous import Normalizer  # noqa: E402
 from symrl_utils.run import load_checkpoint  # noqa: E402
 
 EPISODES = 3
+CELL = replication.read_cell(os.path.join(os.path.dirname(HERE), "docs", "results", "replication"))  # the A2C cell
 
 
 def expected_joint_probability(logits):
@@ -67,7 +68,7 @@ def main(argv=None):
     if not os.path.isdir(os.path.join(a.sweep_dir, "jobs")):
         p.error(f"{a.sweep_dir!r} has no jobs/ folder: pass the folder benchmark/run.sh --sweep-dir wrote")
     torch.set_num_threads(1)
-    for arm, setting in replication.ARMS.items():
+    for arm, setting in CELL.arms.args.items():
         alpha, beta = float(setting["alpha"]), float(setting["beta"])
         values = []
         for job in sorted(glob.glob(os.path.join(a.sweep_dir, "jobs", f"{arm}__LunarLanderContinuous__*"))):
@@ -79,7 +80,7 @@ def main(argv=None):
             except ValueError as e:
                 print(f"replication_pi.py: error: cannot read checkpoint {path!r}: {e}", file=sys.stderr)
                 return 2
-            if checkpoint["global_step"] >= replication.STEPS:
+            if checkpoint["global_step"] >= CELL.steps:
                 values.append(final_policy_mean(checkpoint))
         if not values:
             print(f"{arm}: no finished run with a checkpoint")
