@@ -217,6 +217,17 @@ def test_each_seeds_streams_are_its_single_runs_global_ones():
     assert again[1:] == ahead[1:]
 
 
+def test_the_action_noise_of_a_batch_is_each_seeds_own_draw():
+    """Streams.exponential_like (the categorical draw's Exp(1) noise): seed k's slice of a batch's draw is what its
+    batch of one draws, and that is one exponential_ fill from its generator, as a single run drew it."""
+    seeds, shape = [3, 4, 5], (2, 6, 11)
+    batch = Streams(seeds).exponential_like(torch.zeros(len(seeds), *shape))
+    for k, seed in enumerate(seeds):
+        alone = Streams([seed]).exponential_like(torch.zeros(1, *shape))
+        same(alone, batch[k : k + 1], "exponential_like")
+        same(alone[0], torch.empty(shape).exponential_(generator=torch.Generator().manual_seed(seed)), "one fill")
+
+
 def test_a_seed_slice_is_a_batch_of_one():
     state = {
         "model": {"w": torch.arange(6.0).view(3, 2)},
