@@ -1,28 +1,31 @@
-"""The authors' own code on the replicated cell: DA2C and DSA2C, unmodified, 30 seeds each (docs/replication.md).
+"""The authors' own code on a replication cell, unmodified, 30 seeds an arm: what the cell's spec registers.
 
-    python benchmark/authors_arm.py --authors-dir PATH --sweep-dir ../authors-sweep \
-        --results docs/results/replication/authors --workers 2          # the sweep: 60 runs, resumable per job
-    python benchmark/authors_arm.py --dry-run                             # the 60 commands, in order, nothing run
+    python benchmark/authors_arm.py --authors-dir PATH --sweep-dir ../authors-sweep --workers 2   # the A2C cell's 60 runs
+    python benchmark/authors_arm.py --cell docs/results/replication_ppo --dry-run                   # the SPPO cell's, listed
     python benchmark/authors_arm.py --authors-dir PATH --build-only       # the side venv and their files, once
 
-PATH is a checkout of shashacks/Symmetric_RL or its bare git directory; the pinned commit's files are copied into
---cache-dir, and their code runs there, in a side virtualenv this script builds (never in this environment), exactly
-as their `run_continuous_srl.sh` runs it with `algo=sa2c` and the noise on:
+What runs is data: the `[authors]` table of the cell's `cell.toml` (`--cell`, default docs/results/replication, the A2C
+cell of docs/replication.md) names their commit, `algo`, env, hyperparameter file, the `--hyperparams` of their
+`run_continuous_srl.sh` with each arm's robust_alpha and robust_beta, the seeds, the budget, and the packages the side
+venv needs beyond the pins below (MuJoCo for a MuJoCo cell). For the A2C cell that is
 
     python train.py --algo sa2c --env LunarLanderContinuous-v2 -conf hyperparams/ra2c.yml \
       --eval-freq 2000000 --eval-episodes 10 --n-eval-envs 1 --seed SEED \
       --hyperparams advantage_type:normal robust_type:rce robust_alpha:A robust_beta:B bins:11 rce_Z:-1 \
       decay_term:0 noisy_type:normal noisy_value:0.05 normalize_advantage:False
 
-The one change from their script is `--eval-freq` (theirs: 5000): their evaluation callback then fires once, at the
-last of the 2M steps, which is 2-3x cheaper and leaves training unchanged (tests/test_authors_arm.py). `-conf
+PATH is a checkout of shashacks/Symmetric_RL or its bare git directory; the pinned commit's files are copied into
+--cache-dir, and their code runs there, in a side virtualenv this script builds (never in this environment). The one
+change from their script is `--eval-freq` (theirs: 5000): their evaluation callback then fires once, at the last of the
+2M steps, which is 2-3x cheaper and leaves training unchanged (tests/test_authors_arm.py). The A2C cell reads `-conf
 hyperparams/ra2c.yml` because the `sa2c.yml` their script reads is not in their repository.
 
-Jobs run seed by seed (DA2C then DSA2C for each seed, so an interrupted sweep leaves the arms balanced), --workers at
-a time, one thread each. A job that finishes writes RESULTS/<name>.json (the fields of benchmark/results.py where they
-apply: `final_eval` is the last row of their progress.txt, `last10` the last 10 training episodes of their Monitor
-files) and every job that has one is skipped, so the same command carries a sweep on, on this machine or on a new one
-from the committed files. Their code cannot resume mid-run: a job stopped part-way starts again from step 0.
+Jobs run seed by seed (every arm for each seed, so an interrupted sweep leaves the arms balanced), --workers at a time,
+one thread each. A job that finishes writes RESULTS/<name>.json (the fields of benchmark/results.py where they apply:
+`final_eval` is the last row of their progress.txt, `last10` the last 10 training episodes of their Monitor files;
+RESULTS defaults to the cell's authors/ folder) and every job that has one is skipped, so the same command carries a
+sweep on, on this machine or on a new one from the committed files. Their code cannot resume mid-run: a job stopped
+part-way starts again from step 0.
 """
 
 import argparse
@@ -36,20 +39,68 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import replication  # noqa: E402  (benchmark/replication.py: the cell's spec)
 import report  # noqa: E402  (benchmark/report.py: last10_curve(), the curve results.py keeps)
 import results  # noqa: E402  (benchmark/results.py: thin(), code_version(), write_json())
 
 AUTHORS_REPO = "shashacks/Symmetric_RL"
-AUTHORS_COMMIT = "9274694aadc9f059b4f894231cd5ccde1546c497"  # the repository's only commit ("Initial commit")
-ENV_ID = "LunarLanderContinuous-v2"
-STEPS = 2_000_000
-SEEDS = tuple(range(10000, 10030))  # the paper's (run_continuous_srl.sh)
-ARMS = {"DA2C_authors": (1.0, 0.0), "DSA2C_authors": (0.5, 5.0)}  # robust_alpha, robust_beta
-NOISE = 0.05
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_CELL = os.path.join("docs", "results", "replication")  # the A2C cell (docs/replication.md)
+
+
+@dataclass
+class Theirs:
+    """A cell's `[authors]` table, as the runner needs it."""
+
+    folder: str  # the cell's folder (its cell.toml)
+    commit: str
+    algo: str
+    env: str
+    conf: str | None  # their -conf (None: their train.py's default, hyperparams/<algo>.yml)
+    job_env: str  # the env as a job's name gives it (as benchmark/run.sh names our jobs)
+    noise: float
+    steps: int
+    seeds: tuple
+    arms: dict  # arm -> (robust_alpha, robust_beta)
+    hyperparams: str  # their run_continuous_srl.sh's --hyperparams, {alpha} and {beta} for the arm's
+    packages: list  # the side venv's packages beyond VENV (pinned)
+
+
+def theirs(folder=DEFAULT_CELL) -> Theirs:
+    """The cell's `[authors]` table (ArmError in one line if the cell has none)."""
+    try:
+        cell = replication.read_cell(os.path.join(ROOT, folder) if not os.path.isabs(folder) else folder)
+    except replication.SpecError as e:
+        raise ArmError(str(e)) from None
+    a = cell.authors
+    if not a or "algo" not in a.get("setting", {}):
+        raise ArmError(f"{folder}/cell.toml has no [authors] table with their setting: nothing of theirs to run")
+    first, last = a["seeds"]
+    return Theirs(
+        folder=folder,
+        commit=a["commit"],
+        algo=a["setting"]["algo"],
+        env=a["setting"]["env"],
+        conf=a.get("conf"),
+        job_env=a["job_env"],
+        noise=float(a["setting"]["noisy_value"]),
+        steps=int(a["final_eval_step"]),
+        seeds=tuple(range(first, last + 1)),
+        arms={arm: (float(v["args"]["alpha"]), float(v["args"]["beta"])) for arm, v in a["arms"].items()},
+        hyperparams=a["hyperparams"],
+        packages=list(a.get("packages", [])),
+    )
+
+
+class ArmError(Exception):
+    """Bad input or a broken side environment: printed as one line, exit code 2."""
+
+
 # Every version pinned (a `pip freeze` of the venv as first built here, 2026-12-21), so a rerun runs the same code.
 # Deviations from their requirements.txt, each with its reason:
 #   - stable-baselines3==2.1.0 -> their fork in the repository (`pip install --no-deps -e .`): that fork is their code
@@ -117,17 +168,23 @@ VENV = [
 ]
 NODEPS = ["sb3-contrib==2.0.0"]
 VERSIONED = ("torch", "gymnasium", "gym", "numpy", "box2d", "stable_baselines3", "sb3_contrib")
-
-
-class ArmError(Exception):
-    """Bad input or a broken side environment: printed as one line, exit code 2."""
+THEIRS = theirs()  # the A2C cell's: the defaults below, and the names the tests and the A2C page use
+AUTHORS_COMMIT, ENV_ID, STEPS, SEEDS, ARMS, NOISE = (
+    THEIRS.commit,
+    THEIRS.env,
+    THEIRS.steps,
+    THEIRS.seeds,
+    THEIRS.arms,
+    THEIRS.noise,
+)
 
 
 # ------------------------------------------------------------------------------------------------
 # The side venv and the authors' files
 # ------------------------------------------------------------------------------------------------
-def venv_dir(cache):
-    digest = hashlib.sha1("\n".join(VENV + NODEPS + [AUTHORS_COMMIT]).encode()).hexdigest()[:10]
+def venv_dir(cache, t=THEIRS):
+    """The side venv of these pins, the cell's extra packages and their commit (the A2C cell's has none extra)."""
+    digest = hashlib.sha1("\n".join(VENV + NODEPS + t.packages + [t.commit]).encode()).hexdigest()[:10]
     return os.path.join(cache, f"venv-authors-{digest}")
 
 
@@ -135,8 +192,8 @@ def code_dir(cache, commit=AUTHORS_COMMIT):
     return os.path.join(cache, f"symmetric_rl-{commit[:12]}")
 
 
-def python_of(cache):
-    return os.path.join(venv_dir(cache), "bin", "python")
+def python_of(cache, t=THEIRS):
+    return os.path.join(venv_dir(cache, t), "bin", "python")
 
 
 def side_env(threads=1):
@@ -179,10 +236,10 @@ def copy_code(cache, source, commit=AUTHORS_COMMIT):
     return dest
 
 
-def build(cache, source):
+def build(cache, source, t=THEIRS):
     """The side venv (once; one without its `.complete` marker, an interrupted build, is built again)."""
-    code = copy_code(cache, source)
-    path = venv_dir(cache)
+    code = copy_code(cache, source, t.commit)
+    path = venv_dir(cache, t)
     if os.path.exists(os.path.join(path, ".complete")):
         return code
     shutil.rmtree(path, ignore_errors=True)
@@ -193,7 +250,7 @@ def build(cache, source):
     with open(log, "w") as f:
         for cmd in (
             [sys.executable, "-m", "venv", path],
-            pip + VENV,
+            pip + VENV + t.packages,
             pip + ["--no-deps"] + NODEPS,
             pip + ["--no-deps", "-e", code],  # their SB3 fork, from the cache's copy of their files
         ):
@@ -202,55 +259,49 @@ def build(cache, source):
             if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=side_env()).returncode != 0:
                 raise ArmError(f"building the authors' venv failed ({shlex.join(cmd[:5])} ...); see {log}")
     with open(os.path.join(path, ".complete"), "w") as f:
-        f.write("\n".join(VENV + NODEPS) + "\n")
+        f.write("\n".join(VENV + t.packages + NODEPS) + "\n")
     return code
 
 
-def side_versions(cache):
+def side_versions(cache, t=THEIRS):
+    names = VERSIONED + tuple(p.split("==")[0] for p in t.packages if p.split("==")[0] == "mujoco")
     code = "import importlib.metadata as m, json, platform\nout = {'python': platform.python_version()}\n"
-    code += f"for n in {VERSIONED!r}:\n    out[n] = m.version(n.replace('_', '-'))\nprint(json.dumps(out))"
-    p = subprocess.run([python_of(cache), "-c", code], capture_output=True, text=True, env=side_env())
+    code += f"for n in {names!r}:\n    out[n] = m.version(n.replace('_', '-'))\nprint(json.dumps(out))"
+    p = subprocess.run([python_of(cache, t), "-c", code], capture_output=True, text=True, env=side_env())
     if p.returncode != 0:
-        raise ArmError(f"the authors' venv at {venv_dir(cache)} does not run: {p.stderr.strip().splitlines()[-1:]}")
+        where = venv_dir(cache, t)
+        raise ArmError(f"the authors' venv at {where} does not run: {p.stderr.strip().splitlines()[-1:]}")
     return json.loads(p.stdout)
 
 
 # ------------------------------------------------------------------------------------------------
 # The jobs
 # ------------------------------------------------------------------------------------------------
-def job_name(arm, seed):
-    return f"{arm}__LunarLanderContinuous__n{NOISE}__s{seed}"
+def job_name(arm, seed, t=THEIRS):
+    return f"{arm}__{t.job_env}__n{t.noise}__s{seed}"
 
 
-def jobs(seeds=SEEDS):
-    """(name, arm, seed) seed by seed, DA2C then DSA2C for each: an interrupted sweep leaves the arms balanced."""
-    return [(job_name(arm, s), arm, s) for s in seeds for arm in ARMS]
+def jobs(seeds=None, t=THEIRS):
+    """(name, arm, seed) seed by seed, every arm for each: an interrupted sweep leaves the arms balanced."""
+    return [(job_name(arm, s, t), arm, s) for s in (seeds or t.seeds) for arm in t.arms]
 
 
-def hyperparams(arm):
-    alpha, beta = ARMS[arm]
-    return {
-        "advantage_type": "normal",
-        "robust_type": "rce",
-        "robust_alpha": alpha,
-        "robust_beta": beta,
-        "bins": 11,
-        "rce_Z": -1,
-        "decay_term": 0,
-        "noisy_type": "normal",
-        "noisy_value": NOISE,
-        "normalize_advantage": False,
-    }
+def hyperparams(arm, t=THEIRS):
+    """Their --hyperparams for `arm`, in their script's order: {key: value as written}."""
+    alpha, beta = t.arms[arm]
+    return dict(item.split(":", 1) for item in t.hyperparams.format(alpha=alpha, beta=beta).split())
 
 
-def command(python, arm, seed, log_folder, steps=STEPS, eval_freq=None):
-    """Their train.py as run_continuous_srl.sh calls it (algo=sa2c, noise on), evaluating once at the end."""
-    argv = [python, "train.py", "--algo", "sa2c", "--env", ENV_ID, "-conf", "hyperparams/ra2c.yml"]
+def command(python, arm, seed, log_folder, steps=None, eval_freq=None, t=THEIRS):
+    """Their train.py as run_continuous_srl.sh calls it (the cell's algo and env, the noise on), evaluating once at
+    the end."""
+    steps = steps or t.steps
+    argv = [python, "train.py", "--algo", t.algo, "--env", t.env] + (["-conf", t.conf] if t.conf else [])
     argv += ["--eval-freq", str(eval_freq or steps), "--eval-episodes", "10", "--n-eval-envs", "1"]
     argv += ["--seed", str(seed), "-f", log_folder]
-    if steps != STEPS:  # a shorter run (tests): their file's n_timesteps is 2M
+    if steps != t.steps:  # a shorter run (tests): their file's n_timesteps is the cell's budget
         argv += ["-n", str(steps)]
-    return argv + ["--hyperparams"] + [f"{k}:{v}" for k, v in hyperparams(arm).items()]
+    return argv + ["--hyperparams"] + [f"{k}:{v}" for k, v in hyperparams(arm, t).items()]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -294,9 +345,10 @@ def read_monitors(folder):
     return steps, np.array([returns[k] for k in order]), np.array([lengths[k] for k in order], dtype=np.int64)
 
 
-def result(job_dir, arm, seed, steps=STEPS):
+def result(job_dir, arm, seed, steps=None, t=THEIRS):
     """-> the result dict of one finished job (benchmark/results.py's fields where they apply); ValueError(reason)
     for a job that did not finish its budget."""
+    steps = steps or t.steps
     progress = find_one(job_dir, "progress.txt")
     rows = read_progress(progress)
     last = rows[-1]
@@ -306,11 +358,11 @@ def result(job_dir, arm, seed, steps=STEPS):
     if len(returns) == 0:
         raise ValueError("no finished training episode")
     curve_steps, curve = results.thin(ep_steps, report.last10_curve(returns))
-    alpha, beta = ARMS[arm]
+    alpha, beta = t.arms[arm]
     return {
         "method": arm,
-        "env": ENV_ID,
-        "noise": NOISE,
+        "env": t.env,
+        "noise": t.noise,
         "seed": seed,
         "last_step": int(last["TotalEnvInteracts"]),
         "episodes": len(returns),
@@ -324,18 +376,18 @@ def result(job_dir, arm, seed, steps=STEPS):
             "return": [round(float(r["AverageEpRet"]), 3) for r in rows],
         },
         "args": {
-            "algo": "sa2c",
-            "env": ENV_ID,
-            "conf": "hyperparams/ra2c.yml",
+            "algo": t.algo,
+            "env": t.env,
+            **({"conf": t.conf} if t.conf else {}),
             "n_timesteps": str(steps),
             "seed": str(seed),
             "alpha": str(alpha),
             "beta": str(beta),
             "eval_freq": str(steps),
             "eval_episodes": "10",
-            **{k: str(v) for k, v in hyperparams(arm).items()},
+            **hyperparams(arm, t),
         },
-        "authors": {"repo": AUTHORS_REPO, "commit": AUTHORS_COMMIT},
+        "authors": {"repo": AUTHORS_REPO, "commit": t.commit},
         "code": results.code_version(),
         "run_dir": os.path.abspath(job_dir),
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -345,13 +397,13 @@ def result(job_dir, arm, seed, steps=STEPS):
 # ------------------------------------------------------------------------------------------------
 # The sweep
 # ------------------------------------------------------------------------------------------------
-def start(job, cache, code, sweep):
+def start(job, cache, code, sweep, t=THEIRS):
     name, arm, seed = job
     job_dir = os.path.join(sweep, "jobs", name)
     shutil.rmtree(job_dir, ignore_errors=True)  # their runs cannot resume: a part-way job starts again from step 0
     os.makedirs(job_dir)
     log = open(os.path.join(job_dir, "train.log"), "w")
-    argv = command(python_of(cache), arm, seed, os.path.join(job_dir, "logs"))
+    argv = command(python_of(cache, t), arm, seed, os.path.join(job_dir, "logs"), t=t)
     log.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {platform.node()}: {shlex.join(argv)}\n")
     log.flush()
     proc = subprocess.Popen(
@@ -360,14 +412,14 @@ def start(job, cache, code, sweep):
     return proc, log, time.time()
 
 
-def finish(job, proc, log, t0, sweep, out_dir, versions):
+def finish(job, proc, log, t0, sweep, out_dir, versions, t=THEIRS):
     name, arm, seed = job
     log.close()
     job_dir = os.path.join(sweep, "jobs", name)
     if proc.returncode != 0:
         return f"FAILED (exit {proc.returncode}; see {job_dir}/train.log)"
     try:
-        data = result(job_dir, arm, seed)
+        data = result(job_dir, arm, seed, t=t)
     except ValueError as e:
         return f"FAILED ({e})"
     data["versions"] = versions
@@ -376,11 +428,11 @@ def finish(job, proc, log, t0, sweep, out_dir, versions):
     return f"final evaluation {data['final_eval']:.1f}, last 10 episodes {data['last10']:.1f}, {data['wall_s']:.0f} s"
 
 
-def sweep(args):
+def sweep(args, t=THEIRS):
     cache = os.path.expanduser(args.cache_dir)
     args.sweep_dir, args.results = os.path.abspath(args.sweep_dir), os.path.abspath(args.results)
-    todo = [j for j in jobs(args.seeds) if not os.path.exists(os.path.join(args.results, f"{j[0]}.json"))]
-    total = len(jobs(args.seeds))
+    todo = [j for j in jobs(args.seeds, t) if not os.path.exists(os.path.join(args.results, f"{j[0]}.json"))]
+    total = len(jobs(args.seeds, t))
     print(
         f"{total - len(todo)} of {total} jobs have a result in {args.results}; {len(todo)} to run, "
         f"{args.workers} at a time",
@@ -388,8 +440,8 @@ def sweep(args):
     )
     if not todo:
         return 0
-    code = build(cache, args.authors_dir)
-    versions = side_versions(cache)
+    code = build(cache, args.authors_dir, t)
+    versions = side_versions(cache, t)
     os.makedirs(args.results, exist_ok=True)
     running, failed = {}, 0
     stop = []
@@ -398,15 +450,15 @@ def sweep(args):
         while (todo or running) and not stop:
             while todo and len(running) < args.workers:
                 job = todo.pop(0)
-                running[job] = start(job, cache, code, args.sweep_dir)
+                running[job] = start(job, cache, code, args.sweep_dir, t)
                 print(f"{time.strftime('%H:%M:%S')} started {job[0]}", flush=True)
             time.sleep(2)
             for job, (proc, log, t0) in list(running.items()):
                 if proc.poll() is not None:
                     del running[job]
-                    outcome = finish(job, proc, log, t0, args.sweep_dir, args.results, versions)
+                    outcome = finish(job, proc, log, t0, args.sweep_dir, args.results, versions, t)
                     failed += outcome.startswith("FAILED")
-                    done = sum(os.path.exists(os.path.join(args.results, f"{j[0]}.json")) for j in jobs(args.seeds))
+                    done = sum(os.path.exists(os.path.join(args.results, f"{j[0]}.json")) for j in jobs(args.seeds, t))
                     print(f"{time.strftime('%H:%M:%S')} {job[0]}: {outcome} ({done} of {total})", flush=True)
     except KeyboardInterrupt:
         stop.append(1)
@@ -436,6 +488,11 @@ def main(argv=None):
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
+        "--cell",
+        default=DEFAULT_CELL,
+        help="the replication cell whose cell.toml's [authors] table says what to run (default: %(default)s)",
+    )
+    p.add_argument(
         "--authors-dir",
         help=f"a checkout of {AUTHORS_REPO} or its bare git dir (needed once: the files are copied into the cache)",
     )
@@ -447,33 +504,30 @@ def main(argv=None):
     p.add_argument("--sweep-dir", default="sweeps/authors", help="the runs' folders (default: %(default)s)")
     p.add_argument(
         "--results",
-        default="docs/results/replication/authors",
-        help="one result file per finished run; a job with one is skipped (default: %(default)s)",
+        help="one result file per finished run; a job with one is skipped (default: the cell's authors/ folder)",
     )
     p.add_argument("--workers", type=int, default=2, help="runs at a time, one thread each (default: %(default)s)")
-    p.add_argument("--seeds", type=parse_seeds, default=SEEDS, help="LO-HI (default: 10000-10029, the paper's)")
+    p.add_argument("--seeds", type=parse_seeds, help="LO-HI (default: the cell's, 10000-10029 as the paper's)")
     p.add_argument("--dry-run", action="store_true", help="print the commands in order, run nothing")
     p.add_argument("--build-only", action="store_true", help="build the side venv and copy their files, then exit")
     args = p.parse_args(argv)
     if args.workers < 1:
         p.error(f"--workers {args.workers}: must be at least 1")
     try:
+        t = theirs(args.cell)
+        args.results = args.results or os.path.join(args.cell, "authors")
+        cache = os.path.expanduser(args.cache_dir)
         if args.dry_run:
-            cache = os.path.expanduser(args.cache_dir)
-            for name, arm, seed in jobs(args.seeds):
+            for name, arm, seed in jobs(args.seeds, t):
                 log_folder = os.path.join(args.sweep_dir, "jobs", name, "logs")
-                print(
-                    f"{name}: (cd {code_dir(cache)} && {shlex.join(command(python_of(cache), arm, seed, log_folder))})"
-                )
+                argv = command(python_of(cache, t), arm, seed, log_folder, t=t)
+                print(f"{name}: (cd {code_dir(cache, t.commit)} && {shlex.join(argv)})")
             return 0
         if args.build_only:
-            build(os.path.expanduser(args.cache_dir), args.authors_dir)
-            print(
-                f"the authors' venv: {venv_dir(os.path.expanduser(args.cache_dir))}: "
-                f"{side_versions(os.path.expanduser(args.cache_dir))}"
-            )
+            build(cache, args.authors_dir, t)
+            print(f"the authors' venv: {venv_dir(cache, t)}: {side_versions(cache, t)}")
             return 0
-        return sweep(args)
+        return sweep(args, t)
     except ArmError as e:
         print(f"authors_arm.py: error: {e}", file=sys.stderr)
         return 2

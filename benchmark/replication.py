@@ -488,8 +488,7 @@ def q2_section(cell, arms, complete, reps):
             continue
         c = compare(x, y, reps=reps)
         t, df, p = c["welch"]
-        role, name = metric_role(label)
-        row = f"| {name} ({role}) | {len(x)} / {len(y)} | {fmt_interval(*c['diff'])} | t {t:.2f}, df {df:.1f}, p {p:.3g} |"
+        row = f"| {label} | {len(x)} / {len(y)} | {fmt_interval(*c['diff'])} | t {t:.2f}, df {df:.1f}, p {p:.3g} |"
         if cell.q2.get("paired"):
             x_k, y_k = by_seed(arms[a], metric), by_seed(arms[b], metric)
             if set(x_k) & set(y_k):
@@ -536,8 +535,7 @@ def q3_section(cell, arms, complete):
                 level_reading(diff) if complete and k == 0 else ("interim" if k == 0 else "beside, answers nothing")
             )
             ours = "{:.1f} ± {:.1f}".format(*stats.mean_se(v))
-            role, name = metric_role(label)
-            lines.append(f"| {arm} | {name} ({role}) | {ours} | {paper[0]:g} ± {paper[1]:g} | "
+            lines.append(f"| {arm} | {label} | {ours} | {paper[0]:g} ± {paper[1]:g} | "
                          f"{fmt_interval(*diff)} | z {z:.2f}, p {p:.3g} | {reading} |")  # fmt: skip
     return lines + [""]
 

@@ -17,8 +17,10 @@ from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import authors_arm  # noqa: E402
+import replication  # noqa: E402
 
 SCRIPT = os.path.join(ROOT, "benchmark", "authors_arm.py")
+PPO = os.path.join("docs", "results", "replication_ppo")  # the SPPO cell: its [authors] table
 
 
 def test_the_jobs_run_seed_by_seed_with_both_arms_per_seed():
@@ -40,6 +42,39 @@ def test_the_command_is_their_script_evaluating_once_at_the_end():
     )
     assert "robust_alpha:1.0" in authors_arm.command("PY", "DA2C_authors", 1, "/l")
     assert authors_arm.command("PY", "DA2C_authors", 1, "/l", steps=8000)[-13:-11] == ["-n", "8000"]
+
+
+def test_the_sppo_cell_runs_their_script_with_algo_sppo_on_swimmer():
+    """docs/replication_ppo.md's authors' arm, from its cell's spec: run_continuous_srl.sh with algo=sppo,
+    env=Swimmer-v4, the noise on (so normalize_advantage=True, as the script sets it for sppo), each arm's
+    robust_alpha and robust_beta, no -conf (their train.py reads hyperparams/sppo.yml), evaluating once at 2M."""
+    t = authors_arm.theirs(PPO)
+    jobs = authors_arm.jobs(t=t)
+    assert len(jobs) == 60 and [a for _, a, _ in jobs[:2]] == ["DPPO_authors", "DSPPO_authors"]
+    assert jobs[-1] == ("DSPPO_authors__Swimmer__n0.05__s10029", "DSPPO_authors", 10029)
+    assert " ".join(authors_arm.command("PY", "DSPPO_authors", 10000, "/logs", t=t)) == (
+        "PY train.py --algo sppo --env Swimmer-v4 --eval-freq 2000000 --eval-episodes 10 --n-eval-envs 1 "
+        "--seed 10000 -f /logs --hyperparams advantage_type:normal robust_type:rce robust_alpha:0.5 "
+        "robust_beta:50.0 bins:11 rce_Z:-1 decay_term:0 noisy_type:normal noisy_value:0.05 normalize_advantage:True"
+    )
+    assert "robust_alpha:1.0 robust_beta:0.0" in " ".join(authors_arm.command("PY", "DPPO_authors", 1, "/l", t=t))
+    # its side venv is the A2C cell's pins plus MuJoCo, so it is another venv; the A2C cell's is the one it ran in
+    assert t.packages[0] == "mujoco==2.3.7" and authors_arm.venv_dir("C", t) != authors_arm.venv_dir("C")
+    assert authors_arm.venv_dir("C").endswith("venv-authors-838c3b0d24")
+
+
+@pytest.mark.parametrize("cell", [os.path.join("docs", "results", "replication"), PPO])
+def test_a_finished_runs_result_is_what_the_report_keeps(cell, tmp_path):
+    """What the runner writes for a finished job passes the report's check of the same cell's spec (the two read one
+    table), and a job of another setting does not."""
+    t = authors_arm.theirs(cell)
+    spec = replication.read_cell(os.path.join(ROOT, cell))
+    arm = list(t.arms)[1]
+    write_run(str(tmp_path / "logs"), [[(1.0, 1000)] * 12], [(5.0, 1.0, t.steps)])
+    data = authors_arm.result(str(tmp_path), arm, 10003, t=t)
+    assert replication.check_authors(data, spec) is None
+    data["args"]["normalize_advantage"] = "False" if t.algo == "sppo" else "True"
+    assert "normalize_advantage is" in replication.check_authors(data, spec)
 
 
 def write_run(folder, monitors, progress_rows):
@@ -125,20 +160,27 @@ def test_dry_run_lists_every_command_in_order():
 
 
 CACHE = os.path.expanduser(os.environ.get("SYMRL_AUTHORS_CACHE", "~/.cache/symmetric_rl/authors"))
+# the cell, its arm (DSA2C; DPPO), and fewer training episodes than 8,000 steps surely finish (Swimmer's are 1,000)
+CELLS = {"a2c": (os.path.join("docs", "results", "replication"), 1, 20), "sppo": (PPO, 0, 7)}
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not os.path.exists(os.path.join(authors_arm.venv_dir(CACHE), ".complete")),
-    reason="the authors' side venv is not built (python benchmark/authors_arm.py --authors-dir PATH --build-only)",
-)
-def test_evaluating_once_at_the_end_leaves_their_training_unchanged(tmp_path):
+@pytest.mark.parametrize("cell", list(CELLS))
+def test_evaluating_once_at_the_end_leaves_their_training_unchanged(cell, tmp_path):
     """Their evaluation is deterministic and draws from no training generator: the Monitor files (every training
-    episode's return and length) of a run evaluating every 4,000 steps and of one evaluating once are identical."""
-    code, steps, runs = authors_arm.code_dir(CACHE), 8_000, {}
+    episode's return and length) of a run evaluating every 4,000 steps and of one evaluating once are identical, and
+    the callback fires at each multiple of the frequency, once at the end (the A2C cell's 4 envs, the SPPO cell's 1)."""
+    folder, k, episodes = CELLS[cell]
+    t = authors_arm.theirs(folder)
+    if not os.path.exists(os.path.join(authors_arm.venv_dir(CACHE, t), ".complete")):
+        pytest.skip(
+            f"the authors' side venv is not built (python benchmark/authors_arm.py --cell {folder} "
+            "--authors-dir PATH --build-only)"
+        )
+    code, steps, runs, arm = authors_arm.code_dir(CACHE, t.commit), 8_000, {}, list(t.arms)[k]
     for freq in (4000, steps):
         argv = authors_arm.command(
-            authors_arm.python_of(CACHE), "DSA2C_authors", 10000, str(tmp_path / str(freq)), steps=steps, eval_freq=freq
+            authors_arm.python_of(CACHE, t), arm, 10000, str(tmp_path / str(freq)), steps=steps, eval_freq=freq, t=t
         )
         p = subprocess.run(argv, cwd=code, capture_output=True, text=True, env=authors_arm.side_env(), timeout=600)
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
@@ -147,60 +189,6 @@ def test_evaluating_once_at_the_end_leaves_their_training_unchanged(tmp_path):
         runs[freq] = authors_arm.read_monitors(os.path.dirname(progress)), [int(r["TotalEnvInteracts"]) for r in rows]
     assert runs[4000][1] == [4000, 8000] and runs[steps][1] == [8000]  # their callback fires once, at the end
     (s1, r1, l1), (s2, r2, l2) = runs[4000][0], runs[steps][0]
-    assert len(r1) > 20 and s1.tolist() == s2.tolist() and l1.tolist() == l2.tolist() and r1.tolist() == r2.tolist()
-
-
-# ------------------------------------------------------------------------------------------------
-# benchmark/replication.py's report of the authors' arms, on result files made here
-# ------------------------------------------------------------------------------------------------
-def their_file(folder, arm, seed, final_eval, last10, **change):
-    data = {
-        "method": arm,
-        "seed": seed,
-        "final_eval": final_eval,
-        "last10": last10,
-        "final_eval_step": authors_arm.STEPS,
-        "curve": {"step": [0, authors_arm.STEPS], "return_last10": [-100.0, last10]},
-        "authors": {"commit": authors_arm.AUTHORS_COMMIT},
-        "args": {"algo": "sa2c", "env": authors_arm.ENV_ID, "n_timesteps": str(authors_arm.STEPS), "seed": str(seed),
-                 "alpha": str(authors_arm.ARMS[arm][0]), "beta": str(authors_arm.ARMS[arm][1]),
-                 "noisy_type": "normal", "noisy_value": "0.05", "bins": "11", "rce_Z": "-1",
-                 "normalize_advantage": "False", "eval_episodes": "10"},
-    }  # fmt: skip
-    data["args"].update(change)
-    with open(os.path.join(folder, f"{arm}__s{seed}.json"), "w") as f:
-        json.dump(data, f)
-
-
-def test_the_authors_report_answers_q1_and_q2_only_when_both_arms_are_complete(tmp_path):
-    import shutil
-
-    import replication
-
-    ours = tmp_path / "replication"
-    shutil.copytree(
-        os.path.join(ROOT, "docs", "results", "replication"), ours, ignore=shutil.ignore_patterns("authors")
+    assert (
+        len(r1) > episodes and s1.tolist() == s2.tolist() and l1.tolist() == l2.tolist() and r1.tolist() == r2.tolist()
     )
-    (ours / "authors").mkdir()
-    rng = np.random.default_rng(0)
-    for seed in authors_arm.SEEDS[:10]:  # interim: no answer
-        their_file(str(ours / "authors"), "DA2C_authors", seed, *rng.normal(160, 30, 2))
-        their_file(str(ours / "authors"), "DSA2C_authors", seed, *rng.normal(300, 30, 2))
-    their_file(str(ours / "authors"), "DA2C_authors", 7, 1.0, 1.0)  # not one of the paper's seeds
-    their_file(str(ours / "authors"), "DSA2C_authors", 10011, 1.0, 1.0, robust_beta="1.0", beta="1.0")
-    assert replication.main([str(ours), "--reps", "200", "--no-plots"]) == 0
-    report = (ours / "authors" / "report.md").read_text()
-    assert "**Interim**" in report and "No answer yet" in report and "(now 10 and 10)" in report
-    assert "seed 7 is not one of the paper's" in report and "beta is '1.0', not '5.0'" in report
-    for seed in authors_arm.SEEDS[10:]:
-        their_file(str(ours / "authors"), "DA2C_authors", seed, *rng.normal(160, 30, 2))
-        their_file(str(ours / "authors"), "DSA2C_authors", seed, *rng.normal(300, 30, 2))
-    assert replication.main([str(ours), "--reps", "200", "--no-plots"]) == 0
-    report = (ours / "authors" / "report.md").read_text()
-    # their DSA2C ~300 against DA2C ~160: the gap shows (and is larger than 73); our DA2C (162) is theirs (~160)
-    assert "**Answer (pre-registered, on their primary metric): their code shows the gap**" in report, report
-    q2 = report.split("## Q2")[1]
-    assert "| DA2C | final deterministic" in q2 and "no detectable difference in level" in q2.split("| DSA2C |")[0]
-    assert "the levels differ: ours is lower" in q2.split("| DSA2C |")[1]
-    rows = (ours / "authors" / "summary.csv").read_text().splitlines()
-    assert rows[0] == "arm,code,seed,final_eval,last10" and len(rows) == 1 + 60 + 60

@@ -205,7 +205,7 @@ def test_the_ppo_report_answers_q1_to_q3_once_every_arm_has_its_30_seeds(tmp_pat
     assert "0.00 [0.00, 0.00] (30 seeds) | 30 of 30 |" in q2  # paired: the same scores seed for seed
     assert "**not distinguishable** (the interval holds 0)" in q2 and "smaller than the gain under test" in q2
     q3 = md.split("## Q3")[1]
-    dppo, dsppo = (line for line in q3.splitlines() if "(primary)" in line)
+    dppo, dsppo = (line for line in q3.splitlines() if "| primary: " in line)
     assert dppo.startswith("| DPPO |") and dppo.endswith("| no detectable difference in level |")
     assert dsppo.startswith("| DSPPO |") and dsppo.endswith("| the levels differ: ours is higher |")
     assert "beside, answers nothing" in q3
