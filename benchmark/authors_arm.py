@@ -57,7 +57,6 @@ DEFAULT_CELL = os.path.join("docs", "results", "replication")  # the A2C cell (d
 class Theirs:
     """A cell's `[authors]` table, as the runner needs it."""
 
-    folder: str  # the cell's folder (its cell.toml)
     commit: str
     algo: str
     env: str
@@ -71,10 +70,15 @@ class Theirs:
     packages: list  # the side venv's packages beyond VENV (pinned)
 
 
+def cell_folder(folder):
+    """A cell's folder as given, or else from the repository root (the default works from any directory)."""
+    return folder if os.path.isfile(os.path.join(folder, "cell.toml")) else os.path.join(ROOT, folder)
+
+
 def theirs(folder=DEFAULT_CELL) -> Theirs:
     """The cell's `[authors]` table (ArmError in one line if the cell has none)."""
     try:
-        cell = replication.read_cell(os.path.join(ROOT, folder) if not os.path.isabs(folder) else folder)
+        cell = replication.read_cell(cell_folder(folder))
     except replication.SpecError as e:
         raise ArmError(str(e)) from None
     a = cell.authors
@@ -82,7 +86,6 @@ def theirs(folder=DEFAULT_CELL) -> Theirs:
         raise ArmError(f"{folder}/cell.toml has no [authors] table with their setting: nothing of theirs to run")
     first, last = a["seeds"]
     return Theirs(
-        folder=folder,
         commit=a["commit"],
         algo=a["setting"]["algo"],
         env=a["setting"]["env"],
@@ -112,7 +115,8 @@ class ArmError(Exception):
 #   - gymnasium[box2d]==0.29.0 and swig==4.1.1 -> gymnasium==0.29.0 + box2d==2.3.10 + pygame-ce: the same Box2D as
 #     box2d-py 2.3.5, as a wheel (box2d-py builds from source with swig and a compiler);
 #   - gymnasium[mujoco] / [atari] / [accept-rom-license], mujoco==2.3.7, opencv-python, seaborn -> not installed:
-#     MuJoCo, Atari (the ROM licence step downloads) and plot.py's plotting; LunarLander needs none of them;
+#     MuJoCo, Atari (the ROM licence step downloads) and plot.py's plotting; LunarLander needs none of them (a MuJoCo
+#     cell's [authors] table adds mujoco==2.3.7 and what gymnasium[mujoco] 0.29 imports, pinned: its `packages`);
 #   - torch (unpinned there) -> 2.13.0, the CPU build on this project's machines; numpy (>=1.20 there) -> 1.26.4, as
 #     gymnasium 0.29 predates numpy 2; Python 3.11.
 VENV = [
@@ -264,7 +268,7 @@ def build(cache, source, t=THEIRS):
 
 
 def side_versions(cache, t=THEIRS):
-    names = VERSIONED + tuple(p.split("==")[0] for p in t.packages if p.split("==")[0] == "mujoco")
+    names = VERSIONED + (("mujoco",) if any(p.startswith("mujoco==") for p in t.packages) else ())
     code = "import importlib.metadata as m, json, platform\nout = {'python': platform.python_version()}\n"
     code += f"for n in {names!r}:\n    out[n] = m.version(n.replace('_', '-'))\nprint(json.dumps(out))"
     p = subprocess.run([python_of(cache, t), "-c", code], capture_output=True, text=True, env=side_env())
@@ -515,7 +519,7 @@ def main(argv=None):
         p.error(f"--workers {args.workers}: must be at least 1")
     try:
         t = theirs(args.cell)
-        args.results = args.results or os.path.join(args.cell, "authors")
+        args.results = args.results or os.path.join(cell_folder(args.cell), "authors")
         cache = os.path.expanduser(args.cache_dir)
         if args.dry_run:
             for name, arm, seed in jobs(args.seeds, t):

@@ -76,6 +76,9 @@ class Cell:
     metrics: list  # [(key, label)], the primary first
     pair: tuple  # the decision's (X, Y): X - Y against the paper's
     gain: float  # the paper's X - Y
+    seed_range: tuple = (1, 30)  # the registered seeds, first and last
+    commit: str | None = None  # the code under the sweep: a result must record it (a prefix), clean
+    diverged: dict = field(default_factory=dict)  # arm -> seeds the non-finite guard stopped: no score, not replaced
     secondary: str | None = None
     q2: dict | None = None
     q3: dict | None = None
@@ -122,6 +125,9 @@ def read_cell(folder) -> Cell:
             metrics=[(m["key"], m["label"]) for m in spec["metrics"]],
             pair=(x, y),
             gain=float(arms[x]["paper"][0] - arms[y]["paper"][0]),
+            seed_range=tuple(spec["seed_range"]),
+            commit=spec.get("commit"),
+            diverged={a: list(v) for a, v in spec.get("diverged", {}).items()},
             secondary=spec["decision"].get("secondary"),
             q2=spec.get("q2"),
             q3=spec.get("q3"),
@@ -131,12 +137,20 @@ def read_cell(folder) -> Cell:
         raise SpecError(f"{path}: missing or malformed {e}") from None
     named = set(cell.complete) | {a for p in cell.comparisons for a in p} | set(cell.pair)
     named |= set((cell.q2 or {}).get("pair", [])) | set((cell.q3 or {}).get("arms", []))
+    named |= set(cell.diverged) | {v["ours"] for v in (cell.authors or {}).get("arms", {}).values()}
     unknown = sorted(named - set(cell.arms.args))
     if unknown:
         raise SpecError(f"{path}: names arms it does not define: {', '.join(unknown)}")
     unpublished = [a for a in (cell.q3 or {}).get("arms", []) if a not in cell.arms.paper]
     if unpublished:
         raise SpecError(f"{path}: [q3] compares arms with no paper numbers: {', '.join(unpublished)}")
+    if sorted(k for k, _ in cell.metrics) != ["final_eval", "last10"]:  # what results.py writes, and the figures draw
+        raise SpecError(f"{path}: metrics must be final_eval and last10 (in the order primary, secondary)")
+    if any(len(p) != 2 for p in cell.arms.paper.values()) or len(cell.seed_range) != 2:
+        raise SpecError(f"{path}: an arm's paper is [mean, standard error], seed_range is [first, last]")
+    settings = [cell.arms.setting, *cell.arms.args.values(), *((cell.authors or {}).get("setting") or {},)]
+    if any(not isinstance(v, str) for d in settings for v in d.values()):
+        raise SpecError(f"{path}: logged arguments are strings, as the result files hold them")
     return cell
 
 
@@ -256,16 +270,36 @@ def level_reading(diff) -> str:
 # ------------------------------------------------------------------------------------------------------------------
 # The result files
 # ------------------------------------------------------------------------------------------------------------------
+def differs(args, want):
+    """The first logged argument that is not the registered one, as the reason a result is left out; else None."""
+    for key, value in want.items():
+        if str(args.get(key)) != value:
+            return f"{key} is {args.get(key)!r}, not {value!r}"
+    return None
+
+
+def seed_of(data):
+    try:
+        return int(data.get("seed"))
+    except (TypeError, ValueError):
+        return None
+
+
 def check(data, cell):
     """None if the result is the pre-registered setting of its arm, else the reason it is not."""
     arm = data.get("method")
     if arm not in cell.arms.args:
         return f"not a pre-registered arm ({arm})"
-    args = data.get("args", {})
-    for key, want in {**cell.arms.setting, **cell.arms.args[arm]}.items():
-        if str(args.get(key)) != want:
-            return f"{key} is {args.get(key)!r}, not {want!r}"
-    if data.get("last_step", 0) < cell.finished_at:
+    reason = differs(data.get("args", {}), {**cell.arms.setting, **cell.arms.args[arm]})
+    if reason:
+        return reason
+    first, last = cell.seed_range
+    if seed_of(data) is None or not first <= seed_of(data) <= last:
+        return f"seed {data.get('seed')} is not one of the registered {first}-{last}"
+    code = data.get("code") or {}
+    if cell.commit and (not str(code.get("commit", "")).startswith(cell.commit) or code.get("dirty") is not False):
+        return f"code {str(code.get('commit'))[:7]} (dirty: {code.get('dirty')}), not the sweep's {cell.commit}"
+    if (data.get("last_step") or 0) < cell.finished_at:
         return f"unfinished (step {data.get('last_step')})"
     return None
 
@@ -277,15 +311,15 @@ def check_authors(data, cell):
     if arm not in theirs.args:
         return f"not an arm of the authors' code ({arm})"
     args = data.get("args", {})
-    for key, value in {**theirs.setting, **theirs.args[arm]}.items():
-        if str(args.get(key)) != value:
-            return f"{key} is {args.get(key)!r}, not {value!r}"
+    reason = differs(args, {**theirs.setting, **theirs.args[arm]})
+    if reason:
+        return reason
     if data.get("authors", {}).get("commit") != spec["commit"]:
         return f"their code at {data.get('authors', {}).get('commit')}, not {spec['commit'][:7]}"
     if data.get("final_eval_step") != spec["final_eval_step"]:
         return f"unfinished (final evaluation at step {data.get('final_eval_step')})"
     first, last = spec["seeds"]
-    if not first <= int(args.get("seed", -1)) <= last:
+    if seed_of(args) is None or not first <= seed_of(args) <= last:
         return f"seed {args.get('seed')} is not one of the paper's {first}-{last}"
     return None
 
@@ -301,7 +335,7 @@ def load(folder, arms, check):
         except (OSError, ValueError) as e:
             skipped.append((os.path.basename(path), f"unreadable ({e})"))
             continue
-        reason = check(data)
+        reason = check(data) if isinstance(data, dict) else "not a result file (no fields)"
         if reason is None and data["seed"] in kept[data["method"]]:
             reason = f"a second result for seed {data['seed']}"
         if reason:
@@ -413,6 +447,11 @@ def plot_authors(cell, arms, path):
 # ------------------------------------------------------------------------------------------------------------------
 # Our arms' report
 # ------------------------------------------------------------------------------------------------------------------
+def paper_text(paper):
+    """The paper's (mean, s.e.) as it prints them: 106 ± 20, 57 ± 3.6."""
+    return f"{paper[0]:g} ± {paper[1]:g}"
+
+
 def fmt_interval(point, lo, hi, digits=1):
     return f"{point:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
@@ -428,9 +467,7 @@ def metric_section(cell, arms, metric, label, reps):
         if len(v) == 0:
             continue
         m, se = stats.mean_se(v)
-        paper = "{:.0f} ± {:.0f}".format(*cell.arms.paper[arm]) if arm in cell.arms.paper else "–"
-        if arm in cell.arms.paper and not float(cell.arms.paper[arm][1]).is_integer():
-            paper = "{:.0f} ± {:.1f}".format(*cell.arms.paper[arm])
+        paper = paper_text(cell.arms.paper[arm]) if arm in cell.arms.paper else "–"
         ours = f"{m:.1f} ± {se:.1f}" if len(v) > 1 else f"{m:.1f}"
         lines.append(f"| {arm} | {len(v)} | {ours} | {paper} |")
         seeds = " ".join(str(s) for s in sorted(results))
@@ -462,7 +499,10 @@ def decision_section(cell, verdicts):
     (primary, _), (secondary, _) = cell.metrics[0], cell.metrics[1]
     lines = [f"## Decision (pre-registered rule, primary metric, {cell.pair[0]} − {cell.pair[1]})", ""]
     if primary not in verdicts:
-        return lines + ["None yet: not every primary run has a result.", ""]
+        return lines + [
+            f"None yet: the rule is applied once {' and '.join(cell.complete)} have all {cell.seeds} seeds.",
+            "",
+        ]
     lines += ["**{}**: {}.".format(*verdicts[primary]), ""]
     if cell.secondary and secondary in verdicts:
         outcome, why = verdicts[secondary]
@@ -535,7 +575,7 @@ def q3_section(cell, arms, complete):
                 level_reading(diff) if complete and k == 0 else ("interim" if k == 0 else "beside, answers nothing")
             )
             ours = "{:.1f} ± {:.1f}".format(*stats.mean_se(v))
-            lines.append(f"| {arm} | {label} | {ours} | {paper[0]:g} ± {paper[1]:g} | "
+            lines.append(f"| {arm} | {label} | {ours} | {paper_text(paper)} | "
                          f"{fmt_interval(*diff)} | z {z:.2f}, p {p:.3g} | {reading} |")  # fmt: skip
     return lines + [""]
 
@@ -555,14 +595,17 @@ def our_report(cell, shown, reps, plots):
     """report.md and summary.csv (and curves.png) of our arms. -> the line printed."""
     arms, skipped = load_ours(cell)
     done = {arm: len(r) for arm, r in arms.items()}
-    complete = all(done[arm] >= cell.seeds for arm in cell.complete)
+    lost = {arm: len(cell.diverged.get(arm, [])) for arm in arms}  # a diverged run is not replaced: it counts as run
+    complete = all(done[arm] + lost[arm] >= cell.seeds for arm in cell.complete)
+    runs = [f"{arm} {n} / {cell.seeds}" + (f" (and {lost[arm]} diverged: no score)" if lost[arm] else "")
+            for arm, n in done.items()]  # fmt: skip
     lines = [
         f"# {cell.title}",
         "",
         f"Written by `python benchmark/replication.py {shown}` from the committed result files; the "
         f"pre-registration is [{cell.page}]({page_link(cell)}).",
         "",
-        "Runs with a result: " + ", ".join(f"{arm} {n} / {cell.seeds}" for arm, n in done.items()) + ".",
+        "Runs with a result: " + ", ".join(runs) + ".",
         "",
     ]
     if not complete:
@@ -582,7 +625,10 @@ def our_report(cell, shown, reps, plots):
     if plots and any(arms.values()):
         plot_curves(cell, arms, os.path.join(cell.folder, "curves.png"))
         lines += ["![learning curves](curves.png)", ""]
-    lines += ["## Result files left out", ""] + ([f"- `{name}`: {why}" for name, why in skipped] or ["None."]) + [""]
+    left_out = [f"- {arm} seed {k}: diverged (stopped by the non-finite guard): no score, not replaced"
+                for arm, seeds in cell.diverged.items() for k in seeds]  # fmt: skip
+    left_out += [f"- `{name}`: {why}" for name, why in skipped]
+    lines += ["## Result files left out", ""] + (left_out or ["None."]) + [""]
     with open(os.path.join(cell.folder, "report.md"), "w") as f:
         f.write("\n".join(lines))
     with open(os.path.join(cell.folder, "summary.csv"), "w", newline="") as f:
@@ -600,6 +646,7 @@ def our_report(cell, shown, reps, plots):
 # The authors' arms' report
 # ------------------------------------------------------------------------------------------------------------------
 def fmt(c):
+    """The authors' report's cells: signed differences, p to 3 decimals (its committed A2C report's format)."""
     (d, lo, hi), (t, df, p), (pr, plo, phi) = c["diff"], c["welch"], c["prob"]
     return f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]", f"t {t:.2f}, df {df:.1f}, p {p:.3f}", f"{pr:.2f} [{plo:.2f}, {phi:.2f}]"
 
@@ -607,9 +654,9 @@ def fmt(c):
 def authors_sections(cell, ours, theirs, skipped, reps):
     """The authors' report's lines: the runs, the levels, Q1, Q2, the files left out."""
     spec = cell.authors
-    mine = {arm: v["ours"] for arm, v in spec["arms"].items()}  # their arm -> ours
+    ours_of = {arm: v["ours"] for arm, v in spec["arms"].items()}  # their arm -> our arm
     metrics = [(m["key"], m["label"]) for m in spec["metrics"]]
-    arms = {**{mine[a]: ours[mine[a]] for a in spec["arms"]}, **theirs}
+    arms = {**{ours_of[a]: ours[ours_of[a]] for a in spec["arms"]}, **theirs}
     full = all(len(r) == spec["seeds"][1] - spec["seeds"][0] + 1 for r in theirs.values())
     lines = [f"# {spec['title']}", "", ("**Interim**: " if not full else "") + spec["intro"], ""]
     lines += ["## The runs and their levels", "", "| arm | code | n | " + " | ".join(m for m, _ in metrics) + " |",
@@ -622,9 +669,9 @@ def authors_sections(cell, ours, theirs, skipped, reps):
                 cells.append("{:.1f} ± {:.1f}".format(*stats.mean_se(v)))
             else:
                 cells.append(f"{v[0]:.1f}" if len(v) else "-")
-        code, name = ("theirs", mine[arm]) if arm in mine else ("ours", arm)
+        code, name = ("theirs", ours_of[arm]) if arm in ours_of else ("ours", arm)
         lines.append(f"| {name} | {code} | {len(results)} | " + " | ".join(cells) + " |")
-    paper = ", ".join(f"{arm} {m:.0f} ± {se:.0f}" for arm, (m, se) in cell.arms.paper.items())
+    paper = ", ".join(f"{arm} {paper_text(p)}" for arm, p in cell.arms.paper.items())
     lines += ["", f"Mean ± standard error over seeds. The paper ({cell.seeds} seeds): {paper}.", ""]
     lines += authors_q1(cell, theirs, metrics, full, reps) + authors_q2(cell, ours, theirs, metrics, full, reps)
     lines += ["", "![curves](curves.png)", "", "## Files left out", ""]
@@ -635,12 +682,12 @@ def authors_sections(cell, ours, theirs, skipped, reps):
 def authors_q1(cell, theirs, metrics, full, reps):
     """Their X - Y on both metrics, and once both arms are full the rule's answer on their primary metric."""
     a, b = cell.pair
-    their = {v["ours"]: arm for arm, v in cell.authors["arms"].items()}  # ours -> their arm
+    theirs_of = {v["ours"]: arm for arm, v in cell.authors["arms"].items()}  # our arm -> their arm
     lines = [f"## Q1: does the authors' code show the paper's gap ({a} − {b} = +{cell.gain:g})?", ""]
     lines += [f"| metric | {a} − {b} [95 % CI] | Welch | P({a} > {b}) [95 % CI] |", "|---|---|---|---|"]
     comparisons = {}
     for metric, label in metrics:
-        x, y = scores(theirs[their[a]], metric), scores(theirs[their[b]], metric)
+        x, y = scores(theirs[theirs_of[a]], metric), scores(theirs[theirs_of[b]], metric)
         if len(x) > 1 and len(y) > 1:
             comparisons[metric] = compare(x, y, reps=reps)
             lines.append(f"| {label} | " + " | ".join(fmt(comparisons[metric])) + " |")
@@ -689,14 +736,14 @@ def authors_report(cell, reps, plots):
     theirs, skipped = load(folder, cell.authors["arms"], lambda data: check_authors(data, cell))
     with open(os.path.join(folder, "report.md"), "w") as f:
         f.write("\n".join(authors_sections(cell, ours, theirs, skipped, reps)))
-    mine = {arm: v["ours"] for arm, v in cell.authors["arms"].items()}
-    arms = {**{mine[a]: ours[mine[a]] for a in mine}, **theirs}
+    ours_of = {arm: v["ours"] for arm, v in cell.authors["arms"].items()}  # their arm -> our arm
+    arms = {**{ours_of[a]: ours[ours_of[a]] for a in ours_of}, **theirs}
     with open(os.path.join(folder, "summary.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["arm", "code", "seed", "final_eval", "last10"])
         for arm, results in arms.items():
             for seed, r in sorted(results.items()):
-                w.writerow([mine.get(arm, arm), "theirs" if arm in mine else "ours", seed, r["final_eval"],
+                w.writerow([ours_of.get(arm, arm), "theirs" if arm in ours_of else "ours", seed, r["final_eval"],
                             r["last10"]])  # fmt: skip
     if plots:
         plot_authors(cell, arms, os.path.join(folder, "curves.png"))

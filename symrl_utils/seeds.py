@@ -72,6 +72,8 @@ class Streams:
 
     def exponential_like(self, x):
         """Exp(1) draws shaped like x (S, ...), seed k's slice from seed k's generator."""
+        if len(x) != len(self.torch):  # each slice is a seed's: never an uninitialised one
+            raise ValueError(f"exponential_like: {len(x)} slices for {len(self.torch)} seeds' streams")
         out = torch.empty(x.shape, dtype=x.dtype, device=x.device)  # contiguous: each seed's slice filled in order
         if len(self.torch) == 1:  # a single run: its one slice is the whole tensor
             return out.exponential_(generator=self.torch[0])

@@ -95,6 +95,7 @@ def fake_result(arm, seed, last10, final_eval, cell=CELL):
         "curve": {"step": [0, 1_000_000, 2_000_000], "return_last10": [-200.0, 0.0, last10]},
         "eval": {"step": [2_000_000], "return": [final_eval]},
         "args": args,
+        "code": {"commit": (cell.commit or "").ljust(40, "0"), "dirty": False},
     }
 
 
@@ -124,7 +125,7 @@ def test_full_report_decides_and_leaves_out_what_was_not_preregistered(tmp_path)
     wrong = fake_result("DSA2C", 31, 500.0, 500.0)
     wrong["args"]["optimizer"] = "rmsprop"
     (tmp_path / "wrong.json").write_text(json.dumps(wrong))
-    short = copy.deepcopy(fake_result("DA2C", 32, -50.0, -50.0))
+    short = copy.deepcopy(fake_result("DA2C", 5, -50.0, -50.0))  # a registered seed, unfinished
     short["last_step"] = 100_000
     (tmp_path / "short.json").write_text(json.dumps(short))
     (tmp_path / "broken.json").write_text("{")
@@ -180,9 +181,11 @@ def test_the_ppo_cell_is_the_pages_registration():
     first = p.stdout.splitlines()[0]
     for key, value in cell.arms.setting.items():
         flag = "--" + key.replace("_", "-")
+        if key in ("env_id", "eval_sample"):  # logged as the id the short name resolves to; the script's default
+            continue
         if value in ("True", "False"):
             assert (flag if value == "True" else "--no-" + key.replace("_", "-")) + " " in first + " ", key
-        elif key != "env_id":  # logged as the id the short name resolves to
+        else:
             assert f"{flag} {value} " in first + " " or f"{flag} {value.removesuffix('.0')} " in first + " ", key
 
 
@@ -242,17 +245,63 @@ def test_a_cell_without_a_spec_or_with_an_unknown_arm_is_refused_in_one_line(tmp
     assert "missing or malformed 'arms'" in capsys.readouterr().err
 
 
-def test_the_a2c_cells_authors_spec_is_authors_arm_s_setting():
-    """The A2C cell's [authors] table restates what benchmark/authors_arm.py runs: the same commit, env, budget,
-    noise, seeds and arms, so the report's check and the runs cannot drift apart."""
-    spec = CELL.authors
-    assert spec["commit"] == authors_arm.AUTHORS_COMMIT and spec["final_eval_step"] == authors_arm.STEPS
-    assert spec["setting"]["env"] == authors_arm.ENV_ID and spec["setting"]["n_timesteps"] == str(authors_arm.STEPS)
-    assert spec["setting"]["noisy_value"] == str(authors_arm.NOISE)
-    assert tuple(range(spec["seeds"][0], spec["seeds"][1] + 1)) == authors_arm.SEEDS
-    assert {
-        a: (float(v["args"]["alpha"]), float(v["args"]["beta"])) for a, v in spec["arms"].items()
-    } == authors_arm.ARMS
+def test_the_a2c_cells_authors_table_is_the_pages_registration():
+    """The A2C cell's [authors] table, which benchmark/authors_arm.py runs and the report checks, is what
+    docs/replication.md registered for the authors' arm: their only commit, LunarLanderContinuous-v2, 2M steps, the
+    noise, the paper's seeds, and the two arms' robust_alpha and robust_beta."""
+    t = authors_arm.theirs()
+    assert t.commit == "9274694aadc9f059b4f894231cd5ccde1546c497" and t.steps == 2_000_000 and t.noise == 0.05
+    assert (t.algo, t.env, t.conf) == ("sa2c", "LunarLanderContinuous-v2", "hyperparams/ra2c.yml")
+    assert t.seeds == tuple(range(10000, 10030)) and t.packages == []
+    assert t.arms == {"DA2C_authors": (1.0, 0.0), "DSA2C_authors": (0.5, 5.0)}
+    assert CELL.commit == "9046c0c" and CELL.seed_range == (1, 30)
+
+
+def test_a_result_of_another_seed_or_code_is_left_out_and_a_diverged_run_counts_without_a_score(tmp_path):
+    cell = write_ppo_results(tmp_path, range(1, 31), shift=0.0)
+    stray = fake_result("DPPO", 31, 500.0, 500.0, cell=cell)  # the setting, but not a registered seed
+    (tmp_path / "stray.json").write_text(json.dumps(stray))
+    dirty = json.loads((tmp_path / "DSPPO__Swimmer__n0.05__s30.json").read_text())
+    dirty["code"]["dirty"] = True  # run from a tree with uncommitted changes: not the code under the sweep
+    (tmp_path / "DSPPO__Swimmer__n0.05__s30.json").write_text(json.dumps(dirty))
+    (tmp_path / "DPPO_scaled__Swimmer__n0.05__s30.json").unlink()
+    assert replication.main([str(tmp_path), "--reps", "200", "--no-plots"]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "DPPO 30 / 30, DSPPO 29 / 30, DPPO_scaled 29 / 30" in md and "Interim" in md
+    assert "`stray.json`: seed 31 is not one of the registered 1-30" in md
+    assert "(dirty: True), not the sweep's 422c584" in md
+    assert "None yet: the rule is applied once DPPO and DSPPO and DPPO_scaled have all 30 seeds." in md
+    # the two runs the non-finite guard stopped, recorded in the spec: no score, not replaced, counted as run
+    spec = (tmp_path / "cell.toml").read_text()
+    (tmp_path / "cell.toml").write_text(
+        spec.replace("\n[setting]", "\ndiverged = { DSPPO = [30], DPPO_scaled = [30] }\n[setting]", 1)
+    )
+    assert replication.main([str(tmp_path), "--reps", "200", "--no-plots"]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "DSPPO 29 / 30 (and 1 diverged: no score)" in md and "Interim" not in md
+    assert "- DSPPO seed 30: diverged (stopped by the non-finite guard): no score, not replaced" in md
+
+
+def test_the_rule_reads_against_the_cells_gain_of_15():
+    ppo = replication.read_cell(PPO)
+    verdict, why = replication.decide({"diff": (12.0, 2.0, 22.0), "welch": (0, 50, 0.02), "prob": (0, 0, 0)}, ppo.gain)
+    assert verdict == "replicated" and "the paper's 15 lies in the interval" in why
+    verdict, why = replication.decide({"diff": (3.0, -6.0, 12.0), "welch": (0, 50, 0.5), "prob": (0, 0, 0)}, ppo.gain)
+    assert verdict == "not replicated" and "below the paper's 15" in why  # holds 0, and rules out +15
+
+
+def test_q2_without_the_smaller_than_the_gain_clause_when_the_interval_is_wide(tmp_path):
+    write_ppo_results(tmp_path, range(1, 31), shift=0.0, arms=("DPPO", "DSPPO"))
+    for seed in range(1, 31):  # the control: DSPPO's scores moved +-60 seed by seed, so the interval is wide around 0
+        r = json.loads((tmp_path / f"DSPPO__Swimmer__n0.05__s{seed}.json").read_text())
+        shift = 60.0 * (1 if seed % 2 else -1)
+        r.update(method="DPPO_scaled", final_eval=r["final_eval"] + shift, last10=r["last10"] + shift)
+        r["args"].update(alpha="50.5", beta="0.0")
+        (tmp_path / f"DPPO_scaled__Swimmer__n0.05__s{seed}.json").write_text(json.dumps(r))
+    assert replication.main([str(tmp_path), "--reps", "300", "--no-plots"]) == 0
+    q2 = (tmp_path / "report.md").read_text().split("## Q2")[1].split("## Q3")[0]
+    assert "**not distinguishable** (the interval holds 0), as the identity predicts." in q2
+    assert "smaller than the gain" not in q2
 
 
 @pytest.mark.slow  # draws the figure: seconds
