@@ -64,7 +64,7 @@ class Cell:
     folder: str
     title: str
     page: str
-    seeds: int
+    seeds: int  # how many: seed_range's
     steps: int
     finished_at: int
     complete: list
@@ -108,7 +108,7 @@ def read_cell(folder) -> Cell:
             folder=folder,
             title=spec["title"],
             page=spec["page"],
-            seeds=int(spec["seeds"]),
+            seeds=int(spec["seed_range"][1]) - int(spec["seed_range"][0]) + 1,
             steps=int(spec["steps"]),
             finished_at=int(spec["finished_at"]),
             complete=list(spec["complete"]),
