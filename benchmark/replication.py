@@ -386,7 +386,7 @@ def plot_curves(cell, arms, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    role = {key: metric_role(label)[0] for key, label in cell.metrics}  # "primary" / "secondary"
+    role = {key: label.partition(":")[0] for key, label in cell.metrics}  # "primary" / "secondary"
     fig, (train, evals, finals) = plt.subplots(1, 3, figsize=(15, 4.2), gridspec_kw={"width_ratios": [3, 3, 2]})
     grid = np.linspace(0, cell.steps, 101)
     for arm, results in arms.items():
@@ -583,12 +583,6 @@ def q3_section(cell, arms, complete):
 def page_link(cell):
     """The page, linked from the report: a cell's folder is docs/results/<cell>/, the page's path is the repository's."""
     return os.path.relpath(cell.page, os.path.join("docs", "results", "cell"))
-
-
-def metric_role(label):
-    """'primary: final deterministic evaluation (10 episodes)' -> ('primary', 'final deterministic evaluation ...')."""
-    role, _, name = label.partition(": ")
-    return role, name
 
 
 def our_report(cell, shown, reps, plots):
