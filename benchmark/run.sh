@@ -197,9 +197,15 @@ export_result() {
 }
 
 # job_state SWEEP NAME: one job's state, from its status file, log, run directory and requeue count (reads only)
+# status_of SWEEP NAME: the job's status in this invocation; a job it has not reached yet that finished in an earlier
+# one (its DONE file) is "skipped", as it will be when its turn comes
+status_of() {
+  if [ -f "$1/status/$2" ]; then cat "$1/status/$2"; elif [ -f "$1/jobs/$2/DONE" ]; then echo skipped; fi
+}
+
 job_state() {
   local sweep="$1" name="$2" st log="$1/logs/$2.log" n=0 where total
-  st="$(cat "$sweep/status/$name" 2>/dev/null || true)"
+  st="$(status_of "$sweep" "$name")"
   [ -f "$sweep/requeues/$name" ] && n="$(cat "$sweep/requeues/$name")"
   local requeued=""; [ "$n" -gt 0 ] && requeued=", requeued ${n}x"
   # the update the last checkpoint holds (the script's own words), and the run's length from its progress lines
@@ -208,7 +214,8 @@ job_state() {
   total="$(grep -Eo "^update [0-9]+/[0-9]+" "$log" 2>/dev/null | tail -n 1 | cut -d/ -f2 || true)"
   local at="${where:+ at update $where${total:+ of $total}}"
   case "$st" in
-    done*|skipped) echo "done${st#done}${requeued}" ;;
+    done*) echo "$st${requeued}" ;;
+    skipped) echo "done (already complete)${requeued}" ;;
     failed*) echo "failed (${st#failed (}: $(grep -v '^#' "$log" 2>/dev/null | grep -v '^\s*$' | tail -n 1 | cut -c1-200)${requeued}" ;;
     requeued*) echo "requeued, waiting to resume$at${requeued}" ;;
     stopped*) echo "stopped$at (${st#stopped (}${requeued}" ;;
@@ -227,7 +234,7 @@ summary() {
   while IFS=$'\t' read -r name _; do
     state="$(job_state "$sweep" "$name")"
     [ -f "$sweep/requeues/$name" ] && requeues=$((requeues + $(cat "$sweep/requeues/$name")))
-    case "$(cat "$sweep/status/$name" 2>/dev/null || echo pending)" in
+    case "$(status_of "$sweep" "$name")" in
       "done (resumed)") done=$((done + 1)); resumed=$((resumed + 1)) ;;
       done*) done=$((done + 1)) ;;
       skipped) skipped=$((skipped + 1)) ;;

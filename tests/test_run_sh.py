@@ -292,13 +292,17 @@ def test_summary_states_each_job_and_failed_lists_what_needs_a_person(tmp_path):
     sweep = tmp_path / "sweep"
     for d in ("logs", "status", "jobs", "requeues"):
         (sweep / d).mkdir(parents=True)
-    names = ["A__E__n0__s1", "B__E__n0__s1", "C__E__n0__s1", "D__E__n0__s1", "E__E__n0__s1", "F__E__n0__s1"]
+    names = [f"{x}__E__n0__s1" for x in "ABCDEFGH"]
     (sweep / "jobs.tsv").write_text("".join(f"{n}\tsppo_atari\n" for n in names))
     status = {"A": "done", "B": "failed (exit 2)", "C": "stopped (exit 130; resumable)", "D": "requeued (2 of 3)",
-              "E": "running"}  # fmt: skip
+              "E": "running", "G": "skipped"}  # fmt: skip
     for n in names:
         if n[0] in status:
             (sweep / "status" / n).write_text(status[n[0]] + "\n")
+    # H finished in an earlier invocation that this one has not reached yet: no status, its DONE file and checkpoint
+    (sweep / "jobs" / "H__E__n0__s1").mkdir()
+    (sweep / "jobs" / "H__E__n0__s1" / "DONE").write_text("")
+    (sweep / "jobs" / "H__E__n0__s1" / "checkpoint.pt").write_text("")
     (sweep / "requeues" / "C__E__n0__s1").write_text("3\n")
     (sweep / "requeues" / "D__E__n0__s1").write_text("2\n")
     (sweep / "logs" / "B__E__n0__s1.log").write_text(
@@ -316,7 +320,8 @@ def test_summary_states_each_job_and_failed_lists_what_needs_a_person(tmp_path):
     assert "C__E__n0__s1: stopped at update 310 of 2441 (exit 130; resumable), requeued 3x" in lines
     assert "D__E__n0__s1: requeued, waiting to resume, requeued 2x" in lines
     assert "E__E__n0__s1: running" in lines and "F__E__n0__s1: pending" in lines
-    assert lines[-1].endswith("6 jobs: 1 done (0 resumed), 0 skipped (already complete), 1 failed, 4 pending or "
+    assert "G__E__n0__s1: done (already complete)" in lines and "H__E__n0__s1: done (already complete)" in lines
+    assert lines[-1].endswith("8 jobs: 1 done (0 resumed), 2 skipped (already complete), 1 failed, 4 pending or "
                               "stopped (1 stopped, 2 running or requeued); 5 requeues")  # fmt: skip
     failed = sh("--summary", str(sweep), "--failed").stdout.splitlines()
     assert [line.split(":")[0] for line in failed[:-1]] == ["B__E__n0__s1", "C__E__n0__s1"]
