@@ -275,7 +275,8 @@ usage: benchmark/run.sh (--preset NAME | --script SCRIPT --envs "E1 E2") [option
   --seed-batch N       run each cell's consecutive seeds (the same script, env, noise and flags) as processes of
                        up to N seeds (--num-seeds: each seed bit for bit its single run, in its own run directory,
                        with its own result file; continuous scripts only, others run one a process). A finished
-                       seed is never rerun. --workers and --slurm then count processes (default: 1, one a seed)
+                       seed is never rerun; a batch stopped part-way resumes as it was, whatever N is now.
+                       --workers and --slurm then count processes (default: 1, one a seed)
   --dry-run            print the job list (and the preset's prepare steps) and exit
   --slurm              submit the jobs as one Slurm array instead of running them here
   --max-parallel N     with --slurm: at most N array tasks at once (default: no limit)

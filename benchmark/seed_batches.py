@@ -7,6 +7,10 @@ job (an Atari or RLHF script, a lone seed, a name of another form) is a batch of
 The batches come out round-robin over the cells (every cell's first batch, then every cell's second ...), so an
 interrupted sweep leaves the arms balanced, as the presets order their jobs seed by seed.
 
+A batch that was stopped part-way (its own directory, SWEEP/jobs/<cell>s<first>-<last>, holds a checkpoint and the
+seed list seed_batch.tsv) keeps its seeds whatever N is now, and comes first: the sweep resumed with another
+--seed-batch resumes it, instead of starting its seeds again from update 0 and leaving its checkpoint unused.
+
     python benchmark/seed_batches.py SWEEP/jobs.tsv N ROOT [RESULTS]   # one line a batch: its job numbers (1-based)
 """
 
@@ -20,11 +24,17 @@ def supports_seed_batches(root: str, script: str) -> bool:
     return os.path.isfile(path) and "\n    num_seeds: int" in open(path).read()
 
 
-def plan(jobs: list[list[str]], n: int, batched=lambda script: True, finished=lambda name: False) -> list[list[int]]:
+def plan(
+    jobs: list[list[str]], n: int, batched=lambda script: True, finished=lambda name: False, held=()
+) -> list[list[int]]:
     """`jobs`: jobs.tsv's rows (name, script, flags...). -> batches of 1-based job numbers, consecutive seeds. A job
-    `finished` already is planned alone (run.sh skips it), so the seeds around it still batch."""
+    `finished` already is planned alone (run.sh skips it), so the seeds around it still batch. `held`: the batches
+    already started (lists of job numbers), planned as they are, first."""
     cells, order = {}, []
+    taken = {number for batch in held for number in batch}
     for number, (name, script, *flags) in enumerate(jobs, 1):
+        if number in taken:
+            continue
         at = [i for i, f in enumerate(flags) if f == "--seed"]
         seed = flags[at[-1] + 1] if at and at[-1] + 1 < len(flags) else None
         key = None
@@ -48,9 +58,29 @@ def plan(jobs: list[list[str]], n: int, batched=lambda script: True, finished=la
                 runs.append([number])
             last = seed
         chunks[key] = runs
-    out = []
-    for j in range(max(len(c) for c in chunks.values())):
+    out = [list(batch) for batch in held]
+    for j in range(max((len(c) for c in chunks.values()), default=0)):
         out += [chunks[key][j] for key in order if j < len(chunks[key])]
+    return out
+
+
+def started_batches(jobs_dir: str, jobs: list[list[str]], finished) -> list[list[int]]:
+    """The batches stopped part-way in `jobs_dir`: each a directory with a checkpoint and its seed list (the script's
+    seed_batch.tsv: seed, run directory = job name), every seed a job of this sweep not finished. Newest checkpoint
+    first; a seed in a newer one leaves an older batch out (its seeds were started again since)."""
+    number = {row[0]: i for i, row in enumerate(jobs, 1)}
+    found = []
+    for entry in os.listdir(jobs_dir) if os.path.isdir(jobs_dir) else []:
+        ckpt, seeds = (os.path.join(jobs_dir, entry, f) for f in ("checkpoint.pt", "seed_batch.tsv"))
+        if os.path.isfile(ckpt) and os.path.isfile(seeds):
+            with open(seeds) as f:
+                names = [line.rstrip("\n").split("\t")[-1] for line in f if line.strip()]
+            found.append((os.path.getmtime(ckpt), entry, names))
+    out, taken = [], set()
+    for _, _, names in sorted(found, reverse=True):
+        if taken.isdisjoint(names) and len(names) > 1 and all(n in number and not finished(n) for n in names):
+            out.append([number[name] for name in names])
+        taken.update(names)
     return out
 
 
@@ -72,7 +102,7 @@ def main(argv):
             memo[script] = supports_seed_batches(root, script)
         return memo[script]
 
-    for batch in plan(jobs, n, batched, finished):
+    for batch in plan(jobs, n, batched, finished, started_batches(jobs_dir, jobs, finished)):
         print(" ".join(map(str, batch)))
 
 

@@ -532,7 +532,36 @@ def test_a_stopped_seed_batch_resumes_every_seed_from_its_one_checkpoint(tmp_pat
     wait_unlocked(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s3", ".job.lock"), deadline)
     summary = sh("--summary", sweep, check=1).stdout
     assert summary.count("stopped at update") == 3, summary  # each seed's state, from the batch's log
+    # resumed with another --seed-batch: the stopped batch keeps its seeds and resumes, none of them starts again
+    args[args.index("--seed-batch") + 1] = "2"
     p = sh(*args, check=0)
-    assert "3 jobs: 3 done (3 resumed)" in p.stdout, p.stdout
+    assert "3 jobs in 1 processes (--seed-batch 2)" in p.stdout and "3 jobs: 3 done (3 resumed)" in p.stdout, p.stdout
+    assert not os.path.exists(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s1-2"))
     log = open(os.path.join(sweep, "logs", "A2C__InvertedDoublePendulum__n0__s1-3.log")).read()
     assert "interrupted; saved the state" in log and "resuming" in log and "update 300/300" in log
+
+
+def test_seed_batch_plan_keeps_a_started_batch_whatever_the_batch_size(tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+    import seed_batches
+
+    jobs = [[f"A__E__n0__s{s}", "sppo_continuous_discrete", "--seed", str(s)] for s in range(1, 9)]
+    started = [[2, 3, 4]]  # seeds 2-4, stopped part-way
+    assert seed_batches.plan(jobs, 2, held=started) == [[2, 3, 4], [1], [5, 6], [7, 8]]
+    assert seed_batches.plan(jobs, 1, held=started) == [[2, 3, 4], [1], [5], [6], [7], [8]]
+
+    def batch(name, seeds, mtime, checkpoint=True):
+        folder = tmp_path / "jobs" / name
+        folder.mkdir(parents=True)
+        (folder / "seed_batch.tsv").write_text("".join(f"{s}\tA__E__n0__s{s}\n" for s in seeds))
+        if checkpoint:
+            (folder / "checkpoint.pt").write_text("")
+            os.utime(folder / "checkpoint.pt", (mtime, mtime))
+
+    batch("A__E__n0__s1-4", [1, 2, 3, 4], 100)  # older, its seeds started again since in 3-6: left out
+    batch("A__E__n0__s3-6", [3, 4, 5, 6], 200)
+    batch("A__E__n0__s7-8", [7, 8], 300, checkpoint=False)  # killed before its first checkpoint: planned anew
+    found = seed_batches.started_batches(str(tmp_path / "jobs"), jobs, lambda name: False)
+    assert found == [[3, 4, 5, 6]]
+    # a finished seed (a result file) in the newer batch: neither is resumed, the older one's seeds were started again
+    assert seed_batches.started_batches(str(tmp_path / "jobs"), jobs, lambda name: name.endswith("s5")) == []
