@@ -528,7 +528,7 @@ for line in "${PREPARES[@]}"; do  # the shared caches, once, with every core (no
     exit 1
   fi
 done
-procs=""; [ "$NB" -ne "$N" ] && procs=" in $NB processes (--seed-batch $SEED_BATCH)"
+procs=""; [ "$NB" -ne "$N" ] && procs=" in $NB process$([ "$NB" -eq 1 ] || echo es) (--seed-batch $SEED_BATCH)"
 echo "$N jobs$procs, $WORKERS at a time -> $SWEEP (logs in $SWEEP/logs)"
 seq 1 "$NB" | xargs -P "$WORKERS" -I{} bash "$HERE/run.sh" --run-batch "$SWEEP" {}
 summary "$SWEEP"

@@ -535,7 +535,7 @@ def test_a_stopped_seed_batch_resumes_every_seed_from_its_one_checkpoint(tmp_pat
     # resumed with another --seed-batch: the stopped batch keeps its seeds and resumes, none of them starts again
     args[args.index("--seed-batch") + 1] = "2"
     p = sh(*args, check=0)
-    assert "3 jobs in 1 processes (--seed-batch 2)" in p.stdout and "3 jobs: 3 done (3 resumed)" in p.stdout, p.stdout
+    assert "3 jobs in 1 process (--seed-batch 2)" in p.stdout and "3 jobs: 3 done (3 resumed)" in p.stdout, p.stdout
     assert not os.path.exists(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s1-2"))
     log = open(os.path.join(sweep, "logs", "A2C__InvertedDoublePendulum__n0__s1-3.log")).read()
     assert "interrupted; saved the state" in log and "resuming" in log and "update 300/300" in log
