@@ -204,14 +204,15 @@ status_of() {
 }
 
 job_state() {
-  local sweep="$1" name="$2" st log="$1/logs/$2.log" n=0 where total
+  local sweep="$1" name="$2" st log="$1/logs/$2.log" n=0 where
   st="$(status_of "$sweep" "$name")"
   [ -f "$sweep/requeues/$name" ] && n="$(cat "$sweep/requeues/$name")"
   local requeued=""; [ "$n" -gt 0 ] && requeued=", requeued ${n}x"
   # the update the last checkpoint holds (the script's own words), and the run's length from its progress lines
   where="$(grep -Eo "saved the state after update [0-9]+|continue with --resume" "$log" 2>/dev/null | tail -n 1 \
     | grep -Eo "[0-9]+$" || true)"
-  total="$(grep -Eo "^update [0-9]+/[0-9]+" "$log" 2>/dev/null | tail -n 1 | cut -d/ -f2 || true)"
+  local last total; last="$(grep -Eo "^update [0-9]+/[0-9]+" "$log" 2>/dev/null | tail -n 1 || true)"
+  total="${last#*/}"; last="${last%/*}"; last="${last#update }"
   local at="${where:+ at update $where${total:+ of $total}}"
   case "$st" in
     done*) echo "$st${requeued}" ;;
@@ -219,7 +220,7 @@ job_state() {
     failed*) echo "failed (${st#failed (}: $(grep -v '^#' "$log" 2>/dev/null | grep -v '^\s*$' | tail -n 1 | cut -c1-200)${requeued}" ;;
     requeued*) echo "requeued, waiting to resume$at${requeued}" ;;
     stopped*) echo "stopped$at (${st#stopped (}${requeued}" ;;
-    running) echo "running${requeued}" ;;
+    running) echo "running${last:+, update $last of $total}${requeued}" ;;  # its last progress line
     *) if [ -f "$sweep/jobs/$name/checkpoint.pt" ]; then echo "pending (has a checkpoint)${requeued}"; else echo "pending${requeued}"; fi ;;
   esac
 }

@@ -311,6 +311,7 @@ def test_summary_states_each_job_and_failed_lists_what_needs_a_person(tmp_path):
     (sweep / "logs" / "C__E__n0__s1.log").write_text(
         "update 300/2441  step 1\nupdate 310/2441  step 2\n\ninterrupted; saved the state after update 310 to x\n"
     )
+    (sweep / "logs" / "E__E__n0__s1.log").write_text("# header\nupdate 1/976  step 2048\nupdate 2/976  step 4096\n")
     before = {p: p.stat().st_mtime_ns for p in sweep.rglob("*")}
     p = sh("--summary", str(sweep))
     assert p.returncode == 1
@@ -319,7 +320,7 @@ def test_summary_states_each_job_and_failed_lists_what_needs_a_person(tmp_path):
     assert "B__E__n0__s1: failed (exit 2): sppo_atari.py: error: --beta: must be >= 0 (got -1.0)" in lines
     assert "C__E__n0__s1: stopped at update 310 of 2441 (exit 130; resumable), requeued 3x" in lines
     assert "D__E__n0__s1: requeued, waiting to resume, requeued 2x" in lines
-    assert "E__E__n0__s1: running" in lines and "F__E__n0__s1: pending" in lines
+    assert "E__E__n0__s1: running, update 2 of 976" in lines and "F__E__n0__s1: pending" in lines
     assert "G__E__n0__s1: done (already complete)" in lines and "H__E__n0__s1: done (already complete)" in lines
     assert lines[-1].endswith("8 jobs: 1 done (0 resumed), 2 skipped (already complete), 1 failed, 4 pending or "
                               "stopped (1 stopped, 2 running or requeued); 5 requeues")  # fmt: skip
