@@ -196,13 +196,13 @@ export_result() {
   "$PYTHON" "$HERE/results.py" "$1" "$2" >>"$3" 2>&1 || echo "run.sh: could not write the result file $2 (see $3)" >&2
 }
 
-# job_state SWEEP NAME: one job's state, from its status file, log, run directory and requeue count (reads only)
 # status_of SWEEP NAME: the job's status in this invocation; a job it has not reached yet that finished in an earlier
 # one (its DONE file) is "skipped", as it will be when its turn comes
 status_of() {
   if [ -f "$1/status/$2" ]; then cat "$1/status/$2"; elif [ -f "$1/jobs/$2/DONE" ]; then echo skipped; fi
 }
 
+# job_state SWEEP NAME: one job's state, from its status file, log, run directory and requeue count (reads only)
 job_state() {
   local sweep="$1" name="$2" st log="$1/logs/$2.log" n=0 where
   st="$(status_of "$sweep" "$name")"
