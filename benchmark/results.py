@@ -5,8 +5,10 @@
 OUT.json holds the run's identity (method, env, noise, seed and every logged argument), its scores (the mean raw
 return of the last 10 training episodes: `last10`; the final deterministic evaluation: `final_eval`), the return
 curve (the running mean of 10 training episodes, thinned to at most 200 points, always keeping the last), the
-evaluations, the code's commit and the package versions. A few kB: a sweep's results can be committed as they arrive
-and a report rebuilt from them on a machine that never saw the runs (benchmark/replication.py reads them).
+evaluations, the step each resumption began at (`resumed_at`: [] for a run never stopped part-way; a resumed run is
+a valid run, not bit-reproducible from its seed alone), the code's commit and the package versions. A few kB: a
+sweep's results can be committed as they arrive and a report rebuilt from them on a machine that never saw the runs
+(benchmark/replication.py reads them).
 
 The file is written atomically (a temporary file renamed over it), so a reader never sees half of one, and a job
 killed while writing leaves no result (run.sh then runs it again).
@@ -14,6 +16,7 @@ killed while writing leaves no result (run.sh then runs it again).
 
 import argparse
 import contextlib
+import glob
 import json
 import os
 import platform
@@ -59,6 +62,24 @@ def versions():
     return out
 
 
+def resumed_at(run_dir):
+    """The global step each resumption of the run began at, in order. A resumed run writes a new event file that opens
+    with a SessionLog START at its purge step, the step it resumed at + 1 (symrl_utils/media.py); a fresh run's
+    file has none, and a fresh start never leaves an earlier attempt's file behind (symrl_utils/run.py)."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.compat.proto.event_pb2 import SessionLog
+
+    steps = []
+    for path in glob.glob(os.path.join(run_dir, "events.out.tfevents.*")):
+        for event in EventFileLoader(path).Load():
+            if event.HasField("session_log") and event.session_log.status == SessionLog.START:
+                steps.append(int(event.step) - 1)
+                break
+            if event.HasField("summary"):  # a file's first summary comes after its START, if it has one
+                break
+    return sorted(steps)
+
+
 def result(run_dir):
     """-> the result dict of one run folder; raises ValueError(reason) for a run with no finished episode."""
     params, series = report.open_run(run_dir)
@@ -81,6 +102,7 @@ def result(run_dir):
         "curve": {"step": curve_steps, "return_last10": curve},
         "eval": {"step": [int(s) for s in eval_steps], "return": [round(float(v), 3) for v in eval_returns]},
         "sign_change": dict(zip(("step", "rate"), thin(sign_steps, sign))),
+        "resumed_at": resumed_at(run_dir),
         "args": params,
         "code": code_version(),
         "versions": versions(),

@@ -422,7 +422,7 @@ def test_run_sh_results_are_written_then_skipped_on_a_new_machine(tmp_path):
     assert data["args"]["total_timesteps"] == "1600" and data["last_step"] == 1600
     assert data["episodes"] >= 1 and np.isfinite(data["last10"]) and np.isfinite(data["final_eval"])
     assert data["curve"]["step"][-1] <= 1600 and len(data["curve"]["step"]) <= results.CURVE_POINTS
-    assert len(data["code"]["commit"]) == 40
+    assert len(data["code"]["commit"]) == 40 and data["resumed_at"] == []  # never stopped part-way
     second = subprocess.run(["bash", RUN, "--sweep-dir", str(tmp_path / "b"), *argv], capture_output=True,
                             text=True, env=env, cwd=ROOT, timeout=600)  # fmt: skip
     assert second.returncode == 0, second.stdout + second.stderr

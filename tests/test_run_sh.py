@@ -3,6 +3,7 @@ a kill, and the Slurm path against a real single-node Slurm (skipped, saying why
 
 import fcntl
 import glob
+import json
 import os
 import signal
 import subprocess
@@ -516,7 +517,9 @@ def test_seed_batch_slurm_array_has_one_task_a_batch(tmp_path):
 
 def test_a_stopped_seed_batch_resumes_every_seed_from_its_one_checkpoint(tmp_path):
     sweep = str(tmp_path / "sweep")
-    args = seed_batch_sweep(sweep, "1 2 3", "--seed-batch", "3", methods="A2C=1:0")[: -len(SEED_BATCH_TINY)]
+    results = tmp_path / "results"
+    args = seed_batch_sweep(sweep, "1 2 3", "--seed-batch", "3", "--results", str(results), methods="A2C=1:0")
+    args = args[: -len(SEED_BATCH_TINY)]
     args += ["--", "--num-envs", "2", "--num-steps", "8", "--total-timesteps", "4800", "--eval-episodes", "1",
              "--checkpoint-every", "1", "--eval-every", "0"]  # fmt: skip
     proc = subprocess.Popen(["bash", RUN, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -540,6 +543,10 @@ def test_a_stopped_seed_batch_resumes_every_seed_from_its_one_checkpoint(tmp_pat
     assert not os.path.exists(os.path.join(sweep, "jobs", "A2C__InvertedDoublePendulum__n0__s1-2"))
     log = open(os.path.join(sweep, "logs", "A2C__InvertedDoublePendulum__n0__s1-3.log")).read()
     assert "interrupted; saved the state" in log and "resuming" in log and "update 300/300" in log
+    # each seed's result file says where its run resumed: the batch's one step, within the run
+    resumed = [json.loads((results / f"A2C__InvertedDoublePendulum__n0__s{s}.json").read_text())["resumed_at"]
+               for s in (1, 2, 3)]  # fmt: skip
+    assert resumed[0] == resumed[1] == resumed[2] and len(resumed[0]) == 1 and 0 < resumed[0][0] < 4800, resumed
 
 
 def test_seed_batch_plan_keeps_a_started_batch_whatever_the_batch_size(tmp_path):
